@@ -1,0 +1,25 @@
+# The composition root: one option per group. An experiment (+experiment=NAME) overrides them.
+defaults:
+  - base_config
+  - env: dmc/cartpole_balance
+  - expert: sac
+  - demos: default
+  - policy: mlp
+  - quantizer: w4a4
+  - method: sqil
+  - saliency: gaussian
+  - trainer: cpu
+  - eval: default
+  - _self_
+
+seed: 0
+cache_dir: ${oc.env:SQIL_CACHE,.cache}
+
+hydra:
+  job:
+    chdir: false
+  run:
+    dir: runs/${now:%Y-%m-%d}/${now:%H-%M-%S}_${env.name}_${method.name}_s${seed}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${env.name}/${method.name}/${quantizer.name}_w${quantizer.weight_bits}a${quantizer.act_bits}/seed${seed}

@@ -1,0 +1,6 @@
+defaults:
+  - schema
+  - _self_
+episodes: 10     # N expert episodes (DMC: 1000 steps each)
+seed: 1000
+path: null

@@ -1,0 +1,7 @@
+defaults:
+  - /env/dmc_schema@_here_
+  - _self_
+name: cartpole_balance
+dmc_domain: cartpole
+dmc_task: balance
+expert_steps: 40000   # SAC budget (batch 128, 1 update per step) sized for this CPU

@@ -1,0 +1,7 @@
+defaults:
+  - /env/dmc_schema@_here_
+  - _self_
+name: hopper_stand
+dmc_domain: hopper
+dmc_task: stand
+expert_steps: 300000   # SAC budget that reaches a usable expert on this CPU

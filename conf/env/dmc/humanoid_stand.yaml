@@ -1,0 +1,7 @@
+defaults:
+  - /env/dmc_schema@_here_
+  - _self_
+name: humanoid_stand
+dmc_domain: humanoid
+dmc_task: stand
+expert_steps: 500000   # SAC budget that reaches a usable expert on this CPU

@@ -1,0 +1,7 @@
+defaults:
+  - /env/dmc_schema@_here_
+  - _self_
+name: walker_stand
+dmc_domain: walker
+dmc_task: stand
+expert_steps: 80000   # SAC budget (batch 128, 1 update per step) sized for this CPU

@@ -1,0 +1,5 @@
+defaults:
+  - default
+  - _self_
+episodes: 10
+seeds: 3

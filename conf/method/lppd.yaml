@@ -1,0 +1,13 @@
+# LPPD: uniform distillation from the FP policy into the low-bit policy.
+defaults:
+  - schema
+  - _self_
+name: lppd
+quantized: true
+finetune: true
+bc_weight: 0.0
+distill_weight: 1.0
+weighting: uniform
+beta: 2.0
+p: 0.2
+distance: l2

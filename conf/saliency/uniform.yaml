@@ -1,0 +1,11 @@
+# SIS (Eqs. 4-5) for state vectors: uniform noise on one state dimension at a time.
+defaults:
+  - schema
+  - _self_
+perturbation: uniform
+noise_scale: 1.0
+samples: 1
+every_k: 4
+grid: 8
+batch_states: 256
+seed: 0

@@ -1,0 +1,10 @@
+"""sqil_exp: saliency-aware quantized imitation learning, as declarative experiments."""
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+__version__ = "0.1.0"
+
+import logging as _logging
+
+for _name in ("lightning.pytorch.utilities.rank_zero", "lightning.pytorch.accelerators.cuda"):
+    _logging.getLogger(_name).setLevel(_logging.WARNING)

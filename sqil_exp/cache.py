@@ -1,0 +1,88 @@
+"""Content-addressed stage outputs.
+
+A stage's folder is ``<cache_dir>/<stage>/<key>`` with key = hash of the config that determines
+the stage and of its inputs' keys. A folder counts as done once ``_done.json`` exists; until then it
+may hold partial work (checkpoints) that the stage resumes from. A file lock lets parallel runs that
+share a stage compute it once: the second waits, then reads the result.
+"""
+from __future__ import annotations
+
+import dataclasses
+import fcntl
+import hashlib
+import json
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Callable
+
+DONE = "_done.json"
+
+
+def _plain(x: Any) -> Any:
+    if dataclasses.is_dataclass(x):
+        return {k: _plain(v) for k, v in dataclasses.asdict(x).items()}
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in sorted(x.items())}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    return x
+
+
+def stage_key(stage: str, cfg: Any, inputs: tuple[str, ...] = ()) -> str:
+    blob = json.dumps({"stage": stage, "cfg": _plain(cfg), "inputs": list(inputs)}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+@dataclasses.dataclass(frozen=True)
+class Stage:
+    """A finished stage output: where it lives and its key (for downstream keys)."""
+
+    name: str
+    key: str
+    path: Path
+
+    def meta(self) -> dict:
+        return json.loads((self.path / DONE).read_text())
+
+
+@contextmanager
+def _locked(path: Path):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+class Cache:
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        self.hits: list[str] = []
+        self.misses: list[str] = []
+
+    def run(self, stage: str, cfg: Any, inputs: tuple["Stage", ...], compute: Callable[[Path], dict]) -> Stage:
+        """Return the stage output, computing it with ``compute(folder) -> meta`` if absent."""
+        key = stage_key(stage, cfg, tuple(s.key for s in inputs))
+        out = self.root / stage / key
+        done = out / DONE
+        if done.exists():
+            self.hits.append(stage)
+            return Stage(stage, key, out)
+        with _locked(self.root / stage / f".{key}.lock"):
+            if done.exists():
+                self.hits.append(stage)
+                return Stage(stage, key, out)
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "config.json").write_text(json.dumps(
+                {"stage": stage, "cfg": _plain(cfg), "inputs": {s.name: s.key for s in inputs}}, indent=2))
+            t0 = time.time()
+            meta = compute(out) or {}
+            meta = {"stage": stage, "key": key, "seconds": round(time.time() - t0, 2), **meta}
+            tmp = out / (DONE + ".tmp")
+            tmp.write_text(json.dumps(meta, indent=2))
+            tmp.replace(done)
+            self.misses.append(stage)
+        return Stage(stage, key, out)

@@ -1,0 +1,269 @@
+"""Typed configuration schema.
+
+Every group in ``conf/`` extends one of these dataclasses (its yaml names the schema in its
+defaults list), so a misspelt key fails when Hydra composes the config. Range checks live in
+``check()`` methods; :func:`to_typed` runs them all right after composition, before any work,
+and raises :class:`ConfigError` naming the offending key.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields, is_dataclass
+from typing import Any, List, Optional
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING, DictConfig, OmegaConf
+
+
+class ConfigError(ValueError):
+    """A config value that cannot work; the message names the key and how to fix it."""
+
+
+def _require(cond: bool, key: str, msg: str) -> None:
+    if not cond:
+        raise ConfigError(f"{key}: {msg}")
+
+
+# ---------------------------------------------------------------- environments
+@dataclass
+class DmcEnvConfig:
+    domain: str = "dmc"
+    name: str = MISSING          # short task id used in reports, e.g. cartpole_balance
+    dmc_domain: str = MISSING    # dm_control suite domain, e.g. cartpole
+    dmc_task: str = MISSING      # dm_control suite task, e.g. balance
+    episode_length: int = 1000   # control steps of one episode (DMC default: 1000)
+    expert_steps: int = 100_000  # the expert budget this task needs (read by expert/sac.yaml)
+
+    def check(self, key: str) -> None:
+        _require(self.episode_length >= 1, f"{key}.episode_length", "must be >= 1")
+
+
+# ---------------------------------------------------------------- experts
+@dataclass
+class SacExpertConfig:
+    kind: str = "sac"
+    total_steps: int = 100_000
+    learning_starts: int = 5_000
+    batch_size: int = 256
+    learning_rate: float = 3e-4
+    buffer_size: int = 1_000_000
+    train_freq: int = 1
+    gradient_steps: int = 1
+    net_arch: List[int] = field(default_factory=lambda: [256, 256])
+    checkpoint_every: int = 10_000
+    eval_episodes: int = 5
+    seed: int = 0
+
+    def check(self, key: str) -> None:
+        _require(self.total_steps >= 1, f"{key}.total_steps", "must be >= 1")
+        _require(self.checkpoint_every >= 1, f"{key}.checkpoint_every", "must be >= 1")
+        _require(self.eval_episodes >= 1, f"{key}.eval_episodes", "must be >= 1")
+
+
+# ---------------------------------------------------------------- demonstrations
+@dataclass
+class DemosConfig:
+    episodes: int = 10           # N expert episodes recorded
+    seed: int = 1000             # env seeds seed, seed+1, ...: disjoint from evaluation seeds
+    path: Optional[str] = None   # an existing HDF5 file to use instead of recording
+
+    def check(self, key: str) -> None:
+        _require(self.episodes >= 1, f"{key}.episodes", "must be >= 1 (N, the number of demo episodes)")
+
+
+# ---------------------------------------------------------------- policies
+@dataclass
+class MlpPolicyConfig:
+    kind: str = "mlp"
+    hidden: List[int] = field(default_factory=lambda: [256, 256])
+    log_std_min: float = -5.0
+    log_std_max: float = 2.0
+
+    def check(self, key: str) -> None:
+        _require(len(self.hidden) >= 1 and min(self.hidden) >= 1, f"{key}.hidden", "needs positive widths")
+
+
+# ---------------------------------------------------------------- quantizer
+@dataclass
+class QuantizerConfig:
+    name: str = "rtn_lsq"          # PTQ by round-to-nearest, fine-tune steps by LSQ
+    weight_bits: int = 4
+    act_bits: Optional[int] = 4    # null: weight-only
+    granularity: str = "tensor"    # tensor | channel
+    act_range: str = "max"         # calibration range of activations: max | percentile
+    act_percentile: float = 99.99
+    calib_samples: int = 2048
+    quantize_first: bool = True
+    quantize_last: bool = True
+    step_init: str = "ptq"         # LSQ steps start from the PTQ scales (ptq) or LSQ's 2 mean|x|/sqrt(Qp)
+    learn_steps: bool = True
+
+    def check(self, key: str) -> None:
+        _require(2 <= self.weight_bits <= 16, f"{key}.weight_bits",
+                 f"got {self.weight_bits}; bits must lie in 2..16 (the paper studies 3, 4, 8)")
+        if self.act_bits is not None:
+            _require(2 <= self.act_bits <= 16, f"{key}.act_bits",
+                     f"got {self.act_bits}; bits must lie in 2..16, or null for weight-only")
+        _require(self.granularity in ("tensor", "channel"), f"{key}.granularity", "tensor | channel")
+        _require(self.act_range in ("max", "percentile"), f"{key}.act_range", "max | percentile")
+        _require(0 < self.act_percentile <= 100, f"{key}.act_percentile", "must lie in (0, 100]")
+        _require(self.step_init in ("ptq", "lsq"), f"{key}.step_init", "ptq | lsq")
+        _require(self.calib_samples >= 1, f"{key}.calib_samples", "must be >= 1")
+
+
+# ---------------------------------------------------------------- method (objective)
+@dataclass
+class MethodConfig:
+    name: str = MISSING            # fp | ptq | qat | qrd | sqil | lppd
+    quantized: bool = True         # evaluate a quantized policy
+    finetune: bool = True          # fine-tune the quantized policy (else: PTQ as is)
+    bc_weight: float = 1.0         # weight of the BC / QAT term (Eq. 1 / Eq. 3)
+    distill_weight: float = 1.0    # weight of the distillation term (Eq. 6)
+    weighting: str = "sis"         # distillation weights: sis (beta on the top-p) | uniform | raw_sis (SIS / mean SIS)
+    beta: float = 2.0
+    p: float = 0.2
+    distance: str = "l2"           # D: l2 | kl
+
+    def check(self, key: str) -> None:
+        _require(self.name in ("fp", "ptq", "qat", "qrd", "sqil", "lppd"), f"{key}.name",
+                 f"unknown method {self.name!r}; choose fp, ptq, qat, qrd, sqil or lppd")
+        _require(self.beta >= 1.0, f"{key}.beta",
+                 f"got {self.beta}; beta must be >= 1 (it up-weights the salient states)")
+        _require(0.0 < self.p < 1.0, f"{key}.p", f"got {self.p}; p is the salient fraction, in (0, 1)")
+        _require(self.distance in ("l2", "kl"), f"{key}.distance", f"got {self.distance!r}; D is l2 or kl")
+        _require(self.weighting in ("sis", "uniform", "raw_sis"), f"{key}.weighting",
+                 f"got {self.weighting!r}; sis | uniform | raw_sis")
+        _require(self.bc_weight >= 0 and self.distill_weight >= 0, key, "loss weights must be >= 0")
+        if self.finetune:
+            _require(self.quantized, f"{key}.finetune", "fine-tuning needs quantized: true")
+            _require(self.bc_weight + self.distill_weight > 0, key, "a fine-tune needs a nonzero loss weight")
+
+
+# ---------------------------------------------------------------- saliency
+@dataclass
+class SaliencyConfig:
+    perturbation: str = "gaussian"  # state vectors: gaussian | laplacian | uniform noise on one dimension
+    noise_scale: float = 1.0        # noise std in units of that dimension's std over the demos
+    samples: int = 1                # noise draws per position, averaged
+    every_k: int = 4                # k: score every k-th frame, the frames between reuse the score
+    grid: int = 8                   # N: N x N patches for image observations
+    batch_states: int = 256
+    seed: int = 0
+
+    def check(self, key: str) -> None:
+        _require(self.every_k >= 1, f"{key}.every_k", f"got {self.every_k}; k must be >= 1")
+        _require(self.grid >= 1, f"{key}.grid", f"got {self.grid}; N must be >= 1")
+        _require(self.samples >= 1, f"{key}.samples", "must be >= 1")
+        _require(self.noise_scale > 0, f"{key}.noise_scale", "must be > 0")
+        _require(self.perturbation in ("gaussian", "laplacian", "uniform", "blur", "mean", "noise"),
+                 f"{key}.perturbation", "gaussian | laplacian | uniform (vectors); blur | mean | noise (images)")
+
+
+# ---------------------------------------------------------------- training
+@dataclass
+class StageTrainConfig:
+    steps: int = 20_000
+    lr: float = 3e-4
+    batch_size: int = 256
+    weight_decay: float = 0.0
+
+    def check(self, key: str) -> None:
+        _require(self.steps >= 1, f"{key}.steps", "must be >= 1")
+        _require(self.lr > 0, f"{key}.lr", "must be > 0")
+        _require(self.batch_size >= 1, f"{key}.batch_size", "must be >= 1")
+
+
+@dataclass
+class TrainerConfig:
+    fp: StageTrainConfig = field(default_factory=StageTrainConfig)
+    finetune: StageTrainConfig = field(default_factory=StageTrainConfig)
+    accelerator: str = "cpu"
+    devices: Any = 1
+    strategy: str = "auto"
+    precision: str = "32-true"
+    threads: int = 1                # torch intra-op threads per run (runs themselves go in parallel)
+    checkpoint_every: int = 2_000
+    log_every: int = 100
+    progress_bar: bool = True
+
+    def check(self, key: str) -> None:
+        self.fp.check(f"{key}.fp")
+        self.finetune.check(f"{key}.finetune")
+        _require(self.threads >= 1, f"{key}.threads", "must be >= 1")
+        _require(self.checkpoint_every >= 1, f"{key}.checkpoint_every", "must be >= 1")
+
+
+# ---------------------------------------------------------------- evaluation
+@dataclass
+class EvalConfig:
+    episodes: int = 10              # E episodes per evaluation seed
+    seeds: int = 1                  # S evaluation seeds
+    seed: int = 100_000             # first env seed; FP and quantized policies see the same ones
+    workers: int = 2
+    episode_timeout: float = 600.0  # seconds; a hung episode counts as failed
+    references: bool = True         # also evaluate the FP (and PTQ) policy this run starts from
+
+    def check(self, key: str) -> None:
+        _require(self.episodes >= 1, f"{key}.episodes", "must be >= 1")
+        _require(self.seeds >= 1, f"{key}.seeds", "must be >= 1")
+        _require(self.workers >= 1, f"{key}.workers", "must be >= 1")
+
+
+# ---------------------------------------------------------------- top level
+@dataclass
+class Config:
+    env: Any = MISSING
+    expert: Any = MISSING
+    demos: DemosConfig = field(default_factory=DemosConfig)
+    policy: Any = MISSING
+    quantizer: QuantizerConfig = field(default_factory=QuantizerConfig)
+    method: MethodConfig = field(default_factory=MethodConfig)
+    saliency: SaliencyConfig = field(default_factory=SaliencyConfig)
+    trainer: TrainerConfig = field(default_factory=TrainerConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    seed: int = 0
+    cache_dir: str = ".cache"
+    stop_after: Optional[str] = None   # expert | demos | fp | saliency | quantize | finetune | evaluate
+    tag: str = ""                      # free text carried into metrics (e.g. the sweep name)
+
+
+STAGES = ("expert", "demos", "fp", "saliency", "quantize", "finetune", "evaluate")
+
+_SCHEMAS = {
+    ("env", "dmc_schema"): DmcEnvConfig,
+    ("expert", "sac_schema"): SacExpertConfig,
+    ("policy", "mlp_schema"): MlpPolicyConfig,
+    ("demos", "schema"): DemosConfig,
+    ("quantizer", "schema"): QuantizerConfig,
+    ("method", "schema"): MethodConfig,
+    ("saliency", "schema"): SaliencyConfig,
+    ("trainer", "schema"): TrainerConfig,
+    ("eval", "schema"): EvalConfig,
+}
+
+
+def register() -> None:
+    """Register the schemas with Hydra's ConfigStore (idempotent)."""
+    cs = ConfigStore.instance()
+    cs.store(name="base_config", node=Config)
+    for (group, name), node in _SCHEMAS.items():
+        cs.store(group=group, name=name, node=node)
+
+
+def to_typed(cfg: DictConfig) -> Config:
+    """Turn a composed config into dataclasses and run every range check."""
+    try:
+        obj = OmegaConf.to_object(cfg)
+    except Exception as e:  # missing mandatory values and type errors carry the key in the message
+        raise ConfigError(str(e).splitlines()[0]) from e
+    if not isinstance(obj, Config):
+        raise ConfigError("config was not composed on the base_config schema (conf/config.yaml defaults)")
+    for f in fields(obj):
+        value = getattr(obj, f.name)
+        if is_dataclass(value) and hasattr(value, "check"):
+            value.check(f.name)
+        elif f.name in ("env", "expert", "policy"):
+            raise ConfigError(f"{f.name}: the group option does not name a schema "
+                              f"(add e.g. '- {f.name}_schema' is missing in its defaults list)")
+    if obj.stop_after is not None:
+        _require(obj.stop_after in STAGES, "stop_after", f"got {obj.stop_after!r}; one of {', '.join(STAGES)}")
+    return obj

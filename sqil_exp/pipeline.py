@@ -1,0 +1,227 @@
+"""The data path: expert -> demos -> FP -> SIS -> PTQ -> fine-tune -> evaluate.
+
+Each stage is a function of the typed config and of its inputs' stages; its output is a cached,
+content-addressed folder (see :mod:`sqil_exp.cache`), so runs that share a stage compute it once.
+:func:`run` chains them for one config and writes the run folder; it returns the metrics.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from .cache import Cache, Stage
+from .config import STAGES, Config
+
+log = logging.getLogger("sqil_exp")
+
+
+# ---------------------------------------------------------------- stages
+def expert(cache: Cache, cfg: Config) -> Stage:
+    from .domains import make_env
+    from .domains.sac_expert import train_sac
+
+    def compute(out: Path) -> dict:
+        return train_sac(lambda seed: make_env(cfg.env, seed), cfg.expert, out, threads=cfg.trainer.threads)
+
+    return cache.run("expert", {"env": cfg.env, "expert": cfg.expert}, (), compute)
+
+
+def demos(cache: Cache, cfg: Config, expert_stage: Stage | None) -> Stage:
+    from . import demos as D
+    from .domains import make_env
+    from .domains.sac_expert import load_sac
+
+    if cfg.demos.path is not None:   # user-provided demonstrations: validate, then use them in place
+        src = Path(cfg.demos.path).resolve()
+        d = D.load_demos(src)
+        stat = src.stat()
+
+        def link(out: Path) -> dict:
+            (out / "demos.hdf5").unlink(missing_ok=True)
+            (out / "demos.hdf5").symlink_to(src)
+            return {"episodes": int(d.episode.max() + 1), "steps": len(d), "source": str(src)}
+
+        return cache.run("demos", {"path": str(src), "size": stat.st_size, "mtime": stat.st_mtime}, (), link)
+
+    def compute(out: Path) -> dict:
+        env = make_env(cfg.env, seed=None)
+        pi = load_sac(expert_stage.path)
+        eps = D.record(env, pi.act, cfg.demos.episodes, cfg.demos.seed)
+        D.write_hdf5(out / "demos.hdf5", eps, {"env": asdict(cfg.env)})
+        rets = [float(e.rewards.sum()) for e in eps]
+        return {"episodes": len(eps), "steps": int(sum(len(e) for e in eps)),
+                "demo_return_mean": float(np.mean(rets)), "demo_return_std": float(np.std(rets))}
+
+    return cache.run("demos", {"demos": cfg.demos}, (expert_stage,), compute)
+
+
+def fp_policy(cache: Cache, cfg: Config, demo_stage: Stage) -> Stage:
+    from .training import train_fp
+
+    def compute(out: Path) -> dict:
+        return train_fp(cfg, demo_stage.path / "demos.hdf5", out)
+
+    return cache.run("fp", {"policy": cfg.policy, "train": cfg.trainer.fp, "seed": cfg.seed}, (demo_stage,), compute)
+
+
+def saliency(cache: Cache, cfg: Config, demo_stage: Stage, fp_stage: Stage) -> Stage:
+    from .saliency import compute_sis_table
+
+    def compute(out: Path) -> dict:
+        return compute_sis_table(cfg, demo_stage.path / "demos.hdf5", fp_stage.path, out)
+
+    return cache.run("saliency", {"saliency": cfg.saliency}, (demo_stage, fp_stage), compute)
+
+
+def quantize(cache: Cache, cfg: Config, demo_stage: Stage, fp_stage: Stage) -> Stage:
+    from .training import ptq
+
+    def compute(out: Path) -> dict:
+        return ptq(cfg, demo_stage.path / "demos.hdf5", fp_stage.path, out)
+
+    return cache.run("quantize", {"quantizer": cfg.quantizer}, (demo_stage, fp_stage), compute)
+
+
+def finetune(cache: Cache, cfg: Config, demo_stage: Stage, fp_stage: Stage, ptq_stage: Stage,
+             sis_stage: Stage | None) -> Stage:
+    from .training import train_quantized
+
+    m = cfg.method
+    objective = {"bc_weight": m.bc_weight, "distill_weight": m.distill_weight, "distance": m.distance,
+                 "weighting": m.weighting}
+    if m.weighting == "sis":
+        objective.update(beta=m.beta, p=m.p)
+    inputs = (demo_stage, fp_stage, ptq_stage) + ((sis_stage,) if sis_stage else ())
+
+    def compute(out: Path) -> dict:
+        return train_quantized(cfg, demo_stage.path / "demos.hdf5", fp_stage.path, ptq_stage.path,
+                               sis_stage.path if sis_stage else None, out)
+
+    return cache.run("finetune", {"objective": objective, "quantizer": cfg.quantizer,
+                                  "train": cfg.trainer.finetune, "seed": cfg.seed}, inputs, compute)
+
+
+def evaluate(cache: Cache, cfg: Config, policy_stage: Stage) -> Stage:
+    from .evaluate import evaluate_policy
+
+    def compute(out: Path) -> dict:
+        return evaluate_policy(cfg, policy_stage.path, out)
+
+    return cache.run("evaluate", {"eval": cfg.eval, "env": cfg.env}, (policy_stage,), compute)
+
+
+# ---------------------------------------------------------------- the chain
+def _needs_saliency(cfg: Config) -> bool:
+    m = cfg.method
+    return m.finetune and m.distill_weight > 0 and m.weighting in ("sis", "raw_sis")
+
+
+def run(cfg: Config, run_dir: Path) -> dict:
+    """Run the pipeline for one config; write ``run_dir/metrics.json``; return the metrics."""
+    import torch
+
+    torch.set_num_threads(cfg.trainer.threads)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    cache = Cache(cfg.cache_dir)
+    stages: dict[str, Stage] = {}
+    last = STAGES.index(cfg.stop_after) if cfg.stop_after else len(STAGES) - 1
+
+    def want(name: str) -> bool:
+        return STAGES.index(name) <= last
+
+    stages["expert"] = expert(cache, cfg) if cfg.demos.path is None else None
+    if want("demos"):
+        stages["demos"] = demos(cache, cfg, stages["expert"])
+    if want("fp"):
+        stages["fp"] = fp_policy(cache, cfg, stages["demos"])
+    if want("saliency") and _needs_saliency(cfg):
+        stages["saliency"] = saliency(cache, cfg, stages["demos"], stages["fp"])
+    if want("quantize") and cfg.method.quantized:
+        stages["quantize"] = quantize(cache, cfg, stages["demos"], stages["fp"])
+    if want("finetune") and cfg.method.finetune:
+        stages["finetune"] = finetune(cache, cfg, stages["demos"], stages["fp"], stages["quantize"],
+                                      stages.get("saliency"))
+    policy = stages.get("finetune") or stages.get("quantize") or stages.get("fp")
+    if want("evaluate"):
+        stages["evaluate"] = evaluate(cache, cfg, policy)
+        # the same episodes for the policies this one started from, so every row is paired with them
+        for ref in ("fp", "quantize"):
+            if ref in stages and stages[ref] is not policy and cfg.eval.references:
+                stages[f"evaluate_{ref}"] = evaluate(cache, cfg, stages[ref])
+
+    stages = {k: v for k, v in stages.items() if v is not None}
+    _link_stages(run_dir, stages)
+    metrics = _metrics(cfg, stages, cache)
+    (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    return metrics
+
+
+def _link_stages(run_dir: Path, stages: dict[str, Stage]) -> None:
+    d = run_dir / "stages"
+    d.mkdir(exist_ok=True)
+    for name, st in stages.items():
+        link = d / name
+        if link.is_symlink() or link.exists():
+            link.unlink()
+        link.symlink_to(st.path.resolve(), target_is_directory=True)
+    (run_dir / "stages.json").write_text(json.dumps({k: {"key": v.key, "path": str(v.path.resolve())}
+                                                     for k, v in stages.items()}, indent=2))
+
+
+def _metrics(cfg: Config, stages: dict[str, Stage], cache: Cache) -> dict:
+    q = cfg.quantizer
+    m = {
+        "task": cfg.env.name, "domain": cfg.env.domain, "method": cfg.method.name, "seed": cfg.seed,
+        "quantizer": q.name if cfg.method.quantized else "none",
+        "weight_bits": q.weight_bits if cfg.method.quantized else 32,
+        "act_bits": (q.act_bits or 32) if cfg.method.quantized else 32,
+        "beta": cfg.method.beta, "p": cfg.method.p, "distance": cfg.method.distance,
+        "weighting": cfg.method.weighting, "every_k": cfg.saliency.every_k,
+        "perturbation": cfg.saliency.perturbation, "demo_episodes": cfg.demos.episodes, "tag": cfg.tag,
+        "cache_hits": cache.hits, "computed": cache.misses,
+    }
+    for name, st in stages.items():
+        meta = st.meta()
+        m.update({f"{name}.{k}": v for k, v in meta.items() if k not in ("stage", "key")
+                  and isinstance(v, (int, float, str, bool))})
+    return m
+
+
+def results_table(metrics: dict) -> str:
+    """This run's policy beside the FP (and PTQ) policy on the same evaluation episodes."""
+    rows = [("FP", "evaluate_fp"), ("PTQ", "evaluate_quantize"), (metrics["method"].upper(), "evaluate")]
+    if metrics["method"] in ("fp", "ptq"):
+        rows = [r for r in rows if r[1] != "evaluate_quantize"] if metrics["method"] == "ptq" else rows[2:]
+        rows = [("FP", "evaluate_fp")] + rows if metrics["method"] == "ptq" else rows
+    lines = [f"{'policy':<8}{'return':>10}{'std':>9}{'episodes':>10}   ({metrics['task']}, "
+             f"W{metrics['weight_bits']}A{metrics['act_bits']}, seed {metrics['seed']})"]
+    for label, key in rows:
+        if f"{key}.return_mean" in metrics:
+            lines.append(f"{label:<8}{metrics[key + '.return_mean']:>10.1f}{metrics[key + '.return_std']:>9.1f}"
+                         f"{metrics[key + '.episodes']:>10d}")
+    return "\n".join(lines)
+
+
+def run_from_hydra(hcfg) -> float | None:
+    """The ``@hydra.main`` body: type-check, run into Hydra's output dir, print a summary."""
+    from hydra.core.hydra_config import HydraConfig
+
+    from .config import to_typed
+
+    cfg = to_typed(hcfg)
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    metrics = run(cfg, run_dir)
+    ret = metrics.get("evaluate.return_mean")
+    summary = {k: metrics[k] for k in ("task", "method", "quantizer", "weight_bits", "act_bits", "seed")}
+    if ret is not None:
+        summary.update(return_mean=round(ret, 1), return_std=round(metrics["evaluate.return_std"], 1),
+                       episodes=metrics["evaluate.episodes"])
+    print(json.dumps(summary), flush=True)
+    print(results_table(metrics), flush=True)
+    log.info("run folder: %s (pid %d)", run_dir, os.getpid())
+    return ret

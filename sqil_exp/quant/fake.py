@@ -1,0 +1,95 @@
+"""Fake-quantized layers and ``quantize_``: RTN post-training quantization that LSQ then trains.
+
+A quantized layer holds a weight quantizer and (for W/A quantization) an input-activation
+quantizer. PTQ sets their steps by RTN (weights from their own range, activations from a
+calibration batch); fine-tuning makes the steps trainable, which is LSQ. The sign of each
+activation range is read off the calibration data: inputs after a ReLU get the unsigned range.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .lsq import LsqQuantizer
+from .rtn import rtn_step
+
+
+class QuantLinear(nn.Module):
+    def __init__(self, layer: nn.Module, wq: LsqQuantizer, aq: LsqQuantizer | None):
+        super().__init__()
+        self.weight = layer.weight
+        self.bias = layer.bias
+        self.wq, self.aq = wq, aq
+
+    def _op(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        return F.linear(x, w, self.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self._op(self.aq(x) if self.aq is not None else x, self.wq(self.weight))
+
+
+class QuantConv2d(QuantLinear):
+    def __init__(self, layer: nn.Conv2d, wq, aq):
+        super().__init__(layer, wq, aq)
+        self.conv_args = dict(stride=layer.stride, padding=layer.padding, dilation=layer.dilation, groups=layer.groups)
+
+    def _op(self, x, w):
+        return F.conv2d(x, w, self.bias, **self.conv_args)
+
+
+_WRAP = {nn.Linear: QuantLinear, nn.Conv2d: QuantConv2d}
+
+
+def quant_layers(model: nn.Module) -> list[tuple[str, nn.Module]]:
+    """The model's quantizable layers in execution order of definition."""
+    return [(n, m) for n, m in model.named_modules() if type(m) in _WRAP]
+
+
+def _set(model: nn.Module, name: str, new: nn.Module) -> None:
+    parent, _, leaf = name.rpartition(".")
+    setattr(model.get_submodule(parent) if parent else model, leaf, new)
+
+
+@torch.no_grad()
+def _calibrate_inputs(model: nn.Module, names: list[str], calib: Any) -> dict[str, torch.Tensor]:
+    seen: dict[str, torch.Tensor] = {}
+    hooks = [model.get_submodule(n).register_forward_pre_hook(
+        lambda m, args, n=n: seen.__setitem__(n, args[0].detach())) for n in names]
+    try:
+        model(calib)
+    finally:
+        for h in hooks:
+            h.remove()
+    return seen
+
+
+def quantize_(model: nn.Module, cfg: Any, calib: torch.Tensor) -> nn.Module:
+    """Replace layers in place by RTN fake-quantized ones (``cfg``: a QuantizerConfig)."""
+    layers = quant_layers(model)
+    if not layers:
+        raise ValueError("quantize_: the model has no Linear or Conv2d layer to quantize")
+    chosen = [n for i, (n, _) in enumerate(layers)
+              if (i > 0 or cfg.quantize_first) and (i < len(layers) - 1 or cfg.quantize_last)]
+    inputs = _calibrate_inputs(model, chosen, calib) if cfg.act_bits else {}
+    channel_dim = 0 if cfg.granularity == "channel" else None
+    pct = cfg.act_percentile if cfg.act_range == "percentile" else None
+    for name in chosen:
+        layer = model.get_submodule(name)
+        w = layer.weight
+        if cfg.step_init == "lsq":
+            w_step = LsqQuantizer.lsq_init(w, cfg.weight_bits, True)
+        else:
+            w_step = rtn_step(w, cfg.weight_bits, True, channel_dim)
+        wq = LsqQuantizer(cfg.weight_bits, True, w_step, per_sample=False, learn=cfg.learn_steps)
+        aq = None
+        if cfg.act_bits:
+            x = inputs[name]
+            signed = bool((x < 0).any())
+            a_step = (LsqQuantizer.lsq_init(x, cfg.act_bits, signed) if cfg.step_init == "lsq"
+                      else rtn_step(x, cfg.act_bits, signed, None, pct))
+            aq = LsqQuantizer(cfg.act_bits, signed, a_step, per_sample=True, learn=cfg.learn_steps)
+        _set(model, name, _WRAP[type(layer)](layer, wq, aq))
+    return model

@@ -1,0 +1,139 @@
+"""State-importance score (SIS), Eqs. 4-5.
+
+S(s, k) = 0.5 || pi(s) - pi(phi(s, k)) ||^2 for each position k; SIS(s) = mean_k S(s, k).
+A perturbation says how many positions an observation has and returns all K perturbed copies
+of a batch at once, so one forward pass scores every position of every state in the batch.
+State vectors: a position is one dimension, phi adds noise there. Image perturbations (N x N
+patches) plug in through the same two methods.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any, Callable, Protocol
+
+import numpy as np
+import torch
+
+
+class Perturbation(Protocol):
+    def positions(self, obs_shape: tuple[int, ...]) -> int: ...
+
+    def __call__(self, obs: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+        """(B, *shape) -> (B, K, *shape): copy k differs from the input at position k only."""
+
+
+class DimensionNoise:
+    """Noise on one state dimension at a time; scale = noise_scale x that dimension's std."""
+
+    def __init__(self, kind: str, std: torch.Tensor, noise_scale: float = 1.0):
+        if kind not in ("gaussian", "laplacian", "uniform"):
+            raise ValueError(f"saliency.perturbation: {kind!r} is not a state-vector noise "
+                             "(gaussian | laplacian | uniform)")
+        self.kind, self.sigma = kind, noise_scale * std
+
+    def positions(self, obs_shape: tuple[int, ...]) -> int:
+        return obs_shape[-1]
+
+    def _noise(self, shape: tuple[int, ...], gen: torch.Generator) -> torch.Tensor:
+        if self.kind == "gaussian":
+            return torch.randn(shape, generator=gen)
+        u = torch.rand(shape, generator=gen)
+        if self.kind == "uniform":       # unit variance: U(-sqrt 3, sqrt 3)
+            return (2 * u - 1) * math.sqrt(3.0)
+        u = u.clamp(1e-6, 1 - 1e-6) - 0.5  # unit-variance Laplace by inverse CDF (scale 1/sqrt 2)
+        return -torch.sign(u) * torch.log1p(-2 * u.abs()) / math.sqrt(2.0)
+
+    def __call__(self, obs: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+        b, d = obs.shape
+        eye = torch.eye(d, dtype=obs.dtype)
+        noise = self._noise((b, d), gen) * self.sigma
+        return obs[:, None, :] + eye[None] * noise[:, None, :]
+
+
+def make_perturbation(cfg: Any, obs: np.ndarray) -> Perturbation:
+    if obs.ndim == 2:
+        return DimensionNoise(cfg.perturbation, torch.as_tensor(obs.std(0)).clamp_min(1e-6), cfg.noise_scale)
+    raise ValueError(f"saliency: no perturbation for observations of shape {obs.shape[1:]}")
+
+
+@torch.no_grad()
+def position_scores(act: Callable[[torch.Tensor], torch.Tensor], obs: torch.Tensor, perturb: Perturbation,
+                    gen: torch.Generator, samples: int = 1) -> torch.Tensor:
+    """S(s, k) for a batch: (B, K)."""
+    base = act(obs)
+    k = perturb.positions(tuple(obs.shape[1:]))
+    total = torch.zeros(obs.shape[0], k)
+    for _ in range(samples):
+        pert = perturb(obs, gen)
+        out = act(pert.reshape(-1, *obs.shape[1:])).reshape(obs.shape[0], k, -1)
+        total += 0.5 * (out - base[:, None]).pow(2).sum(-1)
+    return total / samples
+
+
+def fill_forward(scores: np.ndarray, scored: np.ndarray, episode: np.ndarray) -> np.ndarray:
+    """Frames that were not scored take the score of the last scored frame of their episode."""
+    out = scores.copy()
+    last = np.nan
+    for i in range(len(out)):
+        if i == 0 or episode[i] != episode[i - 1]:
+            last = np.nan
+        if scored[i]:
+            last = out[i]
+        else:
+            out[i] = last
+    return out
+
+
+def top_p_mask(sis: np.ndarray, p: float) -> tuple[np.ndarray, float]:
+    """Select exactly round(p * n) states with the highest SIS (ties by order); return mask and T."""
+    n_sel = int(round(p * len(sis)))
+    order = np.argsort(-sis, kind="stable")
+    mask = np.zeros(len(sis), bool)
+    mask[order[:n_sel]] = True
+    threshold = float(sis[order[n_sel - 1]]) if n_sel > 0 else float("inf")
+    return mask, threshold
+
+
+def state_weights(sis: np.ndarray | None, n: int, weighting: str, beta: float, p: float) -> np.ndarray:
+    """alpha_t of Eq. 6: beta on the top-p states else 1; or uniform; or SIS / mean(SIS)."""
+    if weighting == "uniform":
+        return np.ones(n, np.float32)
+    if sis is None:
+        raise ValueError(f"method.weighting={weighting} needs a saliency table")
+    if weighting == "sis":
+        mask, _ = top_p_mask(sis, p)
+        return np.where(mask, beta, 1.0).astype(np.float32)
+    if weighting == "raw_sis":
+        return (sis / max(float(sis.mean()), 1e-12)).astype(np.float32)
+    raise ValueError(f"method.weighting: unknown weighting {weighting!r}")
+
+
+def compute_sis_table(cfg: Any, demo_file: Path, fp_dir: Path, out: Path) -> dict:
+    """Score every k-th demo state under pi_FP; write ``sis.npz`` (sis, scored, position means)."""
+    from tqdm.auto import tqdm
+
+    from .demos import load_demos
+
+    d = load_demos(demo_file)
+    policy = torch.load(fp_dir / "policy.pt", weights_only=False).eval()
+    perturb = make_perturbation(cfg.saliency, d.obs)
+    gen = torch.Generator().manual_seed(cfg.saliency.seed)
+    scored = d.t % cfg.saliency.every_k == 0   # every k-th frame of each episode
+    idx = np.flatnonzero(scored)
+    raw = np.zeros(len(d), np.float32)
+    pos_sum = None
+    bs = cfg.saliency.batch_states
+    for i in tqdm(range(0, len(idx), bs), desc="saliency", unit="batch"):
+        j = idx[i:i + bs]
+        s = position_scores(policy.act, torch.as_tensor(d.obs[j]), perturb, gen, cfg.saliency.samples)
+        raw[j] = s.mean(1).numpy()
+        pos_sum = s.sum(0) if pos_sum is None else pos_sum + s.sum(0)
+    sis = fill_forward(raw, scored, d.episode)
+    np.savez(out / "sis.npz", sis=sis, scored=scored, position_mean=(pos_sum / len(idx)).numpy())
+    return {"states": len(d), "scored_states": int(len(idx)), "sis_mean": float(sis.mean()),
+            "sis_max": float(sis.max())}
+
+
+def load_sis(sis_dir: Path) -> np.ndarray:
+    return np.load(sis_dir / "sis.npz")["sis"]

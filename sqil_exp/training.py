@@ -1,0 +1,164 @@
+"""One LightningModule for every objective, and the stage bodies that train with it.
+
+loss = bc_weight * mean_t[-log pi(a_t|s_t)] + distill_weight * mean_t[alpha_t D(pi(s_t), pi_FP(s_t))]
+
+FP (Eq. 1): bc only, full precision. QAT (Eq. 3): bc only, quantized. QRD (Eq. 6): distillation
+only, SIS weights. SQIL (Eq. 7): both. LPPD: distillation only, uniform weights.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+from torch import nn
+from torch.utils.data import DataLoader, RandomSampler, TensorDataset
+
+
+@dataclass(frozen=True)
+class Objective:
+    bc_weight: float = 1.0
+    distill_weight: float = 0.0
+    distance: str = "l2"
+
+
+class ImitationModule(L.LightningModule):
+    def __init__(self, student: nn.Module, objective: Objective, lr: float, weight_decay: float = 0.0,
+                 teacher: nn.Module | None = None):
+        super().__init__()
+        if objective.distill_weight > 0 and teacher is None:
+            raise ValueError("a distillation objective needs the FP teacher")
+        self.student, self.objective, self.lr, self.weight_decay = student, objective, lr, weight_decay
+        self.teacher = teacher.eval().requires_grad_(False) if teacher is not None else None
+
+    def loss(self, obs: torch.Tensor, action: torch.Tensor, weight: torch.Tensor) -> dict[str, torch.Tensor]:
+        out = self.student(obs)
+        head = self.student.head
+        terms: dict[str, torch.Tensor] = {}
+        loss = out.new_zeros(())
+        if self.objective.bc_weight > 0:
+            terms["bc"] = head.nll(out, action).mean()
+            loss = loss + self.objective.bc_weight * terms["bc"]
+        if self.objective.distill_weight > 0:
+            with torch.no_grad():
+                target = self.teacher(obs)
+            terms["distill"] = (weight * head.distance(out, target, self.objective.distance)).mean()
+            loss = loss + self.objective.distill_weight * terms["distill"]
+        terms["loss"] = loss
+        return terms
+
+    def training_step(self, batch, batch_idx):
+        terms = self.loss(*batch)
+        self.log_dict({f"train/{k}": v.detach() for k, v in terms.items()}, prog_bar=True)
+        return terms["loss"]
+
+    def configure_optimizers(self):
+        params = [p for p in self.student.parameters() if p.requires_grad]
+        return torch.optim.Adam(params, lr=self.lr, weight_decay=self.weight_decay)
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if self.teacher is not None:
+            self.teacher.eval()
+        return self
+
+
+def _loader(obs, actions, weights, train_cfg, seed: int) -> DataLoader:
+    ds = TensorDataset(torch.as_tensor(obs), torch.as_tensor(actions), torch.as_tensor(weights))
+    sampler = RandomSampler(ds, replacement=True, num_samples=train_cfg.steps * train_cfg.batch_size,
+                            generator=torch.Generator().manual_seed(seed))
+    return DataLoader(ds, batch_size=train_cfg.batch_size, sampler=sampler, drop_last=True)
+
+
+def fit(module: ImitationModule, loader: DataLoader, cfg: Any, train_cfg: Any, out: Path, name: str) -> dict:
+    """Train to ``train_cfg.steps`` with checkpoints in ``out/ckpt``; resume from ``last.ckpt``."""
+    import sys
+
+    from lightning.pytorch.callbacks import ModelCheckpoint, TQDMProgressBar
+    from lightning.pytorch.loggers import CSVLogger
+
+    t = cfg.trainer
+    ckpt_dir = out / "ckpt"
+    ckpt = ModelCheckpoint(dirpath=ckpt_dir, every_n_train_steps=t.checkpoint_every, save_last=True,
+                           save_top_k=0)
+    callbacks = [ckpt]
+    if t.progress_bar:  # redraw every step on a terminal, ~20 times a run in a log file
+        callbacks.append(TQDMProgressBar(refresh_rate=1 if sys.stderr.isatty() else max(train_cfg.steps // 20, 1)))
+    trainer = L.Trainer(max_steps=train_cfg.steps, max_epochs=-1, accelerator=t.accelerator, devices=t.devices,
+                        strategy=t.strategy, precision=t.precision, callbacks=callbacks,
+                        logger=CSVLogger(out, name="logs", version=name), log_every_n_steps=t.log_every,
+                        enable_progress_bar=t.progress_bar, enable_model_summary=False, deterministic=True)
+    last = ckpt_dir / "last.ckpt"
+    trainer.fit(module, loader, ckpt_path=str(last) if last.exists() else None)
+    final = {k: float(v) for k, v in trainer.callback_metrics.items()}
+    return {"steps": int(trainer.global_step), **{k.replace("train/", "final_"): v for k, v in final.items()}}
+
+
+def _demo_arrays(demo_file: Path):
+    from .demos import load_demos
+    return load_demos(demo_file)
+
+
+def train_fp(cfg: Any, demo_file: Path, out: Path) -> dict:
+    from .policies import make_policy
+
+    L.seed_everything(cfg.seed, workers=True, verbose=False)
+    d = _demo_arrays(demo_file)
+    policy = make_policy(cfg.policy, d.obs.shape[-1], d.actions.shape[-1])
+    policy.set_normalizer(torch.as_tensor(d.obs))
+    module = ImitationModule(policy, Objective(bc_weight=1.0), cfg.trainer.fp.lr, cfg.trainer.fp.weight_decay)
+    meta = fit(module, _loader(d.obs, d.actions, np.ones(len(d), np.float32), cfg.trainer.fp, cfg.seed),
+               cfg, cfg.trainer.fp, out, "fp")
+    torch.save(policy, out / "policy.pt")
+    return {**meta, "action_mse": action_mse(policy, d)}
+
+
+@torch.no_grad()
+def action_mse(policy: nn.Module, d, reference: nn.Module | None = None) -> float:
+    """Mean squared action error on the demo states (against the demo actions, or a reference policy)."""
+    obs = torch.as_tensor(d.obs)
+    target = torch.as_tensor(d.actions) if reference is None else reference.act(obs)
+    return float((policy.act(obs) - target).pow(2).mean())
+
+
+def ptq(cfg: Any, demo_file: Path, fp_dir: Path, out: Path) -> dict:
+    """RTN post-training quantization of the FP policy, activations calibrated on demo states."""
+    from .quant import quantize_
+
+    d = _demo_arrays(demo_file)
+    fp = torch.load(fp_dir / "policy.pt", weights_only=False).eval()
+    policy = torch.load(fp_dir / "policy.pt", weights_only=False).eval()
+    rng = np.random.default_rng(cfg.seed)
+    calib = d.obs[rng.choice(len(d), min(cfg.quantizer.calib_samples, len(d)), replace=False)]
+    quantize_(policy, cfg.quantizer, torch.as_tensor(calib))
+    torch.save(policy, out / "policy.pt")
+    return {"action_mse": action_mse(policy, d), "action_mse_to_fp": action_mse(policy, d, fp)}
+
+
+def train_quantized(cfg: Any, demo_file: Path, fp_dir: Path, ptq_dir: Path, sis_dir: Path | None,
+                    out: Path) -> dict:
+    """Fine-tune the PTQ policy (LSQ: weights and steps train) under the method's objective."""
+    from .saliency import load_sis, state_weights, top_p_mask
+
+    L.seed_everything(cfg.seed, workers=True, verbose=False)
+    m = cfg.method
+    d = _demo_arrays(demo_file)
+    teacher = torch.load(fp_dir / "policy.pt", weights_only=False)
+    student = torch.load(ptq_dir / "policy.pt", weights_only=False)
+    sis = load_sis(sis_dir) if sis_dir is not None else None
+    weights = state_weights(sis, len(d), m.weighting if m.distill_weight > 0 else "uniform", m.beta, m.p)
+    module = ImitationModule(student, Objective(m.bc_weight, m.distill_weight, m.distance),
+                             cfg.trainer.finetune.lr, cfg.trainer.finetune.weight_decay,
+                             teacher=teacher if m.distill_weight > 0 else None)
+    meta = fit(module, _loader(d.obs, d.actions, weights, cfg.trainer.finetune, cfg.seed),
+               cfg, cfg.trainer.finetune, out, "finetune")
+    student.eval()
+    torch.save(student, out / "policy.pt")
+    extra = {"weight_mean": float(weights.mean()), "weight_max": float(weights.max())}
+    if sis is not None and m.weighting == "sis":
+        extra["sis_threshold"] = top_p_mask(sis, m.p)[1]
+    return {**meta, **extra, "action_mse": action_mse(student, d),
+            "action_mse_to_fp": action_mse(student, d, teacher.eval())}
