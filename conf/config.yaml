@@ -22,4 +22,8 @@ hydra:
     dir: runs/${now:%Y-%m-%d}/${now:%H-%M-%S}_${env.name}_${method.name}_s${seed}
   sweep:
     dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
-    subdir: ${env.name}/${method.name}/${quantizer.name}_w${quantizer.weight_bits}a${quantizer.act_bits}/seed${seed}
+    subdir: ${hydra.job.override_dirname}
+  job_logging:
+    handlers:
+      file:
+        filename: ${hydra.runtime.output_dir}/run.log

@@ -11,6 +11,7 @@ import multiprocessing as mp
 import time
 import traceback
 from concurrent.futures import ProcessPoolExecutor, TimeoutError as FutureTimeout
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any
 
@@ -71,31 +72,57 @@ def evaluate_policy(cfg: Any, policy_dir: Path, out: Path) -> dict:
     seen = {(r["eval_seed"], r["episode"]) for r in done}
     todo = [j for j in episode_jobs(cfg.eval) if (j["eval_seed"], j["episode"]) not in seen]
     bar = tqdm(total=len(seen) + len(todo), initial=len(seen), desc=f"eval {cfg.env.name}", unit="ep")
-    if todo:
-        ctx = mp.get_context("spawn")
-        pool = ProcessPoolExecutor(min(cfg.eval.workers, len(todo)), mp_context=ctx, initializer=_init_worker,
-                                   initargs=(str(policy_dir / "policy.pt"), cfg.env))
-        futures = [(j, pool.submit(_run_episode, j)) for j in todo]
-        hung = False
-        with log.open("a") as fh:
-            for job, fut in futures:
-                try:
-                    res = fut.result(timeout=cfg.eval.episode_timeout)
-                except FutureTimeout:
-                    res = {**job, "ok": False, "return": 0.0, "length": 0, "error": "timeout"}
-                    hung = True
-                except Exception as e:  # the worker process died
-                    res = {**job, "ok": False, "return": 0.0, "length": 0, "error": repr(e)}
+    with log.open("a") as fh:
+        while todo:   # a broken pool ends one pass; the next pass starts a fresh pool for the rest
+            finished = set()
+            for res in _run_pool(cfg, policy_dir, todo):
                 fh.write(json.dumps(res) + "\n")
                 fh.flush()
                 done.append(res)
+                finished.add((res["eval_seed"], res["episode"]))
                 bar.update(1)
-        if hung:
-            for p in list(getattr(pool, "_processes", {}).values()):
-                p.kill()
-        pool.shutdown(wait=not hung, cancel_futures=True)
+            todo = [j for j in todo if (j["eval_seed"], j["episode"]) not in finished]
     bar.close()
     return summarize(done)
+
+
+def _pool(cfg: Any, policy_dir: Path, n: int) -> ProcessPoolExecutor:
+    if mp.get_start_method(allow_none=True) not in (None, "fork", "spawn", "forkserver"):
+        mp.set_start_method("spawn", force=True)   # e.g. inside a joblib (loky) worker of a multirun
+    return ProcessPoolExecutor(min(cfg.eval.workers, n), mp_context=mp.get_context("spawn"),
+                               initializer=_init_worker, initargs=(str(policy_dir / "policy.pt"), cfg.env))
+
+
+def _run_pool(cfg: Any, policy_dir: Path, jobs: list[dict]):
+    """Yield one result per job in order until the pool breaks.
+
+    A hung episode (timeout) or a dead worker (a crashed simulator) fails that episode only; the
+    pool is then torn down and the caller starts a new one for the rest. A pool that cannot run
+    even its first episode is a set-up error and is raised, so nothing wrong gets cached.
+    """
+    pool = _pool(cfg, policy_dir, len(jobs))
+    futures = [(j, pool.submit(_run_episode, j)) for j in jobs]
+    broken = False
+    first = True
+    try:
+        for job, fut in futures:
+            try:
+                res = fut.result(timeout=cfg.eval.episode_timeout)
+            except FutureTimeout:
+                res, broken = {**job, "ok": False, "return": 0.0, "length": 0, "error": "timeout"}, True
+            except BrokenProcessPool as e:
+                if first:
+                    raise RuntimeError(f"evaluation workers failed before any episode finished: {e!r}") from e
+                res, broken = {**job, "ok": False, "return": 0.0, "length": 0, "error": f"worker died: {e!r}"}, True
+            first = False
+            yield res
+            if broken:
+                return
+    finally:
+        if broken:
+            for p in list(getattr(pool, "_processes", {}).values()):
+                p.kill()
+        pool.shutdown(wait=not broken, cancel_futures=True)
 
 
 def summarize(episodes: list[dict]) -> dict:

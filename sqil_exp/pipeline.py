@@ -210,12 +210,24 @@ def results_table(metrics: dict) -> str:
 def run_from_hydra(hcfg) -> float | None:
     """The ``@hydra.main`` body: type-check, run into Hydra's output dir, print a summary."""
     from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
 
     from .config import to_typed
 
     cfg = to_typed(hcfg)
-    run_dir = Path(HydraConfig.get().runtime.output_dir)
-    metrics = run(cfg, run_dir)
+    hc = HydraConfig.get()
+    run_dir = Path(hc.runtime.output_dir)
+    try:
+        metrics = run(cfg, run_dir)
+    except Exception:
+        if hc.mode != RunMode.MULTIRUN:
+            raise
+        # one failing run of a sweep must not stop the others: record it, the report lists it
+        import traceback
+
+        (run_dir / "error.txt").write_text(traceback.format_exc())
+        log.error("run failed, traceback in %s", run_dir / "error.txt")
+        return None
     ret = metrics.get("evaluate.return_mean")
     summary = {k: metrics[k] for k in ("task", "method", "quantizer", "weight_bits", "act_bits", "seed")}
     if ret is not None:

@@ -1,0 +1,12 @@
+# @package _global_
+# The paper's physics setting (Table "mujoco"): W4A4 tensor-wise RTN PTQ, LSQ fine-tuning,
+# beta=2, p=20 %, D=L2, lr 3e-4, at a budget sized for a 2-core CPU. trainer=paper: 1M steps.
+defaults:
+  - override /quantizer: w4a4
+  - override /saliency: gaussian
+  - override /trainer: dmc
+
+demos:
+  episodes: 10
+eval:
+  episodes: 10
