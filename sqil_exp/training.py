@@ -7,6 +7,7 @@ only, SIS weights. SQIL (Eq. 7): both. LPPD: distillation only, uniform weights.
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -92,7 +93,10 @@ def fit(module: ImitationModule, loader: DataLoader, cfg: Any, train_cfg: Any, o
                         logger=CSVLogger(out, name="logs", version=name), log_every_n_steps=t.log_every,
                         enable_progress_bar=t.progress_bar, enable_model_summary=False, deterministic=True)
     last = ckpt_dir / "last.ckpt"
-    trainer.fit(module, loader, ckpt_path=str(last) if last.exists() else None)
+    module.student.train()
+    with warnings.catch_warnings():   # the frozen FP teacher is in eval mode on purpose
+        warnings.filterwarnings("ignore", message=".*module\\(s\\) in eval mode.*")
+        trainer.fit(module, loader, ckpt_path=str(last) if last.exists() else None)
     final = {k: float(v) for k, v in trainer.callback_metrics.items()}
     return {"steps": int(trainer.global_step), **{k.replace("train/", "final_"): v for k, v in final.items()}}
 

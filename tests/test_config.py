@@ -1,0 +1,84 @@
+"""Every config option composes into the typed schema; bad values fail early, naming the key."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from hydra.errors import ConfigCompositionException
+from omegaconf.errors import ConfigKeyError
+
+from sqil_exp.config import ConfigError, to_typed
+
+from .conftest import CONF, compose_cfg
+
+GROUPS = ["env", "expert", "demos", "policy", "quantizer", "method", "saliency", "trainer", "eval"]
+
+
+def _options(group: str) -> list[str]:
+    root = CONF / group
+    return sorted(str(p.relative_to(root).with_suffix("")) for p in root.rglob("*.yaml"))
+
+
+OPTIONS = [(g, o) for g in GROUPS for o in _options(g)]
+EXPERIMENTS = _options("experiment")
+
+
+@pytest.mark.parametrize("group,option", OPTIONS, ids=[f"{g}={o}" for g, o in OPTIONS])
+def test_every_group_option_composes_and_types(group, option):
+    cfg = to_typed(compose_cfg([f"{group}={option}"]))
+    assert getattr(cfg, group) is not None
+
+
+@pytest.mark.parametrize("experiment", EXPERIMENTS)
+def test_every_experiment_composes(experiment):
+    to_typed(compose_cfg([f"+experiment={experiment}"]))
+
+
+@pytest.mark.parametrize("name", ["fp", "ptq", "qat", "qrd", "sqil", "lppd"])
+def test_every_method_builds_its_objective(name, tiny):
+    """The objective each method names is the paper's: which terms are on, and how states are weighed."""
+    m = tiny(f"method={name}").method
+    expected = {"fp": (1, 0, False), "ptq": (1, 0, False), "qat": (1, 0, True), "qrd": (0, 1, True),
+                "sqil": (1, 1, True), "lppd": (0, 1, True)}[name]
+    assert (m.bc_weight, m.distill_weight, m.finetune) == expected
+    if m.distill_weight:
+        assert m.weighting == ("uniform" if name == "lppd" else "sis")
+
+
+@pytest.mark.parametrize("override,key", [
+    ("method.beta=0.5", "method.beta"),
+    ("method.p=1.5", "method.p"),
+    ("method.p=0", "method.p"),
+    ("quantizer.weight_bits=1", "quantizer.weight_bits"),
+    ("quantizer.act_bits=1", "quantizer.act_bits"),
+    ("demos.episodes=0", "demos.episodes"),
+    ("saliency.every_k=0", "saliency.every_k"),
+    ("saliency.grid=0", "saliency.grid"),
+    ("method.distance=cosine", "method.distance"),
+    ("stop_after=evaluation", "stop_after"),
+])
+def test_out_of_range_values_fail_naming_the_key(override, key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        to_typed(compose_cfg([override]))
+
+
+@pytest.mark.parametrize("override", ["method.betta=2", "quantizer.bits=4", "env.episode_lenght=10"])
+def test_misspelt_keys_fail_at_compose_time(override):
+    with pytest.raises((ConfigCompositionException, ConfigKeyError), match=override.split("=")[0].split(".")[-1]):
+        compose_cfg([override])
+
+
+def test_wrong_type_fails_naming_the_key():
+    with pytest.raises((ConfigCompositionException, ConfigError), match="beta"):
+        to_typed(compose_cfg(["method.beta=high"]))
+
+
+def test_hyperparameters_live_only_in_conf():
+    """beta, p, k, N defaults are written in conf/ and nowhere in the package's code paths."""
+    src = Path(__file__).resolve().parents[1] / "sqil_exp"
+    for f in src.rglob("*.py"):
+        if f.name == "config.py":
+            continue
+        text = f.read_text()
+        for pattern in ("beta=2", "p=0.2", "every_k=4", "grid=8"):
+            assert pattern not in text, f"{f} hard-codes {pattern}"

@@ -1,0 +1,66 @@
+"""The objectives: Eq. 1's likelihood, the distances D, and the weighted loss of Eqs. 6-7."""
+from __future__ import annotations
+
+import torch
+from torch.distributions import Normal, kl_divergence
+
+from sqil_exp.policies.mlp import GaussianMlpPolicy
+from sqil_exp.training import ImitationModule, Objective
+
+
+def _policy(seed):
+    torch.manual_seed(seed)
+    return GaussianMlpPolicy(4, 2, [16, 16], -5.0, 2.0)
+
+
+def test_nll_is_the_gaussian_negative_log_likelihood():
+    pi = _policy(0)
+    obs, act = torch.randn(8, 4), torch.randn(8, 2)
+    out = pi(obs)
+    mean, log_std = pi.head.split(out)
+    ref = -Normal(mean, log_std.exp()).log_prob(act).sum(-1)
+    torch.testing.assert_close(pi.head.nll(out, act), ref)
+
+
+def test_kl_distance_matches_torch_distributions():
+    q, fp = _policy(0), _policy(1)
+    obs = torch.randn(8, 4)
+    oq, of = q(obs), fp(obs)
+    (mq, lq), (mf, lf) = q.head.split(oq), fp.head.split(of)
+    ref = kl_divergence(Normal(mf, lf.exp()), Normal(mq, lq.exp())).sum(-1)
+    torch.testing.assert_close(q.head.distance(oq, of, "kl"), ref)
+
+
+def test_l2_distance_compares_action_means():
+    q, fp = _policy(0), _policy(1)
+    obs = torch.randn(8, 4)
+    ref = (q.act(obs) - fp.act(obs)).pow(2).mean(-1)
+    torch.testing.assert_close(q.head.distance(q(obs), fp(obs), "l2"), ref)
+
+
+def test_sqil_loss_is_bc_plus_the_weighted_distillation():
+    student, teacher = _policy(0), _policy(1)
+    obs, act = torch.randn(16, 4), torch.randn(16, 2)
+    w = torch.where(torch.arange(16) < 4, 2.0, 1.0)
+    terms = ImitationModule(student, Objective(1.0, 1.0, "l2"), 1e-3, teacher=teacher).loss(obs, act, w)
+    bc = student.head.nll(student(obs), act).mean()
+    d = (w * (student.act(obs) - teacher.act(obs)).pow(2).mean(-1)).mean()
+    torch.testing.assert_close(terms["bc"], bc)
+    torch.testing.assert_close(terms["distill"], d)
+    torch.testing.assert_close(terms["loss"], bc + d)
+
+
+def test_qrd_has_no_bc_term_and_qat_no_distillation():
+    student, teacher = _policy(0), _policy(1)
+    obs, act, w = torch.randn(4, 4), torch.randn(4, 2), torch.ones(4)
+    qrd = ImitationModule(student, Objective(0.0, 1.0, "l2"), 1e-3, teacher=teacher).loss(obs, act, w)
+    qat = ImitationModule(student, Objective(1.0, 0.0, "l2"), 1e-3).loss(obs, act, w)
+    assert set(qrd) == {"distill", "loss"} and set(qat) == {"bc", "loss"}
+
+
+def test_the_teacher_gets_no_gradient():
+    student, teacher = _policy(0), _policy(1)
+    module = ImitationModule(student, Objective(1.0, 1.0, "l2"), 1e-3, teacher=teacher)
+    module.loss(torch.randn(4, 4), torch.randn(4, 2), torch.ones(4))["loss"].backward()
+    assert all(p.grad is None for p in teacher.parameters())
+    assert all(p.grad is not None for p in student.net.parameters())

@@ -1,0 +1,124 @@
+"""End to end on the real cartpole simulator with tiny budgets: the chain, its cache, resume, sweeps."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from sqil_exp import pipeline
+from sqil_exp.training import ImitationModule
+
+from .conftest import TINY
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_tiny_pipeline_runs_every_stage_and_reports_paired_returns(tiny, tmp_path):
+    m = pipeline.run(tiny("method=sqil", "seed=1"), tmp_path / "run")
+    assert m["computed"][-7:] == ["fp", "saliency", "quantize", "finetune", "evaluate", "evaluate", "evaluate"]
+    for key in ("evaluate", "evaluate_fp", "evaluate_quantize"):
+        assert m[f"{key}.episodes"] == 2
+    assert m["finetune.steps"] == 60
+    saved = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert saved["evaluate.return_mean"] == m["evaluate.return_mean"]
+    assert (tmp_path / "run" / "stages" / "finetune" / "policy.pt").exists()
+    assert (tmp_path / "run" / "stages" / "finetune" / "logs" / "finetune" / "metrics.csv").exists()
+
+    again = pipeline.run(tiny("method=sqil", "seed=1"), tmp_path / "run2")
+    assert again["computed"] == [] and again["evaluate.return_mean"] == m["evaluate.return_mean"]
+
+    qat = pipeline.run(tiny("method=qat", "seed=1"), tmp_path / "run3")     # shares expert, demos, FP, PTQ
+    assert qat["computed"] == ["finetune", "evaluate"]
+
+
+def test_same_seed_same_metrics_in_a_fresh_cache(tiny, tmp_path):
+    cfg = tiny("method=qat", "seed=2")
+    a = pipeline.run(cfg, tmp_path / "a")
+    fresh = tmp_path / "fresh_cache"          # the same expert and demos, everything after them anew
+    for stage in ("expert", "demos"):
+        shutil.copytree(Path(cfg.cache_dir) / stage, fresh / stage)
+    cfg.cache_dir = str(fresh)
+    b = pipeline.run(cfg, tmp_path / "b")
+    assert b["computed"] == ["fp", "quantize", "finetune", "evaluate", "evaluate", "evaluate"]
+    for key in ("fp.action_mse", "finetune.action_mse", "evaluate.return_mean", "evaluate_fp.return_mean"):
+        assert a[key] == b[key], key
+
+
+def test_an_interrupted_finetune_resumes_from_its_checkpoint(tiny, tmp_path, monkeypatch):
+    pipeline.run(tiny("method=qat", "seed=3", "stop_after=quantize"), tmp_path / "run")
+    cfg = tiny("method=qat", "seed=3", "stop_after=finetune")
+    original = ImitationModule.training_step
+
+    def crash_at_step_45(self, batch, idx):
+        if self.global_step == 45:
+            raise RuntimeError("simulated crash")
+        return original(self, batch, idx)
+
+    monkeypatch.setattr(ImitationModule, "training_step", crash_at_step_45)
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        pipeline.run(cfg, tmp_path / "run")
+    ft = next(d for d in (Path(cfg.cache_dir) / "finetune").iterdir()
+              if d.is_dir() and json.loads((d / "config.json").read_text())["cfg"]["seed"] == 3)
+    assert (ft / "ckpt" / "last.ckpt").exists() and not (ft / "_done.json").exists()
+    assert torch.load(ft / "ckpt" / "last.ckpt", weights_only=False)["global_step"] == 40
+
+    monkeypatch.setattr(ImitationModule, "training_step", original)
+    m = pipeline.run(cfg, tmp_path / "run")
+    assert m["computed"] == ["finetune"] and m["finetune.steps"] == 60
+    log = (ft / "logs" / "finetune" / "metrics.csv").read_text().splitlines()
+    assert int(log[-1].split(",")[log[0].split(",").index("step")]) >= 40
+
+
+def test_an_interrupted_evaluation_resumes_at_the_next_episode(tiny, tmp_path):
+    cfg = tiny("method=fp", "seed=4")
+    pipeline.run(cfg, tmp_path / "run")
+    ev = Path(json.loads((tmp_path / "run" / "stages.json").read_text())["evaluate"]["path"])
+    lines = (ev / "episodes.jsonl").read_text().splitlines()
+    (ev / "episodes.jsonl").write_text(lines[0] + "\n")     # as if killed after the first episode
+    (ev / "_done.json").unlink()
+    m = pipeline.run(cfg, tmp_path / "run")
+    assert m["computed"] == ["evaluate"] and m["evaluate.episodes"] == 2
+    def results(text):  # the same episodes with the same outcomes (timings aside)
+        return [{k: v for k, v in json.loads(line).items() if k != "seconds"} for line in text.splitlines()]
+
+    assert results((ev / "episodes.jsonl").read_text()) == results("\n".join(lines))
+
+
+def _cli(args, cache, env_extra=None):
+    env = {**os.environ, "SQIL_CACHE": str(cache), **(env_extra or {})}
+    return subprocess.run([sys.executable, "-m", "sqil_exp", *args], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=900)
+
+
+def test_multirun_keeps_going_past_a_failing_run_and_the_report_lists_it(tmp_path, shared_cache):
+    """A run whose demo file is corrupt fails; the other run of the sweep finishes; the report says so."""
+    bad = tmp_path / "corrupt.hdf5"
+    bad.write_bytes(b"not an hdf5 file")
+    sweep_dir = tmp_path / "multirun"
+    proc = _cli(["-m", *TINY, "method=fp", f"demos.path=null,{bad}", f"hydra.sweep.dir={sweep_dir}",
+                 "hydra.sweep.subdir=${hydra.job.num}", "eval.references=false"], shared_cache)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert (sweep_dir / "0" / "metrics.json").exists()
+    assert "corrupt.hdf5" in (sweep_dir / "1" / "error.txt").read_text()
+
+    from sqil_exp.report import write_report
+    spec = {"name": "t", "_file": "x.yaml", "table": {"metric": "return", "order": ["fp"]}}
+    csv, md = write_report(spec, sweep_dir, tmp_path / "reports", command="test")
+    text = md.read_text()
+    assert "Failed runs" in text and str(sweep_dir / "1") in text
+    import pandas as pd
+    df = pd.read_csv(csv)
+    assert list(df.columns[:11]) == ["task", "method", "quantizer", "bits", "weight_bits", "act_bits", "metric",
+                                     "mean", "std", "n_episodes", "n_seeds"]
+    assert df.loc[0, "n_episodes"] == 2
+
+
+def test_a_single_run_with_a_bad_override_fails_fast_with_the_key(tmp_path):
+    proc = _cli(["method.beta=0.5", f"hydra.run.dir={tmp_path}"], tmp_path / "cache")
+    assert proc.returncode != 0 and "method.beta" in proc.stderr

@@ -1,0 +1,117 @@
+"""RTN (Eq. 2) and LSQ, checked against their formulas written out independently here."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from sqil_exp.config import QuantizerConfig
+from sqil_exp.quant import LsqQuantizer, QuantLinear, fake_quant, qrange, quantize_, rtn_step
+from sqil_exp.quant.rtn import codes
+
+
+@pytest.mark.parametrize("bits", range(2, 9))
+def test_rtn_signed_codes_span_exactly_the_b_bit_range(bits):
+    x = torch.randn(4096, generator=torch.Generator().manual_seed(bits))
+    step = rtn_step(x, bits, signed=True)
+    q = codes(x, step, *qrange(bits, True))
+    assert q.min() >= -(2 ** (bits - 1)) and q.max() <= 2 ** (bits - 1) - 1
+    assert q.abs().max() == 2 ** (bits - 1) - 1          # the largest |x| maps onto the top code
+    assert len(torch.unique(q)) <= 2 ** bits
+
+
+@pytest.mark.parametrize("bits", range(2, 9))
+def test_rtn_unsigned_range_for_relu_outputs(bits):
+    x = torch.rand(1000) * 3
+    step = rtn_step(x, bits, signed=False)
+    q = codes(x, step, *qrange(bits, False))
+    assert q.min() >= 0 and q.max() == 2 ** bits - 1
+
+
+@pytest.mark.parametrize("bits", [2, 3, 4, 8])
+def test_rtn_matches_a_numpy_reference(bits):
+    """Independent reference: gamma = max|w| / (2^(b-1) - 1); w_Q = clip(round(w/gamma), -2^(b-1), 2^(b-1)-1)."""
+    w = np.random.default_rng(0).normal(size=(32, 16)).astype(np.float32)
+    gamma = np.abs(w).max() / (2 ** (bits - 1) - 1)
+    ref = np.clip(np.round(w / gamma), -(2 ** (bits - 1)), 2 ** (bits - 1) - 1) * gamma
+    t = torch.as_tensor(w)
+    got = fake_quant(t, rtn_step(t, bits, True), *qrange(bits, True)).numpy()
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-6)
+
+
+def test_rtn_channelwise_has_one_step_per_output_channel():
+    w = torch.randn(8, 5) * torch.arange(1, 9)[:, None]
+    step = rtn_step(w, 4, True, channel_dim=0)
+    assert step.shape == (8, 1)
+    torch.testing.assert_close(step[:, 0], w.abs().amax(1) / 7)
+
+
+def test_lsq_forward_equals_the_formula():
+    x = torch.linspace(-3, 3, 101)
+    q = LsqQuantizer(4, True, torch.tensor(0.3), per_sample=False)
+    expected = torch.clamp(torch.round(x / 0.3), -8, 7) * 0.3
+    torch.testing.assert_close(q(x), expected)
+
+
+def test_lsq_step_gradient_has_the_lsq_scale():
+    """d x_hat / d s = (round(x/s) - x/s) inside, -Qn below, Qp above; times g = 1/sqrt(N Qp)."""
+    bits, s = 3, 0.5
+    x = torch.tensor([-5.0, -0.8, 0.1, 0.37, 1.2, 9.0])   # below, inside..., above the range
+    q = LsqQuantizer(bits, True, torch.tensor(s), per_sample=False)
+    q(x).sum().backward()
+    qn, qp = qrange(bits, True)
+    v = x / s
+    per_elem = torch.where(v <= -qn, torch.full_like(v, -qn),
+                           torch.where(v >= qp, torch.full_like(v, qp), torch.round(v) - v))
+    g = 1 / math.sqrt(x.numel() * qp)
+    torch.testing.assert_close(q.step.grad, (per_elem.sum() * g).reshape(()))
+
+
+def test_lsq_input_gradient_is_straight_through_inside_the_range():
+    x = torch.tensor([-5.0, 0.2, 0.9, 9.0], requires_grad=True)
+    LsqQuantizer(3, True, torch.tensor(0.5), per_sample=False)(x).sum().backward()
+    torch.testing.assert_close(x.grad, torch.tensor([0.0, 1.0, 1.0, 0.0]))
+
+
+def test_lsq_activation_grad_scale_counts_features_per_sample():
+    q = LsqQuantizer(4, False, torch.tensor(0.1), per_sample=True)
+    assert q.grad_scale_factor(torch.zeros(64, 10)) == pytest.approx(1 / math.sqrt(10 * 15))
+
+
+def _mlp():
+    torch.manual_seed(0)
+    return nn.Sequential(nn.Linear(5, 16), nn.ReLU(), nn.Linear(16, 16), nn.ReLU(), nn.Linear(16, 2))
+
+
+def test_quantize_swaps_layers_and_reads_the_sign_of_each_input():
+    model = quantize_(_mlp(), QuantizerConfig(weight_bits=4, act_bits=4), torch.randn(256, 5))
+    layers = [m for m in model.modules() if isinstance(m, QuantLinear)]
+    assert len(layers) == 3
+    assert layers[0].aq.signed and not layers[1].aq.signed and not layers[2].aq.signed  # after ReLU: unsigned
+    assert (layers[1].aq.qn, layers[1].aq.qp) == (0, 15)
+
+
+def test_quantize_can_keep_first_and_last_layer_in_full_precision():
+    cfg = QuantizerConfig(weight_bits=4, act_bits=4, quantize_first=False, quantize_last=False)
+    model = quantize_(_mlp(), cfg, torch.randn(64, 5))
+    kinds = [type(m).__name__ for m in model]
+    assert kinds == ["Linear", "ReLU", "QuantLinear", "ReLU", "Linear"]
+
+
+def test_ptq_error_shrinks_with_bits():
+    x = torch.randn(512, 5)
+    with torch.no_grad():
+        ref = _mlp()(x)
+    with torch.no_grad():
+        errs = [float((quantize_(_mlp(), QuantizerConfig(weight_bits=b, act_bits=b), x)(x) - ref).pow(2).mean())
+                for b in (2, 4, 8)]
+    assert errs[0] > errs[1] > errs[2]
+    assert errs[2] < 1e-3
+
+
+def test_weight_only_quantization_leaves_activations_alone():
+    model = quantize_(_mlp(), QuantizerConfig(weight_bits=4, act_bits=None), torch.randn(8, 5))
+    assert all(m.aq is None for m in model.modules() if isinstance(m, QuantLinear))
