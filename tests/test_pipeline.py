@@ -122,3 +122,15 @@ def test_multirun_keeps_going_past_a_failing_run_and_the_report_lists_it(tmp_pat
 def test_a_single_run_with_a_bad_override_fails_fast_with_the_key(tmp_path):
     proc = _cli(["method.beta=0.5", f"hydra.run.dir={tmp_path}"], tmp_path / "cache")
     assert proc.returncode != 0 and "method.beta" in proc.stderr
+
+
+@pytest.mark.parametrize("launcher", ["joblib", "submitit_local"])
+def test_sweeps_run_through_the_parallel_and_the_cluster_launcher(launcher, tmp_path, shared_cache):
+    """joblib: local parallel runs; submitit_local: the SLURM launcher's code path on this machine."""
+    sweep_dir = tmp_path / "multirun"
+    extra = ["hydra.launcher.n_jobs=2"] if launcher == "joblib" else ["hydra.launcher.timeout_min=15"]
+    proc = _cli(["-m", *TINY, "method=fp,ptq", f"hydra/launcher={launcher}", *extra,
+                 f"hydra.sweep.dir={sweep_dir}", "hydra.sweep.subdir=${hydra.job.num}"], shared_cache)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    methods = sorted(json.loads((sweep_dir / str(i) / "metrics.json").read_text())["method"] for i in (0, 1))
+    assert methods == ["fp", "ptq"]

@@ -1,0 +1,37 @@
+# make run    - install into .venv, then the main job: the DMC table (sweeps/mujoco.yaml) -> reports/mujoco.*
+# make test   - install into .venv, then the test suite (the long tests are marked slow and skipped)
+# make smoke  - the whole pipeline on cartpole-balance with tiny budgets (~2 minutes)
+PY := .venv/bin/python
+STAMP := .venv/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
+
+.PHONY: install run test test-all smoke report bench clean-cache
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || python3 -m venv .venv
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q torch==2.13.0     # the CPU build, before anything that depends on torch
+	$(PY) -m pip install -q -e '.[test]'
+	rm -f .venv/.installed-* && touch $@
+
+install: $(STAMP)
+
+run: install
+	$(PY) -m sqil_exp.sweep sweeps/mujoco.yaml
+
+test: install
+	$(PY) -m pytest -q
+
+test-all: install
+	$(PY) -m pytest -q -m "slow or not slow"
+
+smoke: install
+	$(PY) -m sqil_exp +experiment=smoke
+
+report: install
+	$(PY) -m sqil_exp.report sweeps/mujoco.yaml
+
+bench: install
+	$(PY) benchmarks/objective_cost.py
+
+clean-cache:
+	rm -rf .cache
