@@ -16,13 +16,16 @@ seed: 0
 cache_dir: ${oc.env:SQIL_CACHE,.cache}
 
 hydra:
-  job:
-    chdir: false
   run:
     dir: runs/${now:%Y-%m-%d}/${now:%H-%M-%S}_${env.name}_${method.name}_s${seed}
   sweep:
     dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
-    subdir: ${hydra.job.override_dirname}
+    subdir: ${env.name}/${hydra.job.override_dirname}
+  job:
+    chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [env, experiment, stop_after, hydra/launcher, hydra.launcher.n_jobs]
   job_logging:
     handlers:
       file:

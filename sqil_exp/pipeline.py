@@ -195,9 +195,6 @@ def _metrics(cfg: Config, stages: dict[str, Stage], cache: Cache) -> dict:
 def results_table(metrics: dict) -> str:
     """This run's policy beside the FP (and PTQ) policy on the same evaluation episodes."""
     rows = [("FP", "evaluate_fp"), ("PTQ", "evaluate_quantize"), (metrics["method"].upper(), "evaluate")]
-    if metrics["method"] in ("fp", "ptq"):
-        rows = [r for r in rows if r[1] != "evaluate_quantize"] if metrics["method"] == "ptq" else rows[2:]
-        rows = [("FP", "evaluate_fp")] + rows if metrics["method"] == "ptq" else rows
     lines = [f"{'policy':<8}{'return':>10}{'std':>9}{'episodes':>10}   ({metrics['task']}, "
              f"W{metrics['weight_bits']}A{metrics['act_bits']}, seed {metrics['seed']})"]
     for label, key in rows:
@@ -234,6 +231,7 @@ def run_from_hydra(hcfg) -> float | None:
         summary.update(return_mean=round(ret, 1), return_std=round(metrics["evaluate.return_std"], 1),
                        episodes=metrics["evaluate.episodes"])
     print(json.dumps(summary), flush=True)
-    print(results_table(metrics), flush=True)
+    if ret is not None:
+        print(results_table(metrics), flush=True)
     log.info("run folder: %s (pid %d)", run_dir, os.getpid())
     return ret

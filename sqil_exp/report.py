@@ -101,6 +101,33 @@ def render(spec: dict, runs: pd.DataFrame, failed: list[Path], command: str) -> 
     return agg[cols_out], "\n".join(lines) + "\n"
 
 
+def plot(agg: pd.DataFrame, path: Path, title: str) -> None:
+    """Grouped bars: each task's methods as a fraction of that task's FP return, std as error bars."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(dict.fromkeys(agg["task"]))
+    methods = list(dict.fromkeys(agg["method"]))
+    fp = agg[agg["method"] == "fp"].set_index("task")["mean"]
+    fig, ax = plt.subplots(figsize=(1.6 + 1.4 * len(tasks), 3.2))
+    width = 0.8 / len(methods)
+    for i, m in enumerate(methods):
+        sub = agg[agg["method"] == m].set_index("task").reindex(tasks)
+        denom = fp.reindex(tasks).where(lambda v: v.abs() > 1e-9)
+        ax.bar([t + (i - len(methods) / 2 + 0.5) * width for t in range(len(tasks))], sub["mean"] / denom,
+               width, yerr=sub["std"] / denom, label=m, capsize=2)
+    ax.axhline(1.0, color="k", lw=0.6, ls="--")
+    ax.set_xticks(range(len(tasks)), tasks)
+    ax.set_ylabel("return / FP return")
+    ax.set_title(title, fontsize=9)
+    ax.legend(ncol=len(methods), fontsize=7, loc="lower center", bbox_to_anchor=(0.5, 1.08), frameon=False)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def load_spec(path: str | Path) -> dict:
     spec = yaml.safe_load(Path(path).read_text())
     spec["_file"] = str(path)
@@ -115,6 +142,10 @@ def write_report(spec: dict, root: Path, out_dir: Path, command: str) -> tuple[P
     out_dir.mkdir(parents=True, exist_ok=True)
     csv, mdf = out_dir / f"{spec['name']}.csv", out_dir / f"{spec['name']}.md"
     tidy.to_csv(csv, index=False)
+    if spec["table"].get("plot") and "fp" in set(tidy["method"]):
+        png = out_dir / f"{spec['name']}.png"
+        plot(tidy, png, spec.get("title", spec["name"]))
+        md += f"\n![{spec['name']}]({png.name})\n"
     mdf.write_text(md)
     return csv, mdf
 

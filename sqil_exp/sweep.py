@@ -41,7 +41,7 @@ def commands(spec: dict, paper: bool = False, extra: list[str] | None = None) ->
         keys = pre["keys"]
         cmds.append(base + [f"{k}={params[k]}" for k in keys] + fixed + [f"stop_after={pre['stop_after']}"]
                     + _launcher(spec) + [f"hydra.sweep.dir=multirun/{spec['name']}_prefetch"])
-    cmds.append(base + [f"{k}={v}" for k, v in params.items()] + fixed + [f"tag={spec['name']}"]
+    cmds.append(base + [f"{k}={v}" for k, v in params.items()] + fixed
                 + _launcher(spec) + [f"hydra.sweep.dir={sweep_dir(spec)}"])
     return cmds
 

@@ -17,6 +17,7 @@ table:
   rows: task
   columns: method
   metric: return
+  plot: true                    # bars of each method's return over the FP return, per task
   order: [fp, ptq, qat, lppd, qrd, sqil]
   paper:                        # the paper's Table "mujoco" (FP32 IL, INT4 LPPD, INT4 SQIL)
     fp: {cartpole_balance: 652, walker_stand: 692, hopper_stand: 645, cheetah_run: 567, finger_spin: 684,
