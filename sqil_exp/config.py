@@ -77,8 +77,11 @@ class MlpPolicyConfig:
     hidden: List[int] = field(default_factory=lambda: [256, 256])
     log_std_min: float = -5.0
     log_std_max: float = 2.0
+    std: str = "fixed"          # fixed (unit) | learned (one per action dim) | state (predicted per state)
 
     def check(self, key: str) -> None:
+        _require(self.std in ("fixed", "learned", "state"), f"{key}.std",
+                 f"got {self.std!r}; fixed | learned | state")
         _require(len(self.hidden) >= 1 and min(self.hidden) >= 1, f"{key}.hidden", "needs positive widths")
 
 

@@ -111,7 +111,7 @@ def plot(agg: pd.DataFrame, path: Path, title: str) -> None:
     tasks = list(dict.fromkeys(agg["task"]))
     methods = list(dict.fromkeys(agg["method"]))
     fp = agg[agg["method"] == "fp"].set_index("task")["mean"]
-    fig, ax = plt.subplots(figsize=(1.6 + 1.4 * len(tasks), 3.2))
+    fig, ax = plt.subplots(figsize=(1.6 + 1.4 * len(tasks), 3.6))
     width = 0.8 / len(methods)
     for i, m in enumerate(methods):
         sub = agg[agg["method"] == m].set_index("task").reindex(tasks)
@@ -122,7 +122,7 @@ def plot(agg: pd.DataFrame, path: Path, title: str) -> None:
     ax.set_xticks(range(len(tasks)), tasks)
     ax.set_ylabel("return / FP return")
     ax.set_title(title, fontsize=9)
-    ax.legend(ncol=len(methods), fontsize=7, loc="lower center", bbox_to_anchor=(0.5, 1.08), frameon=False)
+    ax.legend(ncol=len(methods), fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.1), frameon=False)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -7,6 +7,6 @@ defaults:
   - override /trainer: dmc
 
 demos:
-  episodes: 10
+  episodes: 50     # 50 x 1000 expert steps: enough for BC to match the expert
 eval:
   episodes: 10

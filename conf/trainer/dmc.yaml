@@ -3,8 +3,8 @@ defaults:
   - cpu
   - _self_
 fp:
-  steps: 8000
+  steps: 20000
   lr: 3.0e-4
 finetune:
-  steps: 4000
+  steps: 5000
   lr: 3.0e-4

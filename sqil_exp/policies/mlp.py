@@ -8,8 +8,22 @@ from .distribution import GaussianHead
 
 
 class GaussianMlpPolicy(nn.Module):
-    def __init__(self, obs_dim: int, act_dim: int, hidden: list[int], log_std_min: float, log_std_max: float):
+    """How the Gaussian's std is made (``policy.std``):
+
+    - ``fixed``: unit std, so the BC likelihood (Eq. 1) is 0.5 ||mu - a||^2 + const and sits on the
+      same scale as the L2 distillation term: neither term drowns the other;
+    - ``learned``: one learned log-std per action dimension;
+    - ``state``: the network predicts the log-std per state.
+    With a learned std the likelihood scales the mean's error by 1/sigma^2, which grows large as
+    the policy fits the demos and leaves an unscaled L2 distillation term negligible beside it.
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: list[int], log_std_min: float, log_std_max: float,
+                 std: str = "state"):
         super().__init__()
+        if std not in ("fixed", "learned", "state"):
+            raise ValueError(f"policy.std: {std!r} is not one of fixed, learned, state")
+        self.std = std
         self.register_buffer("obs_mean", torch.zeros(obs_dim))
         self.register_buffer("obs_std", torch.ones(obs_dim))
         layers: list[nn.Module] = []
@@ -17,8 +31,12 @@ class GaussianMlpPolicy(nn.Module):
         for h in hidden:
             layers += [nn.Linear(width, h), nn.ReLU()]
             width = h
-        layers.append(nn.Linear(width, 2 * act_dim))
+        layers.append(nn.Linear(width, 2 * act_dim if std == "state" else act_dim))
         self.net = nn.Sequential(*layers)
+        if std == "learned":
+            self.log_std = nn.Parameter(torch.zeros(act_dim))
+        else:
+            self.register_buffer("log_std", torch.zeros(act_dim) if std == "fixed" else None)
         self.head = GaussianHead(log_std_min, log_std_max)
 
     def set_normalizer(self, obs: torch.Tensor) -> None:
@@ -26,8 +44,11 @@ class GaussianMlpPolicy(nn.Module):
         self.obs_std.copy_(obs.std(0).clamp_min(1e-3))
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        """Raw head output (action mean and log-std, concatenated): what distillation compares."""
-        return self.net((obs - self.obs_mean) / self.obs_std)
+        """The distribution's parameters ``[mean, log_std]`` (what the head and distillation read)."""
+        out = self.net((obs - self.obs_mean) / self.obs_std)
+        if self.log_std is None:
+            return out
+        return torch.cat([out, self.log_std.expand_as(out)], dim=-1)
 
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         """The deterministic action (the distribution's mean)."""
