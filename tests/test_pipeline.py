@@ -134,3 +134,12 @@ def test_sweeps_run_through_the_parallel_and_the_cluster_launcher(launcher, tmp_
     assert proc.returncode == 0, proc.stderr[-3000:]
     methods = sorted(json.loads((sweep_dir / str(i) / "metrics.json").read_text())["method"] for i in (0, 1))
     assert methods == ["fp", "ptq"]
+
+
+@pytest.mark.slow
+def test_the_smoke_experiment_prints_its_results_table(tmp_path):
+    """The README's smoke command end to end (~2 minutes): `pytest -m slow`."""
+    proc = _cli(["+experiment=smoke", f"hydra.run.dir={tmp_path / 'run'}"], tmp_path / "cache")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    table = proc.stdout[proc.stdout.index("policy"):]
+    assert all(row in table for row in ("FP", "PTQ", "SQIL"))

@@ -1,0 +1,75 @@
+"""Every option of the groups that build objects builds a working object."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from sqil_exp.config import to_typed
+from sqil_exp.domains import make_env
+from sqil_exp.policies import make_policy
+from sqil_exp.quant import QuantLinear, quantize_
+from sqil_exp.saliency import make_perturbation, position_scores
+
+from .conftest import compose_cfg
+from .test_config import _options
+
+
+@pytest.mark.parametrize("option", _options("env"))
+def test_every_env_is_a_real_simulator_that_steps(option):
+    cfg = to_typed(compose_cfg([f"env={option}"]))
+    env = make_env(cfg.env, seed=0)
+    obs, _ = env.reset(seed=0)
+    obs2, r, term, trunc, _ = env.step(env.action_space.sample())
+    assert obs.shape == env.observation_space.shape == obs2.shape and np.isfinite(r)
+    assert not np.allclose(obs, obs2)
+
+
+@pytest.mark.parametrize("std", ["fixed", "learned", "state"])
+def test_every_policy_head_gives_a_distribution(std):
+    cfg = to_typed(compose_cfg([f"policy.std={std}"]))
+    pi = make_policy(cfg.policy, 5, 2)
+    out = pi(torch.randn(7, 5))
+    mean, log_std = pi.head.split(out)
+    assert mean.shape == log_std.shape == (7, 2)
+    if std == "fixed":
+        assert torch.all(log_std == 0) and not any(p is pi.log_std for p in pi.parameters())
+    if std == "learned":
+        assert torch.all(log_std == log_std[0])        # one std per action dimension, shared by states
+
+
+@pytest.mark.parametrize("option", _options("quantizer"))
+def test_every_quantizer_quantizes_the_policy(option):
+    cfg = to_typed(compose_cfg([f"quantizer={option}"]))
+    pi = make_policy(cfg.policy, 5, 2)
+    q = quantize_(pi, cfg.quantizer, torch.randn(64, 5))
+    layers = [m for m in q.modules() if isinstance(m, QuantLinear)]
+    assert layers and all(m.wq.bits == cfg.quantizer.weight_bits for m in layers)
+    assert all((m.aq is None) == (cfg.quantizer.act_bits is None) for m in layers)
+    assert torch.isfinite(q.act(torch.randn(3, 5))).all()
+
+
+@pytest.mark.parametrize("option", _options("saliency"))
+def test_every_saliency_option_scores_states(option):
+    cfg = to_typed(compose_cfg([f"saliency={option}"]))
+    obs = np.random.default_rng(0).normal(size=(32, 5)).astype(np.float32)
+    pi = make_policy(cfg.policy, 5, 2)
+    s = position_scores(pi.act, torch.as_tensor(obs), make_perturbation(cfg.saliency, obs),
+                        torch.Generator().manual_seed(0))
+    assert s.shape == (32, 5) and torch.all(s >= 0)
+
+
+@pytest.mark.parametrize("option", ["cpu", "dmc", "paper"])
+def test_cpu_trainers_build_a_lightning_trainer(option, tmp_path):
+    import lightning as L
+
+    t = to_typed(compose_cfg([f"trainer={option}"])).trainer
+    trainer = L.Trainer(accelerator=t.accelerator, devices=t.devices, strategy=t.strategy, precision=t.precision,
+                        max_steps=1, logger=False, enable_checkpointing=False, default_root_dir=tmp_path)
+    assert trainer.max_steps == 1
+
+
+@pytest.mark.parametrize("option", ["gpu", "ddp"])
+def test_gpu_trainers_ask_lightning_for_accelerators(option):
+    t = to_typed(compose_cfg([f"trainer={option}"])).trainer
+    assert t.accelerator == "gpu" and (t.strategy == "ddp") == (option == "ddp")
