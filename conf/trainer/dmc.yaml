@@ -6,5 +6,5 @@ fp:
   steps: 20000
   lr: 3.0e-4
 finetune:
-  steps: 5000
+  steps: 3000
   lr: 3.0e-4
