@@ -78,8 +78,10 @@ class MlpPolicyConfig:
     log_std_min: float = -5.0
     log_std_max: float = 2.0
     std: str = "fixed"          # fixed (unit) | learned (one per action dim) | state (predicted per state)
+    obs_std_min: float = 1e-3   # floor of the observation normaliser's per-dimension std
 
     def check(self, key: str) -> None:
+        _require(self.obs_std_min > 0, f"{key}.obs_std_min", "must be > 0")
         _require(self.std in ("fixed", "learned", "state"), f"{key}.std",
                  f"got {self.std!r}; fixed | learned | state")
         _require(len(self.hidden) >= 1 and min(self.hidden) >= 1, f"{key}.hidden", "needs positive widths")

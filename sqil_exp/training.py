@@ -112,7 +112,7 @@ def train_fp(cfg: Any, demo_file: Path, out: Path) -> dict:
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     d = _demo_arrays(demo_file)
     policy = make_policy(cfg.policy, d.obs.shape[-1], d.actions.shape[-1])
-    policy.set_normalizer(torch.as_tensor(d.obs))
+    policy.set_normalizer(torch.as_tensor(d.obs), cfg.policy.obs_std_min)
     module = ImitationModule(policy, Objective(bc_weight=1.0), cfg.trainer.fp.lr, cfg.trainer.fp.weight_decay)
     meta = fit(module, _loader(d.obs, d.actions, np.ones(len(d), np.float32), cfg.trainer.fp, cfg.seed),
                cfg, cfg.trainer.fp, out, "fp")

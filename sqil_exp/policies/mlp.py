@@ -39,9 +39,9 @@ class GaussianMlpPolicy(nn.Module):
             self.register_buffer("log_std", torch.zeros(act_dim) if std == "fixed" else None)
         self.head = GaussianHead(log_std_min, log_std_max)
 
-    def set_normalizer(self, obs: torch.Tensor) -> None:
+    def set_normalizer(self, obs: torch.Tensor, std_min: float) -> None:
         self.obs_mean.copy_(obs.mean(0))
-        self.obs_std.copy_(obs.std(0).clamp_min(1e-3))
+        self.obs_std.copy_(obs.std(0).clamp_min(std_min))
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """The distribution's parameters ``[mean, log_std]`` (what the head and distillation read)."""
