@@ -42,7 +42,7 @@ def main() -> None:
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
-    fp = GaussianMlpPolicy(a.obs, a.act, [a.hidden, a.hidden], -5.0, 2.0).eval()
+    fp = GaussianMlpPolicy(a.obs, a.act, [a.hidden, a.hidden], -5.0, 2.0, std="fixed").eval()
     obs, act = torch.randn(a.batch, a.obs), torch.rand(a.batch, a.act) * 2 - 1
     weight = torch.where(torch.rand(a.batch) < 0.2, 2.0, 1.0)
     q = quantize_(copy.deepcopy(fp), QuantizerConfig(weight_bits=4, act_bits=4), obs)
@@ -77,7 +77,7 @@ def main() -> None:
         t["sis"].append(timed(sis, a.steps))
         t["fp_forward"].append(timed(forward, a.steps))
     med = {k: statistics.median(v) for k, v in t.items()}
-    print(f"policy: MLP {a.obs}-{a.hidden}-{a.hidden}-{2 * a.act}, LSQ W4A4; batch {a.batch}; "
+    print(f"policy: MLP {a.obs}-{a.hidden}-{a.hidden}-{a.act}, LSQ W4A4; batch {a.batch}; "
           f"{a.rounds} rounds x {a.steps} calls each, interleaved; torch threads {a.threads}")
     print(f"QAT  step   {med['qat'] * 1e3:8.3f} ms")
     print(f"SQIL step   {med['sqil'] * 1e3:8.3f} ms")
