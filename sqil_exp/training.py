@@ -7,6 +7,7 @@ only, SIS weights. SQIL (Eq. 7): both. LPPD: distillation only, uniform weights.
 """
 from __future__ import annotations
 
+import copy
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +18,8 @@ import numpy as np
 import torch
 from torch import nn
 from torch.utils.data import DataLoader, RandomSampler, TensorDataset
+
+from .demos import load_demos
 
 
 @dataclass(frozen=True)
@@ -101,16 +104,11 @@ def fit(module: ImitationModule, loader: DataLoader, cfg: Any, train_cfg: Any, o
     return {"steps": int(trainer.global_step), **{k.replace("train/", "final_"): v for k, v in final.items()}}
 
 
-def _demo_arrays(demo_file: Path):
-    from .demos import load_demos
-    return load_demos(demo_file)
-
-
 def train_fp(cfg: Any, demo_file: Path, out: Path) -> dict:
     from .policies import make_policy
 
     L.seed_everything(cfg.seed, workers=True, verbose=False)
-    d = _demo_arrays(demo_file)
+    d = load_demos(demo_file)
     policy = make_policy(cfg.policy, d.obs.shape[-1], d.actions.shape[-1])
     policy.set_normalizer(torch.as_tensor(d.obs), cfg.policy.obs_std_min)
     module = ImitationModule(policy, Objective(bc_weight=1.0), cfg.trainer.fp.lr, cfg.trainer.fp.weight_decay)
@@ -132,9 +130,9 @@ def ptq(cfg: Any, demo_file: Path, fp_dir: Path, out: Path) -> dict:
     """RTN post-training quantization of the FP policy, activations calibrated on demo states."""
     from .quant import quantize_
 
-    d = _demo_arrays(demo_file)
+    d = load_demos(demo_file)
     fp = torch.load(fp_dir / "policy.pt", weights_only=False).eval()
-    policy = torch.load(fp_dir / "policy.pt", weights_only=False).eval()
+    policy = copy.deepcopy(fp)
     rng = np.random.default_rng(cfg.seed)
     calib = d.obs[rng.choice(len(d), min(cfg.quantizer.calib_samples, len(d)), replace=False)]
     quantize_(policy, cfg.quantizer, torch.as_tensor(calib))
@@ -149,7 +147,7 @@ def train_quantized(cfg: Any, demo_file: Path, fp_dir: Path, ptq_dir: Path, sis_
 
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     m = cfg.method
-    d = _demo_arrays(demo_file)
+    d = load_demos(demo_file)
     teacher = torch.load(fp_dir / "policy.pt", weights_only=False)
     student = torch.load(ptq_dir / "policy.pt", weights_only=False)
     sis = load_sis(sis_dir) if sis_dir is not None else None
