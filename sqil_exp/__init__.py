@@ -1,7 +1,9 @@
 """sqil_exp: saliency-aware quantized imitation learning, as declarative experiments."""
 import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("MUJOCO_GL", "egl")      # headless MuJoCo rendering (dm_control, LIBERO)
+os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")  # headless pygame-ce (highway-env; "dummy" draws black)
+os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 __version__ = "0.1.0"
 
 import logging as _logging

@@ -37,6 +37,52 @@ class DmcEnvConfig:
         _require(self.episode_length >= 1, f"{key}.episode_length", "must be >= 1")
 
 
+@dataclass
+class TownConfig:
+    lanes: int = 4
+    amplitude: float = 0.0        # lateral amplitude of a winding road, m (0: straight)
+    wavelength: float = 400.0     # m
+
+
+@dataclass
+class WeatherConfig:
+    grey_weights: List[float] = field(default_factory=lambda: [0.2989, 0.5870, 0.1140])  # RGB -> grey
+    contrast: float = 1.0
+    brightness: float = 0.0       # grey-level offset
+    noise_std: float = 0.0        # grey levels of per-pixel sensor noise
+
+
+@dataclass
+class HighwayEnvConfig:
+    domain: str = "highway"
+    name: str = "highway"
+    vehicles: int = 30
+    density: float = 1.5          # highway-env vehicles_density (1 = its default spacing)
+    policy_frequency: int = 5     # Hz
+    simulation_frequency: int = 10
+    route_length: float = 500.0   # m: the fixed route of one episode
+    max_steps: int = 150          # policy steps before a route counts as not completed
+    target_speed: float = 30.0    # the navigator's (IDM) desired speed, m/s
+    image: List[int] = field(default_factory=lambda: [128, 64])   # along x the road, across it
+    stack: int = 4
+    scaling: float = 1.75         # pixels per metre
+    train_town: TownConfig = field(default_factory=TownConfig)
+    new_town: TownConfig = field(default_factory=lambda: TownConfig(lanes=3, amplitude=4.0))
+    train_weather: WeatherConfig = field(default_factory=WeatherConfig)
+    new_weather: WeatherConfig = field(default_factory=WeatherConfig)
+    conditions: List[str] = field(default_factory=lambda: ["tt", "tn", "nt", "nn"])
+    demo_condition: str = "tt"
+
+    def check(self, key: str) -> None:
+        for c in list(self.conditions) + [self.demo_condition]:
+            _require(len(c) == 2 and not set(c) - {"t", "n"}, f"{key}.conditions",
+                     f"got {c!r}; a condition is town+weather from t (train) / n (new): tt, tn, nt, nn")
+        _require(len(self.image) == 2 and min(self.image) >= 8, f"{key}.image", "needs [along, across] >= 8 px")
+        _require(self.route_length > 0 and self.max_steps >= 1, key, "route_length > 0 and max_steps >= 1")
+        for t in ("train_town", "new_town"):
+            _require(getattr(self, t).lanes >= 2, f"{key}.{t}.lanes", "a town needs >= 2 lanes")
+
+
 # ---------------------------------------------------------------- experts
 @dataclass
 class SacExpertConfig:
@@ -56,6 +102,15 @@ class SacExpertConfig:
     def check(self, key: str) -> None:
         _require(self.total_steps >= 1, f"{key}.total_steps", "must be >= 1")
         _require(self.checkpoint_every >= 1, f"{key}.checkpoint_every", "must be >= 1")
+        _require(self.eval_episodes >= 1, f"{key}.eval_episodes", "must be >= 1")
+
+
+@dataclass
+class IdmExpertConfig:
+    kind: str = "idm"             # highway-env's IDM + MOBIL twin of the ego (no training)
+    eval_episodes: int = 10       # the expert's own record, reported beside the table
+
+    def check(self, key: str) -> None:
         _require(self.eval_episodes >= 1, f"{key}.eval_episodes", "must be >= 1")
 
 
@@ -85,6 +140,21 @@ class MlpPolicyConfig:
         _require(self.std in ("fixed", "learned", "state"), f"{key}.std",
                  f"got {self.std!r}; fixed | learned | state")
         _require(len(self.hidden) >= 1 and min(self.hidden) >= 1, f"{key}.hidden", "needs positive widths")
+
+
+@dataclass
+class CilrsPolicyConfig:
+    kind: str = "cilrs"
+    blocks: List[int] = field(default_factory=lambda: [2, 2, 2, 2])   # ResNet-18 layout; [3, 4, 6, 3]: ResNet-34
+    width: int = 16               # channels of the first stage (torchvision's ResNets: 64)
+    hidden: int = 256             # width of the measurement, join and branch MLPs
+    speed_scale: float = 30.0     # m/s -> the speed input and target, divided by this
+    speed_loss_weight: float = 0.05   # CILRS's speed-prediction term
+    dropout: float = 0.0
+
+    def check(self, key: str) -> None:
+        _require(len(self.blocks) == 4 and min(self.blocks) >= 1, f"{key}.blocks", "four positive block counts")
+        _require(self.width >= 4 and self.hidden >= 8, key, "width >= 4 and hidden >= 8")
 
 
 # ---------------------------------------------------------------- quantizer
@@ -147,7 +217,8 @@ class MethodConfig:
 @dataclass
 class SaliencyConfig:
     perturbation: str = "gaussian"  # state vectors: gaussian | laplacian | uniform noise on one dimension
-    noise_scale: float = 1.0        # noise std in units of that dimension's std over the demos
+    noise_scale: float = 1.0        # noise std in units of that dimension's (or the pixels') std over the demos
+    blur_sigma: float = 3.0         # px: the Gaussian blur that replaces a patch (perturbation: blur)
     samples: int = 1                # noise draws per position, averaged
     every_k: int = 4                # k: score every k-th frame, the frames between reuse the score
     grid: int = 8                   # N: N x N patches for image observations
@@ -235,6 +306,9 @@ STAGES = ("expert", "demos", "fp", "saliency", "quantize", "finetune", "evaluate
 
 _SCHEMAS = {
     ("env", "dmc_schema"): DmcEnvConfig,
+    ("env", "highway_schema"): HighwayEnvConfig,
+    ("expert", "idm_schema"): IdmExpertConfig,
+    ("policy", "cilrs_schema"): CilrsPolicyConfig,
     ("expert", "sac_schema"): SacExpertConfig,
     ("policy", "mlp_schema"): MlpPolicyConfig,
     ("demos", "schema"): DemosConfig,

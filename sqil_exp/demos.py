@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import h5py
 import numpy as np
@@ -30,9 +31,13 @@ class Episode:
 
 @dataclass
 class Demos:
-    """Flat arrays over all demo steps plus each step's episode index and time index."""
+    """Flat arrays over all demo steps plus each step's episode index and time index.
 
-    obs: np.ndarray
+    ``obs`` is one array when the file holds only ``obs/state`` (state vectors), else a dict of
+    arrays by key (e.g. ``image``, ``speed``, ``command``); images keep their uint8 dtype.
+    """
+
+    obs: Any
     actions: np.ndarray
     episode: np.ndarray
     t: np.ndarray
@@ -58,7 +63,8 @@ def record(env, act, episodes: int, seed: int, obs_key: str = "state", progress:
             obs, rew, term, trunc, _ = env.step(action)
             r.append(rew)
             done = term or trunc
-        out.append(Episode({obs_key: np.stack(o)}, np.stack(a), np.asarray(r, np.float32)))
+        stacked = {k: np.stack([x[k] for x in o]) for k in o[0]} if isinstance(o[0], dict) else {obs_key: np.stack(o)}
+        out.append(Episode(stacked, np.stack(a), np.asarray(r, np.float32)))
     return out
 
 
@@ -86,7 +92,12 @@ def _demo_names(data: h5py.Group) -> list[str]:
     return sorted(names, key=lambda s: int(s.split("_")[1]))
 
 
-def load_demos(path: str | Path, obs_key: str = "state") -> Demos:
+def _as_loaded(x: np.ndarray) -> np.ndarray:
+    return x.astype(np.float32) if x.dtype.kind == "f" else x
+
+
+def load_demos(path: str | Path, obs_keys: list[str] | None = None) -> Demos:
+    """Every step of every demo in memory; ``obs_keys`` picks observation keys (default: all)."""
     path = Path(path)
     if not path.exists():
         raise DemoFileError(f"{path}: demo file not found (set demos.path to an existing HDF5 file, or null to record)")
@@ -100,32 +111,43 @@ def load_demos(path: str | Path, obs_key: str = "state") -> Demos:
         names = _demo_names(f["data"])
         if not names:
             raise DemoFileError(f"{path}: 'data' holds no demo_i groups")
-        obs, act, ep_idx, t_idx, rets = [], [], [], [], []
+        first = f["data"][names[0]]
+        keys = list(obs_keys) if obs_keys else sorted(first["obs"].keys()) if "obs" in first else []
+        if not keys:
+            raise DemoFileError(f"{path}:data/{names[0]}: no observations under 'obs/'")
+        obs: dict[str, list] = {k: [] for k in keys}
+        act, ep_idx, t_idx, rets = [], [], [], []
         for i, name in enumerate(names):
             g = f["data"][name]
             where = f"{path}:data/{name}"
-            for k in ("actions", "rewards", f"obs/{obs_key}"):
+            for k in ["actions", "rewards"] + [f"obs/{k}" for k in keys]:
                 if k not in g:
                     raise DemoFileError(f"{where}: missing '{k}'")
             try:
-                o, a, r = g[f"obs/{obs_key}"][()], g["actions"][()], g["rewards"][()]
+                o = {k: g[f"obs/{k}"][()] for k in keys}
+                a, r = g["actions"][()], g["rewards"][()]
             except OSError as e:
                 raise DemoFileError(f"{where}: unreadable data ({e}); the file is corrupt or truncated") from e
             n = int(g.attrs.get("num_samples", len(a)))
-            if not (len(o) == len(a) == len(r) == n):
-                raise DemoFileError(f"{where}: lengths differ (obs {len(o)}, actions {len(a)}, rewards {len(r)}, "
+            lens = {k: len(v) for k, v in o.items()}
+            if not (set(lens.values()) == {n} and len(a) == len(r) == n):
+                raise DemoFileError(f"{where}: lengths differ (obs {lens}, actions {len(a)}, rewards {len(r)}, "
                                     f"num_samples {n})")
-            if a.ndim != 2 or o.ndim < 2:
-                raise DemoFileError(f"{where}: actions must be (T, A) and obs (T, ...), got {a.shape} and {o.shape}")
-            if not (np.isfinite(a).all() and np.isfinite(o).all()):
+            if a.ndim != 2 or any(v.ndim < 1 for v in o.values()):
+                raise DemoFileError(f"{where}: actions must be (T, A) and obs (T, ...), got {a.shape} and "
+                                    f"{ {k: v.shape for k, v in o.items()} }")
+            if not (np.isfinite(a).all() and all(np.isfinite(v).all() for v in o.values())):
                 raise DemoFileError(f"{where}: non-finite values in obs or actions")
-            obs.append(o)
+            for k in keys:
+                obs[k].append(o[k])
             act.append(a)
             ep_idx.append(np.full(n, i))
             t_idx.append(np.arange(n))
             rets.append(float(r.sum()))
-        shapes = {x.shape[1:] for x in obs} | {("act",) + x.shape[1:] for x in act}
-        if len(shapes) != 2:
-            raise DemoFileError(f"{path}: demos disagree on observation or action shapes: {sorted(map(str, shapes))}")
-    return Demos(np.concatenate(obs).astype(np.float32), np.concatenate(act).astype(np.float32),
+        for k, xs in list(obs.items()) + [("actions", act)]:
+            if len({x.shape[1:] for x in xs}) != 1:
+                raise DemoFileError(f"{path}: demos disagree on the shape of '{k}': "
+                                    f"{sorted({str(x.shape[1:]) for x in xs})}")
+    flat = {k: _as_loaded(np.concatenate(v)) for k, v in obs.items()}
+    return Demos(flat["state"] if keys == ["state"] else flat, np.concatenate(act).astype(np.float32),
                  np.concatenate(ep_idx), np.concatenate(t_idx), np.asarray(rets))

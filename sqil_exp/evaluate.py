@@ -2,7 +2,9 @@
 
 ``rollout`` plays one episode; ``evaluate_policy`` farms episodes out, appends each result to
 ``episodes.jsonl`` as it arrives (a killed evaluation resumes at the next unfinished episode),
-and counts a crashed or hung episode as a failure logged with its seed.
+and counts a crashed or hung episode as a failure logged with its seed. A domain with several
+evaluation conditions (``env.conditions``, e.g. NoCrash's town x weather) plays the same env seeds
+in each, and the summary carries every metric per condition as ``<condition>.<metric>``.
 """
 from __future__ import annotations
 
@@ -23,45 +25,68 @@ _WORKER: dict[str, Any] = {}
 def rollout(policy, env, seed: int) -> dict:
     import torch
 
+    from .obs import batch_of_one
+
     obs, _ = env.reset(seed=seed)
     total, steps, done, info = 0.0, 0, False, {}
     with torch.no_grad():
         while not done:
-            action = policy.act(torch.as_tensor(obs, dtype=torch.float32)[None])[0].numpy()
+            action = policy.act(batch_of_one(obs))[0].numpy()
             obs, r, term, trunc, info = env.step(action)
             total += r
             steps += 1
             done = term or trunc
-    out = {"return": float(total), "length": steps}
+    out = {"return": float(total), "length": steps, **info.get("episode_metrics", {})}
     if "success" in info:
         out["success"] = float(info["success"])
     return out
 
 
+def conditions(env_cfg: Any) -> list:
+    """The evaluation conditions of a domain (``[None]``: the env as configured)."""
+    return list(getattr(env_cfg, "conditions", None) or [None])
+
+
 def _init_worker(policy_file: str, env_cfg: Any) -> None:
     import torch
 
-    from .domains import make_env
-
     torch.set_num_threads(1)
     _WORKER["policy"] = torch.load(policy_file, weights_only=False).eval()
-    _WORKER["env"] = make_env(env_cfg)
+    _WORKER["env_cfg"], _WORKER["envs"] = env_cfg, {}
+
+
+def _env(condition):
+    from .domains import make_env
+
+    if condition not in _WORKER["envs"]:
+        _WORKER["envs"][condition] = make_env(_WORKER["env_cfg"], condition=condition)
+    return _WORKER["envs"][condition]
 
 
 def _run_episode(job: dict) -> dict:
     t0 = time.time()
     try:
-        res = rollout(_WORKER["policy"], _WORKER["env"], job["env_seed"])
+        res = rollout(_WORKER["policy"], _env(job.get("condition")), job["env_seed"])
         res["ok"] = True
     except Exception:  # a crashed episode is a failed episode, logged with its seed
         res = {"ok": False, "return": 0.0, "length": 0, "error": traceback.format_exc(limit=3)}
     return {**job, **res, "seconds": round(time.time() - t0, 3)}
 
 
-def episode_jobs(eval_cfg: Any) -> list[dict]:
-    """The (seed index, episode index, env seed) list: the same for every policy, so rows are paired."""
-    return [{"eval_seed": s, "episode": e, "env_seed": eval_cfg.seed + 1000 * s + e}
-            for s in range(eval_cfg.seeds) for e in range(eval_cfg.episodes)]
+def episode_jobs(eval_cfg: Any, conds: list | None = None) -> list[dict]:
+    """The (condition, seed index, episode index, env seed) list: the same for every policy, so rows
+    are paired, and the same env seeds in every condition."""
+    jobs = []
+    for c in conds or [None]:
+        for s in range(eval_cfg.seeds):
+            for e in range(eval_cfg.episodes):
+                job = {"eval_seed": s, "episode": e, "env_seed": eval_cfg.seed + 1000 * s + e}
+                jobs.append(job if c is None else {"condition": c, **job})
+    return jobs
+
+
+def _job_id(j: dict) -> tuple:
+    return j.get("condition"), j["eval_seed"], j["episode"]
 
 
 def evaluate_policy(cfg: Any, policy_dir: Path, out: Path) -> dict:
@@ -69,8 +94,8 @@ def evaluate_policy(cfg: Any, policy_dir: Path, out: Path) -> dict:
 
     log = out / "episodes.jsonl"
     done = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
-    seen = {(r["eval_seed"], r["episode"]) for r in done}
-    todo = [j for j in episode_jobs(cfg.eval) if (j["eval_seed"], j["episode"]) not in seen]
+    seen = {_job_id(r) for r in done}
+    todo = [j for j in episode_jobs(cfg.eval, conditions(cfg.env)) if _job_id(j) not in seen]
     bar = tqdm(total=len(seen) + len(todo), initial=len(seen), desc=f"eval {cfg.env.name}", unit="ep")
     with log.open("a") as fh:
         while todo:   # a broken pool ends one pass; the next pass starts a fresh pool for the rest
@@ -79,9 +104,9 @@ def evaluate_policy(cfg: Any, policy_dir: Path, out: Path) -> dict:
                 fh.write(json.dumps(res) + "\n")
                 fh.flush()
                 done.append(res)
-                finished.add((res["eval_seed"], res["episode"]))
+                finished.add(_job_id(res))
                 bar.update(1)
-            todo = [j for j in todo if (j["eval_seed"], j["episode"]) not in finished]
+            todo = [j for j in todo if _job_id(j) not in finished]
     bar.close()
     return summarize(done)
 
@@ -126,6 +151,18 @@ def _run_pool(cfg: Any, policy_dir: Path, jobs: list[dict]):
 
 
 def summarize(episodes: list[dict]) -> dict:
+    """Return (and success) statistics; per condition as well when there are several."""
+    out = _summary(episodes)
+    conds = sorted({r["condition"] for r in episodes if r.get("condition") is not None})
+    for c in conds:
+        out.update({f"{c}.{k}": v for k, v in _summary([r for r in episodes if r.get("condition") == c]).items()})
+    return out
+
+
+_NOT_METRICS = {"eval_seed", "episode", "env_seed", "ok", "return", "length", "seconds", "success"}
+
+
+def _summary(episodes: list[dict]) -> dict:
     rets = np.array([r["return"] for r in episodes])
     per_seed = {}
     for r in episodes:
@@ -133,6 +170,12 @@ def summarize(episodes: list[dict]) -> dict:
     out = {"episodes": len(episodes), "seeds": len(per_seed), "failed_episodes": sum(not r["ok"] for r in episodes),
            "return_mean": float(rets.mean()), "return_std": float(rets.std()),
            "return_seed_std": float(np.std([np.mean(v) for v in per_seed.values()]))}
-    if episodes and all("success" in r for r in episodes):
-        out["success_rate"] = float(np.mean([r["success"] for r in episodes]))
+    if episodes and all("success" in r or not r["ok"] for r in episodes):
+        out["success_rate"] = float(np.mean([r.get("success", 0.0) for r in episodes]))
+        out["success_seed_std"] = float(np.std([np.mean([r.get("success", 0.0) for r in episodes
+                                                         if r["eval_seed"] == s]) for s in per_seed]))
+    extra = sorted({k for r in episodes for k, v in r.items()
+                    if k not in _NOT_METRICS and isinstance(v, (int, float)) and not isinstance(v, bool)})
+    for k in extra:   # domain metrics (driving score, infractions ...); a failed episode scores 0
+        out[f"{k}_mean"] = float(np.mean([r.get(k, 0.0) for r in episodes]))
     return out

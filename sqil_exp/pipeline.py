@@ -22,19 +22,17 @@ log = logging.getLogger("sqil_exp")
 
 # ---------------------------------------------------------------- stages
 def expert(cache: Cache, cfg: Config) -> Stage:
-    from .domains import make_env
-    from .domains.sac_expert import train_sac
+    from .domains import train_expert
 
     def compute(out: Path) -> dict:
-        return train_sac(lambda seed: make_env(cfg.env, seed), cfg.expert, out, threads=cfg.trainer.threads)
+        return train_expert(cfg, out)
 
     return cache.run("expert", {"env": cfg.env, "expert": cfg.expert}, (), compute)
 
 
 def demos(cache: Cache, cfg: Config, expert_stage: Stage | None) -> Stage:
     from . import demos as D
-    from .domains import make_env
-    from .domains.sac_expert import load_sac
+    from .domains import load_expert, make_env
 
     if cfg.demos.path is not None:   # user-provided demonstrations: validate, then use them in place
         src = Path(cfg.demos.path).resolve()
@@ -50,8 +48,7 @@ def demos(cache: Cache, cfg: Config, expert_stage: Stage | None) -> Stage:
 
     def compute(out: Path) -> dict:
         env = make_env(cfg.env, seed=None)
-        pi = load_sac(expert_stage.path)
-        eps = D.record(env, pi.act, cfg.demos.episodes, cfg.demos.seed)
+        eps = D.record(env, load_expert(cfg, expert_stage.path, env), cfg.demos.episodes, cfg.demos.seed)
         D.write_hdf5(out / "demos.hdf5", eps, {"env": asdict(cfg.env)})
         rets = [float(e.rewards.sum()) for e in eps]
         return {"episodes": len(eps), "steps": int(sum(len(e) for e in eps)),

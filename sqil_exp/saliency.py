@@ -3,8 +3,9 @@
 S(s, k) = 0.5 || pi(s) - pi(phi(s, k)) ||^2 for each position k; SIS(s) = mean_k S(s, k).
 A perturbation says how many positions an observation has and returns all K perturbed copies
 of a batch at once, so one forward pass scores every position of every state in the batch.
-State vectors: a position is one dimension, phi adds noise there. Image perturbations (N x N
-patches) plug in through the same two methods.
+State vectors: a position is one dimension, phi adds noise there. Images: a position is one of
+N x N patches, phi blurs it (default), fills it with the image mean, or adds noise to it; the
+other observation keys (speed, command) are carried along unchanged.
 """
 from __future__ import annotations
 
@@ -14,10 +15,13 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 import torch
+import torch.nn.functional as F
+
+from .obs import flatten_positions, take, to_tensor
 
 
 class Perturbation(Protocol):
-    def positions(self, obs_shape: tuple[int, ...]) -> int: ...
+    def positions(self, obs_shape=None) -> int: ...
 
     def __call__(self, obs: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
         """(B, *shape) -> (B, K, *shape): copy k differs from the input at position k only."""
@@ -32,8 +36,8 @@ class DimensionNoise:
                              "(gaussian | laplacian | uniform)")
         self.kind, self.sigma = kind, noise_scale * std
 
-    def positions(self, obs_shape: tuple[int, ...]) -> int:
-        return obs_shape[-1]
+    def positions(self, obs_shape=None) -> int:
+        return len(self.sigma)
 
     def _noise(self, shape: tuple[int, ...], gen: torch.Generator) -> torch.Tensor:
         if self.kind == "gaussian":
@@ -51,10 +55,74 @@ class DimensionNoise:
         return obs[:, None, :] + eye[None] * noise[:, None, :]
 
 
-def make_perturbation(cfg: Any, obs: np.ndarray) -> Perturbation:
-    if obs.ndim == 2:
+def _blur(img: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Separable Gaussian blur of (B, C, H, W) images, reflect-padded."""
+    r = max(int(math.ceil(3 * sigma)), 1)
+    x = torch.arange(-r, r + 1, dtype=torch.float32)
+    k = torch.exp(-0.5 * (x / sigma) ** 2)
+    k = (k / k.sum()).to(img.dtype)
+    c = img.shape[1]
+    out = F.conv2d(F.pad(img, (r, r, 0, 0), mode="reflect"), k.view(1, 1, 1, -1).repeat(c, 1, 1, 1), groups=c)
+    return F.conv2d(F.pad(out, (0, 0, r, r), mode="reflect"), k.view(1, 1, -1, 1).repeat(c, 1, 1, 1), groups=c)
+
+
+class PatchPerturbation:
+    """phi(s, k) changes patch k of an N x N grid over ``obs[key]`` (B, C, H, W); the rest of s stays.
+
+    ``blur``: the patch takes the Gaussian-blurred image's pixels (sigma ``blur_sigma`` px);
+    ``mean``: the patch is filled with the image's mean; ``noise``: Gaussian noise of
+    ``noise_scale`` x the pixels' std over the demos is added to the patch.
+    """
+
+    def __init__(self, kind: str, grid: int, key: str = "image", blur_sigma: float = 3.0,
+                 noise_scale: float = 1.0, pixel_std: float = 1.0):
+        if kind not in ("blur", "mean", "noise"):
+            raise ValueError(f"saliency.perturbation: {kind!r} is not an image perturbation (blur | mean | noise)")
+        self.kind, self.grid, self.key = kind, grid, key
+        self.blur_sigma, self.sigma = blur_sigma, noise_scale * pixel_std
+
+    def positions(self, obs_shape) -> int:
+        return self.grid * self.grid
+
+    def masks(self, h: int, w: int) -> torch.Tensor:
+        """(K, H, W) booleans: patch k of the grid (edges split as evenly as the size allows)."""
+        rows = torch.tensor_split(torch.arange(h), self.grid)
+        cols = torch.tensor_split(torch.arange(w), self.grid)
+        m = torch.zeros(self.grid * self.grid, h, w, dtype=torch.bool)
+        for i, r in enumerate(rows):
+            for j, c in enumerate(cols):
+                m[i * self.grid + j, r[0]:r[-1] + 1, c[0]:c[-1] + 1] = True
+        return m
+
+    def __call__(self, obs: dict, gen: torch.Generator) -> dict:
+        img = obs[self.key]
+        x = img.float()
+        b, _, h, w = x.shape
+        if self.kind == "blur":
+            fill = _blur(x, self.blur_sigma)[:, None]
+        elif self.kind == "mean":
+            fill = x.mean((1, 2, 3), keepdim=True)[:, None].expand(b, 1, *x.shape[1:])
+        else:
+            fill = x[:, None] + torch.randn((b, 1, *x.shape[1:]), generator=gen) * self.sigma
+        m = self.masks(h, w)[None, :, None]                       # (1, K, 1, H, W)
+        out = torch.where(m, fill, x[:, None])
+        if img.dtype == torch.uint8:
+            out = out.round().clamp(0, 255).to(torch.uint8)
+        k = m.shape[1]
+        pert = {key: v[:, None].expand(v.shape[0], k, *v.shape[1:]) for key, v in obs.items() if key != self.key}
+        pert[self.key] = out
+        return pert
+
+
+def make_perturbation(cfg: Any, obs: Any) -> Perturbation:
+    if isinstance(obs, dict) and "image" in obs:
+        return PatchPerturbation(cfg.perturbation, cfg.grid, "image", cfg.blur_sigma, cfg.noise_scale,
+                                 float(obs["image"][:4096].std()))
+    if not isinstance(obs, dict) and obs.ndim == 2:
         return DimensionNoise(cfg.perturbation, torch.as_tensor(obs.std(0)).clamp_min(1e-6), cfg.noise_scale)
-    raise ValueError(f"saliency: no perturbation for observations of shape {obs.shape[1:]}")
+    shape = {k: v.shape[1:] for k, v in obs.items()} if isinstance(obs, dict) else obs.shape[1:]
+    raise ValueError(f"saliency: no perturbation for observations of shape {shape} "
+                     "(state vectors (T, D), or a dict with an 'image' key)")
 
 
 @torch.no_grad()
@@ -62,11 +130,11 @@ def position_scores(act: Callable[[torch.Tensor], torch.Tensor], obs: torch.Tens
                     gen: torch.Generator, samples: int = 1) -> torch.Tensor:
     """S(s, k) for a batch: (B, K)."""
     base = act(obs)
-    k = perturb.positions(tuple(obs.shape[1:]))
-    total = torch.zeros(obs.shape[0], k)
+    b = base.shape[0]
+    k = perturb.positions(None)
+    total = torch.zeros(b, k)
     for _ in range(samples):
-        pert = perturb(obs, gen)
-        out = act(pert.reshape(-1, *obs.shape[1:])).reshape(obs.shape[0], k, -1)
+        out = act(flatten_positions(perturb(obs, gen))).reshape(b, k, -1)
         total += 0.5 * (out - base[:, None]).pow(2).sum(-1)
     return total / samples
 
@@ -126,7 +194,7 @@ def compute_sis_table(cfg: Any, demo_file: Path, fp_dir: Path, out: Path) -> dic
     bs = cfg.saliency.batch_states
     for i in tqdm(range(0, len(idx), bs), desc="saliency", unit="batch"):
         j = idx[i:i + bs]
-        s = position_scores(policy.act, torch.as_tensor(d.obs[j]), perturb, gen, cfg.saliency.samples)
+        s = position_scores(policy.act, to_tensor(take(d.obs, j)), perturb, gen, cfg.saliency.samples)
         raw[j] = s.mean(1).numpy()
         pos_sum = s.sum(0) if pos_sum is None else pos_sum + s.sum(0)
     sis = fill_forward(raw, scored, d.episode)

@@ -35,7 +35,12 @@ def sweep_dir(spec: dict) -> str:
 def commands(spec: dict, paper: bool = False, extra: list[str] | None = None) -> list[list[str]]:
     base = [sys.executable, "-m", "sqil_exp", "-m", f"+experiment={spec['experiment']}"]
     fixed = list(spec.get("overrides", [])) + (list(spec.get("paper_scale", [])) if paper else []) + list(extra or [])
-    params = spec["params"]
+    params = dict(spec["params"])
+    for o in list(fixed):     # an override of a swept key (e.g. the paper's seeds) replaces its values
+        k, _, v = o.partition("=")
+        if k in params:
+            params[k] = v
+            fixed.remove(o)
     cmds = []
     for pre in spec.get("prefetch", []):
         keys = pre["keys"]

@@ -17,9 +17,10 @@ import lightning as L
 import numpy as np
 import torch
 from torch import nn
-from torch.utils.data import DataLoader, RandomSampler, TensorDataset
+from torch.utils.data import DataLoader, Dataset, RandomSampler
 
 from .demos import load_demos
+from .obs import batched_act, length, take, to_tensor
 
 
 @dataclass(frozen=True)
@@ -46,6 +47,9 @@ class ImitationModule(L.LightningModule):
         if self.objective.bc_weight > 0:
             terms["bc"] = head.nll(out, action).mean()
             loss = loss + self.objective.bc_weight * terms["bc"]
+            if hasattr(head, "aux_loss"):   # e.g. CILRS's speed prediction, part of its imitation loss
+                terms["aux"] = head.aux_loss(out).mean()
+                loss = loss + self.objective.bc_weight * terms["aux"]
         if self.objective.distill_weight > 0:
             with torch.no_grad():
                 target = self.teacher(obs)
@@ -70,11 +74,25 @@ class ImitationModule(L.LightningModule):
         return self
 
 
+class DemoSteps(Dataset):
+    """(observation, action, distillation weight) of every demo step; fetched a whole batch at a time."""
+
+    def __init__(self, obs, actions: np.ndarray, weights: np.ndarray):
+        self.obs, self.actions, self.weights = obs, actions, weights
+
+    def __len__(self) -> int:
+        return length(self.obs)
+
+    def __getitems__(self, idx: list[int]):
+        idx = np.asarray(idx)
+        return to_tensor(take(self.obs, idx)), torch.as_tensor(self.actions[idx]), torch.as_tensor(self.weights[idx])
+
+
 def _loader(obs, actions, weights, train_cfg, seed: int) -> DataLoader:
-    ds = TensorDataset(torch.as_tensor(obs), torch.as_tensor(actions), torch.as_tensor(weights))
+    ds = DemoSteps(obs, actions, weights)
     sampler = RandomSampler(ds, replacement=True, num_samples=train_cfg.steps * train_cfg.batch_size,
                             generator=torch.Generator().manual_seed(seed))
-    return DataLoader(ds, batch_size=train_cfg.batch_size, sampler=sampler, drop_last=True)
+    return DataLoader(ds, batch_size=train_cfg.batch_size, sampler=sampler, drop_last=True, collate_fn=lambda b: b)
 
 
 def fit(module: ImitationModule, loader: DataLoader, cfg: Any, train_cfg: Any, out: Path, name: str) -> dict:
@@ -109,11 +127,14 @@ def train_fp(cfg: Any, demo_file: Path, out: Path) -> dict:
 
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     d = load_demos(demo_file)
-    policy = make_policy(cfg.policy, d.obs.shape[-1], d.actions.shape[-1])
-    policy.set_normalizer(torch.as_tensor(d.obs), cfg.policy.obs_std_min)
+    shape = {k: v.shape[1:] for k, v in d.obs.items()} if isinstance(d.obs, dict) else d.obs.shape[-1]
+    policy = make_policy(cfg.policy, shape, d.actions.shape[-1])
+    if hasattr(policy, "set_normalizer"):
+        policy.set_normalizer(torch.as_tensor(d.obs), cfg.policy.obs_std_min)
     module = ImitationModule(policy, Objective(bc_weight=1.0), cfg.trainer.fp.lr, cfg.trainer.fp.weight_decay)
     meta = fit(module, _loader(d.obs, d.actions, np.ones(len(d), np.float32), cfg.trainer.fp, cfg.seed),
                cfg, cfg.trainer.fp, out, "fp")
+    policy.eval()
     torch.save(policy, out / "policy.pt")
     return {**meta, "action_mse": action_mse(policy, d)}
 
@@ -121,21 +142,23 @@ def train_fp(cfg: Any, demo_file: Path, out: Path) -> dict:
 @torch.no_grad()
 def action_mse(policy: nn.Module, d, reference: nn.Module | None = None) -> float:
     """Mean squared action error on the demo states (against the demo actions, or a reference policy)."""
-    obs = torch.as_tensor(d.obs)
-    target = torch.as_tensor(d.actions) if reference is None else reference.act(obs)
-    return float((policy.act(obs) - target).pow(2).mean())
+    target = torch.as_tensor(d.actions) if reference is None else batched_act(reference, d.obs)
+    return float((batched_act(policy, d.obs) - target).pow(2).mean())
 
 
 def ptq(cfg: Any, demo_file: Path, fp_dir: Path, out: Path) -> dict:
-    """RTN post-training quantization of the FP policy, activations calibrated on demo states."""
-    from .quant import quantize_
+    """RTN post-training quantization of the FP policy, activations calibrated on demo states.
+
+    BatchNorm is folded into the convs first: the quantized network is the one a deployment runs.
+    """
+    from .quant import fold_batchnorm_, quantize_
 
     d = load_demos(demo_file)
     fp = torch.load(fp_dir / "policy.pt", weights_only=False).eval()
     policy = copy.deepcopy(fp)
     rng = np.random.default_rng(cfg.seed)
-    calib = d.obs[rng.choice(len(d), min(cfg.quantizer.calib_samples, len(d)), replace=False)]
-    quantize_(policy, cfg.quantizer, torch.as_tensor(calib))
+    calib = take(d.obs, np.sort(rng.choice(len(d), min(cfg.quantizer.calib_samples, len(d)), replace=False)))
+    quantize_(fold_batchnorm_(policy), cfg.quantizer, to_tensor(calib))
     torch.save(policy, out / "policy.pt")
     return {"action_mse": action_mse(policy, d), "action_mse_to_fp": action_mse(policy, d, fp)}
 

@@ -21,11 +21,14 @@ def _options(group: str) -> list[str]:
 
 OPTIONS = [(g, o) for g in GROUPS for o in _options(g)]
 EXPERIMENTS = _options("experiment")
+# a domain's env options compose beside that domain's expert (the default expert is DMC's SAC)
+DOMAIN_CONTEXT = {"highway/": ["expert=idm", "policy=cilrs", "saliency=blur"]}
 
 
 @pytest.mark.parametrize("group,option", OPTIONS, ids=[f"{g}={o}" for g, o in OPTIONS])
 def test_every_group_option_composes_and_types(group, option):
-    cfg = to_typed(compose_cfg([f"{group}={option}"]))
+    context = [o for prefix, extra in DOMAIN_CONTEXT.items() if option.startswith(prefix) for o in extra]
+    cfg = to_typed(compose_cfg([f"{group}={option}", *context]))
     assert getattr(cfg, group) is not None
 
 

@@ -12,17 +12,42 @@ from sqil_exp.quant import QuantLinear, quantize_
 from sqil_exp.saliency import make_perturbation, position_scores
 
 from .conftest import compose_cfg
-from .test_config import _options
+from .test_config import DOMAIN_CONTEXT, _options
+
+IMAGE_PERTURBATIONS = ("blur", "mean", "noise")
+
+
+def _compose(option: str, *extra: str):
+    value = option.partition("=")[2]
+    context = [o for prefix, more in DOMAIN_CONTEXT.items() if value.startswith(prefix) for o in more]
+    return to_typed(compose_cfg([option, *context, *extra]))
+
+
+def _image_obs(n: int) -> dict:
+    g = torch.Generator().manual_seed(0)
+    return {"image": torch.randint(0, 255, (n, 4, 128, 64), dtype=torch.uint8, generator=g),
+            "speed": torch.rand(n, 1, generator=g) * 30, "command": torch.randint(0, 3, (n,), generator=g)}
 
 
 @pytest.mark.parametrize("option", _options("env"))
 def test_every_env_is_a_real_simulator_that_steps(option):
-    cfg = to_typed(compose_cfg([f"env={option}"]))
+    cfg = _compose(f"env={option}")
     env = make_env(cfg.env, seed=0)
     obs, _ = env.reset(seed=0)
     obs2, r, term, trunc, _ = env.step(env.action_space.sample())
-    assert obs.shape == env.observation_space.shape == obs2.shape and np.isfinite(r)
-    assert not np.allclose(obs, obs2)
+    assert env.observation_space.contains(obs) and env.observation_space.contains(obs2) and np.isfinite(r)
+    first, second = (o["image"] if isinstance(o, dict) else o for o in (obs, obs2))
+    assert not np.allclose(first, second)
+
+
+@pytest.mark.parametrize("option", _options("policy"))
+def test_every_policy_acts_on_its_domains_observations(option):
+    cfg = _compose(f"policy={option}")
+    if cfg.policy.kind == "cilrs":
+        pi, obs = make_policy(cfg.policy, {"image": (4, 128, 64)}, 2), _image_obs(3)
+    else:
+        pi, obs = make_policy(cfg.policy, 5, 2), torch.randn(3, 5)
+    assert pi.act(obs).shape == (3, 2) and torch.isfinite(pi.act(obs)).all()
 
 
 @pytest.mark.parametrize("std", ["fixed", "learned", "state"])
@@ -51,12 +76,18 @@ def test_every_quantizer_quantizes_the_policy(option):
 
 @pytest.mark.parametrize("option", _options("saliency"))
 def test_every_saliency_option_scores_states(option):
-    cfg = to_typed(compose_cfg([f"saliency={option}"]))
-    obs = np.random.default_rng(0).normal(size=(32, 5)).astype(np.float32)
-    pi = make_policy(cfg.policy, 5, 2)
-    s = position_scores(pi.act, torch.as_tensor(obs), make_perturbation(cfg.saliency, obs),
-                        torch.Generator().manual_seed(0))
-    assert s.shape == (32, 5) and torch.all(s >= 0)
+    if option in IMAGE_PERTURBATIONS:
+        cfg = _compose(f"saliency={option}", "policy=cilrs")
+        obs = _image_obs(4)
+        pi = make_policy(cfg.policy, {"image": (4, 128, 64)}, 2).eval()
+        positions = cfg.saliency.grid ** 2
+        data = {k: v.numpy() for k, v in obs.items()}
+    else:
+        cfg = _compose(f"saliency={option}")
+        data = np.random.default_rng(0).normal(size=(32, 5)).astype(np.float32)
+        obs, pi, positions = torch.as_tensor(data), make_policy(cfg.policy, 5, 2), 5
+    s = position_scores(pi.act, obs, make_perturbation(cfg.saliency, data), torch.Generator().manual_seed(0))
+    assert s.shape == (len(s), positions) and torch.all(s >= 0) and s.sum() > 0
 
 
 @pytest.mark.parametrize("option", ["cpu", "dmc", "paper"])

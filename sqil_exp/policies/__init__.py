@@ -4,9 +4,15 @@ from __future__ import annotations
 from typing import Any
 
 
-def make_policy(policy_cfg: Any, obs_dim: int, act_dim: int):
+def make_policy(policy_cfg: Any, obs_shape: Any, act_dim: int):
+    """``obs_shape``: the state dimension (vectors) or a dict of per-key shapes (image observations)."""
+    if policy_cfg.kind == "cilrs":
+        from .cilrs import CilrsPolicy
+        return CilrsPolicy(obs_shape["image"][0], act_dim, list(policy_cfg.blocks), policy_cfg.width,
+                           policy_cfg.hidden, policy_cfg.speed_scale, policy_cfg.speed_loss_weight,
+                           dropout=policy_cfg.dropout)
     if policy_cfg.kind == "mlp":
         from .mlp import GaussianMlpPolicy
-        return GaussianMlpPolicy(obs_dim, act_dim, list(policy_cfg.hidden),
+        return GaussianMlpPolicy(obs_shape, act_dim, list(policy_cfg.hidden),
                                  policy_cfg.log_std_min, policy_cfg.log_std_max, policy_cfg.std)
-    raise ValueError(f"policy.kind: unknown policy {policy_cfg.kind!r} (known: mlp)")
+    raise ValueError(f"policy.kind: unknown policy {policy_cfg.kind!r} (known: mlp, cilrs)")

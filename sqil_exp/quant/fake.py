@@ -66,13 +66,38 @@ def _calibrate_inputs(model: nn.Module, names: list[str], calib: Any) -> dict[st
     return seen
 
 
-def quantize_(model: nn.Module, cfg: Any, calib: torch.Tensor) -> nn.Module:
-    """Replace layers in place by RTN fake-quantized ones (``cfg``: a QuantizerConfig)."""
+@torch.no_grad()
+def fold_batchnorm_(model: nn.Module) -> nn.Module:
+    """Fold every BatchNorm2d that directly follows a Conv2d in a Sequential into that conv's weights.
+
+    The quantized network is the one a deployment runs, where BN is folded away; PTQ and the
+    fine-tunes then see the folded conv (weight * gamma / sigma, with a bias).
+    """
+    for seq in [m for m in model.modules() if isinstance(m, nn.Sequential)]:
+        for i in range(len(seq) - 1):
+            conv, bn = seq[i], seq[i + 1]
+            if not (type(conv) is nn.Conv2d and isinstance(bn, nn.BatchNorm2d)):
+                continue
+            scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+            bias = conv.bias if conv.bias is not None else torch.zeros_like(bn.running_mean)
+            folded = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, conv.padding,
+                               conv.dilation, conv.groups, bias=True)
+            folded.weight.copy_(conv.weight * scale[:, None, None, None])
+            folded.bias.copy_((bias - bn.running_mean) * scale + bn.bias)
+            seq[i], seq[i + 1] = folded, nn.Identity()
+    return model
+
+
+def quantize_(model: nn.Module, cfg: Any, calib: Any) -> nn.Module:
+    """Replace layers in place by RTN fake-quantized ones (``cfg``: a QuantizerConfig).
+
+    ``calib``: a batch of observations (a tensor, or a dict of tensors) the activation ranges come from.
+    """
     layers = quant_layers(model)
     if not layers:
         raise ValueError("quantize_: the model has no Linear or Conv2d layer to quantize")
-    chosen = [n for i, (n, _) in enumerate(layers)
-              if (i > 0 or cfg.quantize_first) and (i < len(layers) - 1 or cfg.quantize_last)]
+    last = set(getattr(model, "output_layers", [layers[-1][0]]))   # e.g. every action branch's output
+    chosen = [n for i, (n, _) in enumerate(layers) if (i > 0 or cfg.quantize_first) and (n not in last or cfg.quantize_last)]
     inputs = _calibrate_inputs(model, chosen, calib) if cfg.act_bits else {}
     channel_dim = 0 if cfg.granularity == "channel" else None
     pct = cfg.act_percentile if cfg.act_range == "percentile" else None

@@ -1,0 +1,207 @@
+"""Driving on highway-env, in the shape of CARLA's NoCrash benchmark.
+
+A condition is two letters, town then weather, each ``t`` (train) or ``n`` (new): ``tt``, ``tn``,
+``nt``, ``nn``. The town is the road (lane count and geometry: the train town is a straight
+highway, the new town a winding one with another lane count); the weather is the look of the
+image (the grey conversion's colour weights, contrast, brightness and sensor noise).
+
+The ego is steered by continuous (acceleration, steering) in [-1, 1]. A *navigator*, an IDM + MOBIL
+twin of the ego placed at the ego's state every step, gives the high-level command (keep lane /
+change left / change right) that CILRS reads, as CARLA's route planner does, and its own
+(acceleration, steering) is the expert's action for the demonstrations.
+
+An episode is a fixed-length route: it succeeds when the ego covers ``route_length`` metres with no
+collision and without leaving the road; the driving score is 100 x route completion x infraction
+penalty (0.60 per vehicle collision, 0.65 per road departure, as CARLA's leaderboard weighs
+collisions with vehicles and with static objects).
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+KEEP, LEFT, RIGHT = 0, 1, 2
+COMMANDS = ("keep", "left", "right")
+COLLISION_PENALTY, OFFROAD_PENALTY = 0.60, 0.65
+ACC_RANGE, STEER_RANGE = 5.0, np.pi / 4   # highway-env ContinuousAction's defaults: [-1, 1] maps onto these
+
+
+def _road_env_class():
+    """highway-v0 whose road is built from ``config['town']`` (straight or winding lanes)."""
+    from highway_env.envs.highway_env import HighwayEnv
+    from highway_env.road.lane import LineType, SineLane, StraightLane
+    from highway_env.road.road import Road, RoadNetwork
+
+    class TownHighwayEnv(HighwayEnv):
+        def _create_road(self) -> None:
+            town = self.config["town"]
+            n, width, length = town["lanes"], StraightLane.DEFAULT_WIDTH, 10_000.0
+            net = RoadNetwork()
+            for i in range(n):
+                lines = [LineType.CONTINUOUS_LINE if i == 0 else LineType.STRIPED,
+                         LineType.CONTINUOUS_LINE if i == n - 1 else LineType.NONE]
+                start, end = np.array([0.0, i * width]), np.array([length, i * width])
+                if town["amplitude"] > 0:
+                    lane = SineLane(start, end, town["amplitude"], 2 * np.pi / town["wavelength"], 0.0,
+                                    line_types=lines, speed_limit=30)
+                else:
+                    lane = StraightLane(start, end, line_types=lines, speed_limit=30)
+                net.add_lane("0", "1", lane)
+            self.road = Road(network=net, np_random=self.np_random, record_history=False)
+
+    return TownHighwayEnv
+
+
+class Navigator:
+    """An IDM + MOBIL twin of the ego: the command it would take and the action it would apply."""
+
+    def __init__(self, env, target_speed: float, dt: float):
+        from highway_env.vehicle.behavior import IDMVehicle
+
+        ego = env.vehicle
+        self.env, self.dt = env, dt
+        self.twin = IDMVehicle(env.road, ego.position.copy(), ego.heading, ego.speed,
+                               target_lane_index=ego.lane_index, target_speed=target_speed)
+
+    def decide(self) -> tuple[int, np.ndarray]:
+        ego, twin, road = self.env.vehicle, self.twin, self.env.road
+        twin.position, twin.heading, twin.speed = ego.position.copy(), ego.heading, ego.speed
+        twin.on_state_update()
+        twin.timer += self.dt
+        i = road.vehicles.index(ego)
+        road.vehicles[i] = twin          # the twin sees the traffic as the ego would, not the ego itself
+        try:
+            twin.follow_road()
+            twin.change_lane_policy()
+            steering = twin.steering_control(twin.target_lane_index)
+            front, rear = road.neighbour_vehicles(twin, twin.lane_index)
+            acc = twin.acceleration(ego_vehicle=twin, front_vehicle=front, rear_vehicle=rear)
+        finally:
+            road.vehicles[i] = ego
+        d = twin.target_lane_index[2] - twin.lane_index[2]
+        command = KEEP if d == 0 else (LEFT if d < 0 else RIGHT)
+        action = np.clip([acc / ACC_RANGE, steering / STEER_RANGE], -1, 1).astype(np.float32)
+        return command, action
+
+
+class HighwayDriving(gym.Env):
+    """One NoCrash-style condition; observations ``{image (stack, W, H) uint8, speed (1,), command ()}``."""
+
+    def __init__(self, cfg: Any, condition: str = "tt", seed: int | None = None):
+        if len(condition) != 2 or set(condition) - {"t", "n"}:
+            raise ValueError(f"highway condition {condition!r}: two letters town+weather from t/n "
+                             "(tt, tn, nt, nn)")
+        self.cfg, self.condition = cfg, condition
+        town = cfg.train_town if condition[0] == "t" else cfg.new_town
+        self.weather = cfg.train_weather if condition[1] == "t" else cfg.new_weather
+        config = {
+            "observation": {"type": "GrayscaleObservation", "observation_shape": tuple(cfg.image),
+                            "stack_size": cfg.stack, "weights": list(self.weather.grey_weights),
+                            "scaling": cfg.scaling},
+            "action": {"type": "ContinuousAction"},
+            "lanes_count": town.lanes, "vehicles_count": cfg.vehicles, "vehicles_density": cfg.density,
+            "policy_frequency": cfg.policy_frequency, "simulation_frequency": cfg.simulation_frequency,
+            "duration": cfg.max_steps / cfg.policy_frequency + 1, "offroad_terminal": True,
+            "offscreen_rendering": True,
+            "town": {"lanes": town.lanes, "amplitude": town.amplitude, "wavelength": town.wavelength},
+        }
+        self._env = _road_env_class()(config=config, render_mode="rgb_array")
+        self.observation_space = gym.spaces.Dict({
+            "image": gym.spaces.Box(0, 255, (cfg.stack, *cfg.image), np.uint8),
+            "speed": gym.spaces.Box(-np.inf, np.inf, (1,), np.float32),
+            "command": gym.spaces.Discrete(3)})
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self._noise = np.random.default_rng(seed)
+        self.expert_action: np.ndarray | None = None
+
+    # ---------------------------------------------------------------- observation
+    def _look(self, frames: np.ndarray) -> np.ndarray:
+        w = self.weather
+        img = (frames.astype(np.float32) - 127.5) * w.contrast + 127.5 + w.brightness
+        if w.noise_std > 0:
+            img = img + self._noise.normal(0.0, w.noise_std, img.shape)
+        return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+    def _obs(self, frames: np.ndarray) -> dict:
+        command, self.expert_action = self._navigator.decide()
+        self._command = command
+        return {"image": self._look(frames), "speed": np.array([self._env.vehicle.speed], np.float32),
+                "command": np.int64(command)}
+
+    def _progress(self) -> float:
+        ego = self._env.vehicle
+        return float(ego.lane.local_coordinates(ego.position)[0]) - self._s0
+
+    # ---------------------------------------------------------------- gym API
+    def reset(self, *, seed: int | None = None, options=None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self._noise = np.random.default_rng(seed + 7_919)
+        frames, _ = self._env.reset(seed=seed)
+        ego = self._env.vehicle
+        self._s0 = float(ego.lane.local_coordinates(ego.position)[0])
+        self._navigator = Navigator(self._env, self.cfg.target_speed, 1.0 / self.cfg.policy_frequency)
+        self._t = 0
+        self._commands = np.zeros(3, int)
+        return self._obs(frames), {"condition": self.condition}
+
+    def step(self, action):
+        frames, reward, term, trunc, info = self._env.step(np.clip(np.asarray(action, np.float32), -1, 1))
+        self._t += 1
+        ego = self._env.vehicle
+        progress = self._progress()
+        collided, offroad = bool(ego.crashed), not ego.on_road
+        completed = progress >= self.cfg.route_length
+        terminated = collided or offroad or completed
+        truncated = not terminated and self._t >= self.cfg.max_steps
+        obs = self._obs(frames)
+        self._commands[self._command] += 1
+        info = {"success": completed and not (collided or offroad)}
+        if terminated or truncated:
+            info["episode_metrics"] = self._episode_metrics(progress, collided, offroad)
+        return obs, float(reward), terminated, truncated, info
+
+    def _episode_metrics(self, progress: float, collided: bool, offroad: bool) -> dict:
+        rc = float(np.clip(progress / self.cfg.route_length, 0.0, 1.0))
+        penalty = COLLISION_PENALTY ** int(collided) * OFFROAD_PENALTY ** int(offroad)
+        km = max(progress, 1.0) / 1000.0
+        return {"route_completion": 100.0 * rc, "driving_score": 100.0 * rc * penalty,
+                "collisions": int(collided), "offroad": int(offroad),
+                "infractions_per_km": (int(collided) + int(offroad)) / km, "km": progress / 1000.0,
+                "mean_speed": progress / max(self._t / self.cfg.policy_frequency, 1e-9),
+                "lane_changes_commanded": int(self._commands[LEFT] + self._commands[RIGHT])}
+
+    def render(self):
+        return self._env.render()
+
+
+class IdmExpert:
+    """The demonstrator: applies the navigator's own action (highway-env's IDM + MOBIL)."""
+
+    def __init__(self, env: HighwayDriving):
+        self.env = env
+
+    def act(self, obs: dict) -> np.ndarray:
+        return self.env.expert_action
+
+
+def measure_idm(env_cfg: Any, episodes: int, seed: int = 10_000) -> dict:
+    """The expert's own record on the demonstration condition (seeds disjoint from demos and evaluation)."""
+    env = HighwayDriving(env_cfg, env_cfg.demo_condition)
+    expert = IdmExpert(env)
+    rets, succ, ds = [], [], []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        total, done = 0.0, False
+        while not done:
+            obs, r, term, trunc, info = env.step(expert.act(obs))
+            total += r
+            done = term or trunc
+        rets.append(total)
+        succ.append(float(info["success"]))
+        ds.append(info["episode_metrics"]["driving_score"])
+    return {"expert_return_mean": float(np.mean(rets)), "expert_return_std": float(np.std(rets)),
+            "expert_success_rate": float(np.mean(succ)), "expert_driving_score": float(np.mean(ds)),
+            "expert_episodes": episodes}

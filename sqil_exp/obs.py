@@ -1,0 +1,56 @@
+"""Observations are one array (state vectors) or a dict of arrays (images, measurements, commands).
+
+These few helpers index, batch and convert either kind, so stages and objectives never ask which
+domain they serve.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, Iterator
+
+import numpy as np
+import torch
+
+Obs = Any   # np.ndarray | torch.Tensor | dict[str, np.ndarray | torch.Tensor]
+
+
+def apply(obs: Obs, fn: Callable) -> Obs:
+    return {k: fn(v) for k, v in obs.items()} if isinstance(obs, dict) else fn(obs)
+
+
+def take(obs: Obs, idx) -> Obs:
+    return apply(obs, lambda v: v[idx])
+
+
+def length(obs: Obs) -> int:
+    return len(next(iter(obs.values()))) if isinstance(obs, dict) else len(obs)
+
+
+def to_tensor(obs: Obs) -> Obs:
+    """NumPy to torch, keeping integer and uint8 (image) dtypes; float64 becomes float32."""
+    def conv(v):
+        t = torch.as_tensor(np.asarray(v))
+        return t.float() if t.dtype == torch.float64 else t
+    return apply(obs, conv)
+
+
+def batch_of_one(obs: Obs) -> Obs:
+    """One env observation as a batch of one tensor."""
+    return apply(to_tensor(obs), lambda v: v[None])
+
+
+def batches(obs: Obs, size: int) -> Iterator[tuple[slice, Obs]]:
+    n = length(obs)
+    for i in range(0, n, size):
+        sl = slice(i, min(i + size, n))
+        yield sl, to_tensor(take(obs, sl))
+
+
+def flatten_positions(obs: Obs) -> Obs:
+    """(B, K, ...) -> (B * K, ...): the K perturbed copies of each state as one batch."""
+    return apply(obs, lambda v: v.reshape(-1, *v.shape[2:]))
+
+
+@torch.no_grad()
+def batched_act(policy, obs: Obs, size: int = 512) -> torch.Tensor:
+    """The policy's actions on many states, in batches (image policies cannot take them all at once)."""
+    return torch.cat([policy.act(b) for _, b in batches(obs, size)])

@@ -1,0 +1,158 @@
+"""Driving on the real highway-env: the NoCrash-style conditions, the IDM expert, the CILRS policy,
+image saliency, and the whole chain at tiny budgets."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from sqil_exp import pipeline
+from sqil_exp.config import ConfigError, to_typed
+from sqil_exp.domains import make_env
+from sqil_exp.domains.highway import COLLISION_PENALTY, IdmExpert
+from sqil_exp.policies.cilrs import CilrsPolicy
+from sqil_exp.quant import fold_batchnorm_
+from sqil_exp.report import load_spec, write_report
+from sqil_exp.saliency import PatchPerturbation, position_scores
+
+from .conftest import compose_cfg
+
+ROOT = Path(__file__).resolve().parents[1]
+# a short route in light traffic: an episode is a few dozen steps
+SHORT = ["+experiment=highway_w4a4", "env.vehicles=8", "env.route_length=80", "env.max_steps=40"]
+
+
+def _cfg(*extra):
+    return to_typed(compose_cfg(SHORT + list(extra)))
+
+
+def _drive(env, seed):
+    obs, _ = env.reset(seed=seed)
+    expert, done, n = IdmExpert(env), False, 0
+    while not done:
+        obs, _, term, trunc, info = env.step(expert.act(obs))
+        done, n = term or trunc, n + 1
+    return obs, info, n
+
+
+def test_the_idm_expert_completes_a_route_and_the_episode_is_scored():
+    env = make_env(_cfg().env, condition="tt")
+    obs, info, n = _drive(env, seed=3)
+    assert obs["image"].shape == (4, 128, 64) and obs["image"].dtype == np.uint8 and obs["image"].std() > 5
+    assert obs["command"] in (0, 1, 2) and obs["speed"].shape == (1,)
+    m = info["episode_metrics"]
+    assert info["success"] and m["route_completion"] == 100.0 and m["driving_score"] == 100.0
+    assert m["collisions"] == 0 and m["offroad"] == 0 and m["km"] >= 0.08 and n < 40
+
+
+def test_the_driving_score_weighs_route_completion_by_the_infraction_penalty():
+    env = make_env(_cfg().env)
+    env.reset(seed=0)
+    m = env._episode_metrics(progress=40.0, collided=True, offroad=False)   # half the 80 m route, then a crash
+    assert m["route_completion"] == 50.0
+    assert m["driving_score"] == pytest.approx(50.0 * COLLISION_PENALTY)
+    assert m["infractions_per_km"] == pytest.approx(1 / 0.04)
+
+
+def test_new_town_is_another_road_and_new_weather_another_look():
+    cfg = _cfg().env
+    tt, nt, tn = (make_env(cfg, condition=c) for c in ("tt", "nt", "tn"))
+    assert len(tt._env.road.network.graph["0"]["1"]) == 4 and len(nt._env.road.network.graph["0"]["1"]) == 3
+    lane = nt._env.road.network.graph["0"]["1"][0]
+    assert np.ptp([lane.heading_at(s) for s in range(0, 400, 20)]) > 0.05      # the new road winds
+    a, _ = tt.reset(seed=5)
+    b, _ = tn.reset(seed=5)                    # same traffic, other weather: the image alone changes
+    assert a["speed"] == pytest.approx(b["speed"]) and not np.array_equal(a["image"], b["image"])
+    assert abs(float(a["image"].std()) - float(b["image"].std())) > 3
+
+
+def test_a_condition_outside_town_x_weather_is_refused_at_compose_time():
+    with pytest.raises(ConfigError, match="env.conditions"):
+        _cfg("env.conditions=[tt,xx]")
+
+
+def test_the_policy_acts_through_the_branch_its_command_names():
+    torch.manual_seed(0)
+    pi = CilrsPolicy(4, 2, [1, 1, 1, 1], 4, 16, 30.0, 0.05).eval()
+    obs = {"image": torch.randint(0, 255, (1, 4, 64, 32), dtype=torch.uint8), "speed": torch.tensor([[20.0]])}
+    acts = [pi.act({**obs, "command": torch.tensor([c])}) for c in range(3)]
+    j = pi.join(torch.cat([pi.encoder(obs["image"].float() / 255), pi.speed_in(obs["speed"] / 30)], -1))
+    for c in range(3):
+        torch.testing.assert_close(acts[c], pi.branches[c](j))
+    assert not torch.allclose(acts[0], acts[1])
+
+
+def test_folding_batchnorm_keeps_the_eval_mode_function():
+    torch.manual_seed(0)
+    pi = CilrsPolicy(4, 2, [1, 1, 1, 1], 4, 16, 30.0, 0.05)
+    obs = {"image": torch.randint(0, 255, (8, 4, 64, 32), dtype=torch.uint8), "speed": torch.rand(8, 1) * 30,
+           "command": torch.randint(0, 3, (8,))}
+    pi.train()(obs)                                  # move the BN running statistics off their init
+    before = pi.eval()(obs)
+    fold_batchnorm_(pi)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in pi.modules())
+    torch.testing.assert_close(pi(obs), before, rtol=1e-4, atol=1e-5)
+
+
+def test_patch_saliency_perturbs_one_patch_at_a_time_and_keeps_the_measurements():
+    pert = PatchPerturbation("mean", grid=4)
+    masks = pert.masks(10, 6)
+    assert torch.equal(masks.sum(0), torch.ones(10, 6, dtype=torch.long))        # the patches tile the image
+    obs = {"image": torch.randint(0, 255, (2, 3, 10, 6), dtype=torch.uint8), "speed": torch.rand(2, 1)}
+    out = pert(obs, torch.Generator().manual_seed(0))
+    assert out["image"].shape == (2, 16, 3, 10, 6) and torch.equal(out["speed"][:, 5], obs["speed"])
+    changed = (out["image"] != obs["image"][:, None]).any(2)                     # (B, K, H, W)
+    assert (changed & ~masks[None]).sum() == 0                                   # nothing outside patch k
+
+
+def test_a_policy_that_reads_only_one_patch_is_salient_only_there():
+    class OnePixel(torch.nn.Module):
+        def act(self, obs):
+            return obs["image"][:, :1, 0, 0].float()                                # reads patch 0 only
+    obs = {"image": torch.randint(0, 255, (3, 1, 16, 16), dtype=torch.uint8)}
+    s = position_scores(OnePixel().act, obs, PatchPerturbation("noise", 4, pixel_std=50.0),
+                        torch.Generator().manual_seed(0))
+    assert (s[:, 0] > 0).all() and (s[:, 1:] == 0).all()
+
+
+def test_tiny_highway_pipeline_reports_every_condition(tmp_path):
+    cfg = _cfg("method=sqil", f"cache_dir={tmp_path / 'cache'}", "env.conditions=[tt,nn]", "expert.eval_episodes=1",
+               "demos.episodes=2", "policy.blocks=[1,1,1,1]", "policy.width=4", "policy.hidden=16",
+               "trainer.fp.steps=20", "trainer.finetune.steps=10", "trainer.fp.batch_size=16",
+               "trainer.finetune.batch_size=16", "trainer.checkpoint_every=10", "trainer.progress_bar=false",
+               "quantizer.calib_samples=32", "eval.episodes=2", "eval.workers=1", "saliency.batch_states=4")
+    m = pipeline.run(cfg, tmp_path / "run")
+    assert m["computed"][:4] == ["expert", "demos", "fp", "saliency"]
+    for ev in ("evaluate", "evaluate_fp", "evaluate_quantize"):
+        for c in ("tt", "nn"):
+            assert m[f"{ev}.{c}.episodes"] == 2
+            assert 0.0 <= m[f"{ev}.{c}.success_rate"] <= 1.0 and 0 <= m[f"{ev}.{c}.driving_score_mean"] <= 100
+    assert m["expert.expert_success_rate"] == 1.0
+    rows = [json.loads(x) for x in (tmp_path / "run" / "stages" / "evaluate" / "episodes.jsonl").read_text().splitlines()]
+    assert {r["condition"] for r in rows} == {"tt", "nn"} and all("infractions_per_km" in r for r in rows)
+
+
+def _metrics(root: Path, method: str, seed: int, sr: dict):
+    d = root / "highway" / f"method={method},seed={seed}"
+    d.mkdir(parents=True)
+    m = {"task": "highway", "method": method, "seed": seed, "quantizer": "rtn_lsq", "weight_bits": 4, "act_bits": 4,
+         "expert.expert_success_rate": 1.0, "expert.expert_episodes": 10}
+    for c, v in sr.items():
+        m.update({f"evaluate.{c}.success_rate": v, f"evaluate.{c}.driving_score_mean": 100 * v,
+                  f"evaluate.{c}.episodes": 10})
+    (d / "metrics.json").write_text(json.dumps(m))
+
+
+def test_the_cilrs_report_has_success_and_driving_score_per_condition(tmp_path):
+    conds = ["tt", "tn", "nt", "nn"]
+    _metrics(tmp_path, "fp", 0, dict(zip(conds, [0.9, 0.8, 0.7, 0.6])))
+    _metrics(tmp_path, "fp", 1, dict(zip(conds, [0.7, 0.8, 0.7, 0.6])))
+    _metrics(tmp_path, "sqil", 0, dict(zip(conds, [0.5, 0.5, 0.5, 0.5])))
+    csv, md = write_report(load_spec(ROOT / "sweeps" / "cilrs_main.yaml"), tmp_path, tmp_path / "r", command="x")
+    text = md.read_text()
+    assert "tt SR" in text and "nn DS" in text and "80.0 ± 14.1" in text     # fp tt: mean and std over seeds
+    assert "Expert (IDM)" in text and "sqil (10 ep, 1 seeds)" in text
+    assert (tmp_path / "r" / "cilrs_main.png").stat().st_size > 1000
