@@ -68,17 +68,24 @@ def record(env, act, episodes: int, seed: int, obs_key: str = "state", progress:
     return out
 
 
-def write_hdf5(path: Path, episodes: list[Episode], env_args: dict) -> None:
+def write_hdf5(path: Path, episodes: list[Episode], env_args: dict, attrs: dict | None = None) -> None:
+    """``attrs``: more ``data`` attributes (LIBERO's ``problem_info`` JSON carries the instruction).
+
+    Images are chunked one frame a chunk, so training reads random frames without the whole file.
+    """
     tmp = path.with_suffix(".tmp")
     with h5py.File(tmp, "w") as f:
         data = f.create_group("data")
         data.attrs["total"] = sum(len(e) for e in episodes)
         data.attrs["env_args"] = json.dumps(env_args)
+        for k, v in (attrs or {}).items():
+            data.attrs[k] = v
         for i, ep in enumerate(episodes):
             g = data.create_group(f"demo_{i}")
             g.attrs["num_samples"] = len(ep)
             for k, v in ep.obs.items():
-                g.create_dataset(f"obs/{k}", data=v, compression="gzip", chunks=True)
+                g.create_dataset(f"obs/{k}", data=v, compression="gzip",
+                                 chunks=(1, *v.shape[1:]) if v.ndim >= 3 else True)
             g.create_dataset("actions", data=ep.actions)
             g.create_dataset("rewards", data=ep.rewards)
             dones = np.zeros(len(ep), np.uint8)
@@ -96,58 +103,145 @@ def _as_loaded(x: np.ndarray) -> np.ndarray:
     return x.astype(np.float32) if x.dtype.kind == "f" else x
 
 
-def load_demos(path: str | Path, obs_keys: list[str] | None = None) -> Demos:
-    """Every step of every demo in memory; ``obs_keys`` picks observation keys (default: all)."""
+INSTRUCTION_BYTES = 128   # an instruction travels with each step as UTF-8 bytes, zero-padded
+
+
+def encode_instruction(text: str) -> np.ndarray:
+    b = text.encode("utf-8")[:INSTRUCTION_BYTES]
+    return np.frombuffer(b.ljust(INSTRUCTION_BYTES, b"\0"), np.uint8).copy()
+
+
+def decode_instruction(row) -> str:
+    return bytes(np.asarray(row, np.uint8)).rstrip(b"\0").decode("utf-8", errors="replace")
+
+
+class DiskColumn:
+    """One observation key over many demos, left in its (chunked, compressed) HDF5 datasets.
+
+    Indexing reads just the rows asked for, so a suite's camera images never sit in memory whole.
+    """
+
+    def __init__(self, parts: list[tuple[str, str, int]], row_shape: tuple, dtype):
+        self.parts = parts                                   # (file, dataset path, rows)
+        self.offsets = np.cumsum([0] + [n for *_, n in parts])
+        self.shape, self.dtype, self.ndim = (int(self.offsets[-1]), *row_shape), np.dtype(dtype), 1 + len(row_shape)
+        self._open: dict[str, h5py.File] = {}
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getstate__(self):
+        return {**self.__dict__, "_open": {}}
+
+    def _dataset(self, j: int):
+        f, key, _ = self.parts[j]
+        if f not in self._open:
+            self._open[f] = h5py.File(f, "r")
+        return self._open[f][key]
+
+    def __getitem__(self, idx) -> np.ndarray:
+        if isinstance(idx, slice):
+            idx = np.arange(len(self))[idx]
+        idx = np.asarray(idx)
+        if idx.ndim == 0:
+            return self[idx[None]][0]
+        out = np.empty((len(idx), *self.shape[1:]), self.dtype)
+        part = np.searchsorted(self.offsets, idx, side="right") - 1
+        for j in np.unique(part):
+            sel = np.flatnonzero(part == j)
+            rows, inverse = np.unique(idx[sel] - self.offsets[j], return_inverse=True)
+            out[sel] = self._dataset(j)[rows][inverse]         # h5py reads increasing rows only
+        return out
+
+
+def demo_files(path: str | Path) -> list[Path]:
+    """One HDF5 file, or a folder of them (LIBERO ships one file per task)."""
     path = Path(path)
     if not path.exists():
-        raise DemoFileError(f"{path}: demo file not found (set demos.path to an existing HDF5 file, or null to record)")
-    try:
-        f = h5py.File(path, "r")
-    except OSError as e:
-        raise DemoFileError(f"{path}: not a readable HDF5 file ({e}); it may be truncated, re-record it") from e
-    with f:
-        if "data" not in f:
-            raise DemoFileError(f"{path}: no 'data' group (expected data/demo_i/{{obs,actions,rewards,dones}})")
-        names = _demo_names(f["data"])
-        if not names:
-            raise DemoFileError(f"{path}: 'data' holds no demo_i groups")
-        first = f["data"][names[0]]
-        keys = list(obs_keys) if obs_keys else sorted(first["obs"].keys()) if "obs" in first else []
-        if not keys:
-            raise DemoFileError(f"{path}:data/{names[0]}: no observations under 'obs/'")
-        obs: dict[str, list] = {k: [] for k in keys}
-        act, ep_idx, t_idx, rets = [], [], [], []
-        for i, name in enumerate(names):
-            g = f["data"][name]
-            where = f"{path}:data/{name}"
-            for k in ["actions", "rewards"] + [f"obs/{k}" for k in keys]:
-                if k not in g:
-                    raise DemoFileError(f"{where}: missing '{k}'")
-            try:
-                o = {k: g[f"obs/{k}"][()] for k in keys}
-                a, r = g["actions"][()], g["rewards"][()]
-            except OSError as e:
-                raise DemoFileError(f"{where}: unreadable data ({e}); the file is corrupt or truncated") from e
-            n = int(g.attrs.get("num_samples", len(a)))
-            lens = {k: len(v) for k, v in o.items()}
-            if not (set(lens.values()) == {n} and len(a) == len(r) == n):
-                raise DemoFileError(f"{where}: lengths differ (obs {lens}, actions {len(a)}, rewards {len(r)}, "
-                                    f"num_samples {n})")
-            if a.ndim != 2 or any(v.ndim < 1 for v in o.values()):
-                raise DemoFileError(f"{where}: actions must be (T, A) and obs (T, ...), got {a.shape} and "
-                                    f"{ {k: v.shape for k, v in o.items()} }")
-            if not (np.isfinite(a).all() and all(np.isfinite(v).all() for v in o.values())):
-                raise DemoFileError(f"{where}: non-finite values in obs or actions")
-            for k in keys:
-                obs[k].append(o[k])
-            act.append(a)
-            ep_idx.append(np.full(n, i))
-            t_idx.append(np.arange(n))
-            rets.append(float(r.sum()))
-        for k, xs in list(obs.items()) + [("actions", act)]:
-            if len({x.shape[1:] for x in xs}) != 1:
-                raise DemoFileError(f"{path}: demos disagree on the shape of '{k}': "
-                                    f"{sorted({str(x.shape[1:]) for x in xs})}")
+        raise DemoFileError(f"{path}: demo file not found (set demos.path to an existing HDF5 file or folder, "
+                            "or null to record)")
+    files = sorted(path.glob("*.hdf5")) if path.is_dir() else [path]
+    if not files:
+        raise DemoFileError(f"{path}: a folder with no *.hdf5 demo files")
+    return files
+
+
+def _instruction(f: h5py.File) -> str | None:
+    info = f["data"].attrs.get("problem_info")
+    if info is None:
+        return None
+    return json.loads(info).get("language_instruction")
+
+
+def load_demos(path: str | Path, obs_keys: list[str] | None = None, in_memory_bytes: int = 2 ** 30) -> Demos:
+    """Every step of every demo: ``obs_keys`` picks observation keys (default: all).
+
+    A key whose data exceed ``in_memory_bytes`` (camera images of a LIBERO suite) stays on disk as a
+    :class:`DiskColumn`; the rest is read into memory and checked. A file whose ``data`` carries
+    LIBERO's ``problem_info`` gets an ``instruction`` column (UTF-8 bytes per step).
+    """
+    obs: dict[str, list] = {}
+    disk: dict[str, list] = {}
+    act, ep_idx, t_idx, rets = [], [], [], []
+    keys: list[str] | None = None
+    for path in demo_files(path):
+        try:
+            f = h5py.File(path, "r")
+        except OSError as e:
+            raise DemoFileError(f"{path}: not a readable HDF5 file ({e}); it may be truncated, re-record it") from e
+        with f:
+            if "data" not in f:
+                raise DemoFileError(f"{path}: no 'data' group (expected data/demo_i/{{obs,actions,rewards,dones}})")
+            names = _demo_names(f["data"])
+            if not names:
+                raise DemoFileError(f"{path}: 'data' holds no demo_i groups")
+            text = _instruction(f)
+            first = f["data"][names[0]]
+            stored = sorted(first["obs"].keys()) if "obs" in first else []
+            if keys is None:
+                keys = list(obs_keys) if obs_keys else stored + (["instruction"] if text and "instruction" not in stored else [])
+                if not keys:
+                    raise DemoFileError(f"{path}:data/{names[0]}: no observations under 'obs/'")
+                total = sum(int(f["data"][n].attrs.get("num_samples", len(f["data"][n]["actions"]))) for n in names)
+                big = {k for k in keys if k in first["obs"]
+                       and total * int(np.prod(first["obs"][k].shape[1:])) * first["obs"][k].dtype.itemsize
+                       > in_memory_bytes}
+                obs.update({k: [] for k in keys if k not in big})
+                disk.update({k: [] for k in big})
+            for name in names:
+                g = f["data"][name]
+                where = f"{path}:data/{name}"
+                for k in ["actions", "rewards"] + [f"obs/{k}" for k in keys if not (k == "instruction" and text)]:
+                    if k not in g:
+                        raise DemoFileError(f"{where}: missing '{k}'")
+                try:
+                    a, r = g["actions"][()], g["rewards"][()]
+                    n = int(g.attrs.get("num_samples", len(a)))
+                    o = {k: (np.repeat(encode_instruction(text)[None], n, 0) if k == "instruction" and text
+                             else g[f"obs/{k}"][()]) for k in obs}
+                except OSError as e:
+                    raise DemoFileError(f"{where}: unreadable data ({e}); the file is corrupt or truncated") from e
+                lens = {k: len(v) for k, v in o.items()} | {k: len(g[f"obs/{k}"]) for k in disk}
+                if not (set(lens.values()) <= {n} and len(a) == len(r) == n):
+                    raise DemoFileError(f"{where}: lengths differ (obs {lens}, actions {len(a)}, rewards {len(r)}, "
+                                        f"num_samples {n})")
+                if a.ndim != 2 or any(v.ndim < 1 for v in o.values()):
+                    raise DemoFileError(f"{where}: actions must be (T, A) and obs (T, ...), got {a.shape} and "
+                                        f"{ {k: v.shape for k, v in o.items()} }")
+                if not (np.isfinite(a).all() and all(np.isfinite(v).all() for v in o.values())):
+                    raise DemoFileError(f"{where}: non-finite values in obs or actions")
+                for k in obs:
+                    obs[k].append(o[k])
+                for k in disk:
+                    disk[k].append((str(path), f"data/{name}/obs/{k}", n, g[f"obs/{k}"].shape[1:], g[f"obs/{k}"].dtype))
+                ep_idx.append(np.full(n, len(act)))
+                act.append(a)
+                t_idx.append(np.arange(n))
+                rets.append(float(r.sum()))
+    for k, xs in list(obs.items()) + [("actions", act)] + [(k, [np.empty((0, *p[3])) for p in v]) for k, v in disk.items()]:
+        if len({x.shape[1:] for x in xs}) != 1:
+            raise DemoFileError(f"{path}: demos disagree on the shape of '{k}': {sorted({str(x.shape[1:]) for x in xs})}")
     flat = {k: _as_loaded(np.concatenate(v)) for k, v in obs.items()}
+    flat.update({k: DiskColumn([p[:3] for p in v], tuple(v[0][3]), v[0][4]) for k, v in disk.items()})
     return Demos(flat["state"] if keys == ["state"] else flat, np.concatenate(act).astype(np.float32),
                  np.concatenate(ep_idx), np.concatenate(t_idx), np.asarray(rets))

@@ -1,11 +1,14 @@
 """The robomimic/LIBERO-style HDF5 layout, and clear errors for files that are wrong."""
 from __future__ import annotations
 
+import json
+import pickle
+
 import h5py
 import numpy as np
 import pytest
 
-from sqil_exp.demos import DemoFileError, Episode, load_demos, write_hdf5
+from sqil_exp.demos import DemoFileError, DiskColumn, Episode, decode_instruction, load_demos, write_hdf5
 
 
 def _episodes(n=3, T=7):
@@ -58,3 +61,34 @@ def test_missing_dataset_is_named(tmp_path):
         del f["data/demo_2/rewards"]
     with pytest.raises(DemoFileError, match="demo_2: missing 'rewards'"):
         load_demos(path)
+
+
+def _image_episodes(n, T, seed):
+    rng = np.random.default_rng(seed)
+    return [Episode({"agentview_rgb": rng.integers(0, 255, (T, 8, 8, 3), dtype=np.uint8),
+                     "ee_pos": rng.normal(size=(T, 3)).astype(np.float32)},
+                    rng.uniform(-1, 1, (T, 7)).astype(np.float32), np.zeros(T, np.float32)) for _ in range(n)]
+
+
+def test_a_folder_of_libero_task_files_is_one_suite_with_instructions(tmp_path):
+    """LIBERO ships one file per task with the instruction in data.attrs['problem_info']."""
+    for i, text in enumerate(["put the bowl on the plate", "open the top drawer"]):
+        write_hdf5(tmp_path / f"task{i}_demo.hdf5", _image_episodes(2, 5, i), {},
+                   {"problem_info": json.dumps({"language_instruction": text})})
+    d = load_demos(tmp_path)
+    assert len(d) == 20 and d.episode.max() == 3 and d.actions.shape == (20, 7)
+    assert decode_instruction(d.obs["instruction"][0]) == "put the bowl on the plate"
+    assert decode_instruction(d.obs["instruction"][-1]) == "open the top drawer"
+
+
+def test_images_beyond_the_memory_budget_stay_on_disk_and_read_the_same(tmp_path):
+    for i in range(2):
+        write_hdf5(tmp_path / f"t{i}.hdf5", _image_episodes(3, 6, i), {})
+    full = load_demos(tmp_path)
+    lazy = load_demos(tmp_path, in_memory_bytes=1000)
+    col = lazy.obs["agentview_rgb"]
+    assert isinstance(col, DiskColumn) and col.shape == (36, 8, 8, 3) and isinstance(lazy.obs["ee_pos"], np.ndarray)
+    idx = np.array([35, 0, 7, 7, 20, 3])                       # unsorted, repeated, across files
+    np.testing.assert_array_equal(col[idx], full.obs["agentview_rgb"][idx])
+    np.testing.assert_array_equal(col[2:5], full.obs["agentview_rgb"][2:5])
+    assert pickle.loads(pickle.dumps(col))[[1]].shape == (1, 8, 8, 3)
