@@ -18,10 +18,25 @@ from typing import Any, Callable
 
 DONE = "_done.json"
 
+# Field metadata for config fields added after stages were cached: such a field enters a stage key
+# only when set away from its default, so adding it leaves every existing key (and cache) valid.
+KEYED_IF_SET = {"keyed_if_set": True}
+# Field metadata for settings that cannot change a stage's result (e.g. how many videos to save).
+NOT_KEYED = {"keyed": False}
+
+
+def _keyed(f: dataclasses.Field, value: Any) -> bool:
+    if f.metadata.get("keyed") is False:
+        return False
+    if f.metadata.get("keyed_if_set"):
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        return value != default
+    return True
+
 
 def _plain(x: Any) -> Any:
     if dataclasses.is_dataclass(x):
-        return {k: _plain(v) for k, v in dataclasses.asdict(x).items()}
+        return {f.name: _plain(getattr(x, f.name)) for f in dataclasses.fields(x) if _keyed(f, getattr(x, f.name))}
     if isinstance(x, dict):
         return {str(k): _plain(v) for k, v in sorted(x.items())}
     if isinstance(x, (list, tuple)):

@@ -13,6 +13,8 @@ from typing import Any, List, Optional
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
+from .cache import KEYED_IF_SET, NOT_KEYED
+
 
 class ConfigError(ValueError):
     """A config value that cannot work; the message names the key and how to fix it."""
@@ -83,6 +85,26 @@ class HighwayEnvConfig:
             _require(getattr(self, t).lanes >= 2, f"{key}.{t}.lanes", "a town needs >= 2 lanes")
 
 
+LIBERO_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
+
+
+@dataclass
+class LiberoEnvConfig:
+    domain: str = "libero"
+    name: str = MISSING             # the suite's name in reports
+    suite: str = MISSING            # libero_spatial | libero_object | libero_goal | libero_10
+    tasks: List[int] = field(default_factory=lambda: list(range(10)))   # each task is one evaluation condition
+    image_size: int = 128
+    cameras: List[str] = field(default_factory=lambda: ["agentview", "robot0_eye_in_hand"])
+    max_steps: Optional[int] = None  # null: OpenVLA's budget (spatial 220, object 280, goal 300, long 520)
+    wait_steps: int = 10             # no-op steps after a reset, as OpenVLA's LIBERO evaluation
+
+    def check(self, key: str) -> None:
+        _require(self.suite in LIBERO_SUITES, f"{key}.suite", f"got {self.suite!r}; one of {', '.join(LIBERO_SUITES)}")
+        _require(len(self.tasks) >= 1 and min(self.tasks) >= 0, f"{key}.tasks", "needs task ids >= 0")
+        _require(len(self.cameras) >= 1, f"{key}.cameras", "needs at least one camera")
+
+
 # ---------------------------------------------------------------- experts
 @dataclass
 class SacExpertConfig:
@@ -114,12 +136,23 @@ class IdmExpertConfig:
         _require(self.eval_episodes >= 1, f"{key}.eval_episodes", "must be >= 1")
 
 
+@dataclass
+class ScriptedExpertConfig:
+    kind: str = "scripted"        # LIBERO: a scripted expert on privileged simulator state
+    eval_episodes: int = 2        # per task, the expert's own record (without cameras)
+
+    def check(self, key: str) -> None:
+        _require(self.eval_episodes >= 1, f"{key}.eval_episodes", "must be >= 1")
+
+
 # ---------------------------------------------------------------- demonstrations
 @dataclass
 class DemosConfig:
-    episodes: int = 10           # N expert episodes recorded
+    episodes: int = 10           # N expert episodes recorded (per task where a suite has tasks)
     seed: int = 1000             # env seeds seed, seed+1, ...: disjoint from evaluation seeds
-    path: Optional[str] = None   # an existing HDF5 file to use instead of recording
+    path: Optional[str] = None   # an existing HDF5 file (or a folder of LIBERO task files) instead of recording
+    max_attempts: int = field(default=3, metadata=KEYED_IF_SET)   # x episodes: expert tries for successful demos
+    workers: int = field(default=2, metadata=NOT_KEYED)           # parallel recording processes
 
     def check(self, key: str) -> None:
         _require(self.episodes >= 1, f"{key}.episodes", "must be >= 1 (N, the number of demo episodes)")
@@ -277,11 +310,18 @@ class EvalConfig:
     workers: int = 2
     episode_timeout: float = 600.0  # seconds; a hung episode counts as failed
     references: bool = True         # also evaluate the FP (and PTQ) policy this run starts from
+    brightness: float = field(default=1.0, metadata=KEYED_IF_SET)   # images at 100 / 80 / 60 % (LIBERO)
+    paraphrase: Optional[str] = field(default=None, metadata=KEYED_IF_SET)  # "pick up" -> grab | remove | lift
+    videos: int = field(default=0, metadata=NOT_KEYED)   # episodes per condition saved as mp4 (+ eval_info.json)
 
     def check(self, key: str) -> None:
         _require(self.episodes >= 1, f"{key}.episodes", "must be >= 1")
         _require(self.seeds >= 1, f"{key}.seeds", "must be >= 1")
         _require(self.workers >= 1, f"{key}.workers", "must be >= 1")
+        _require(0 < self.brightness <= 2, f"{key}.brightness", f"got {self.brightness}; a factor in (0, 2]")
+        _require(self.paraphrase in (None, "pick up", "grab", "remove", "lift"), f"{key}.paraphrase",
+                 f"got {self.paraphrase!r}; null, 'pick up', grab, remove or lift")
+        _require(self.videos >= 0, f"{key}.videos", "must be >= 0")
 
 
 # ---------------------------------------------------------------- top level
@@ -307,6 +347,8 @@ STAGES = ("expert", "demos", "fp", "saliency", "quantize", "finetune", "evaluate
 _SCHEMAS = {
     ("env", "dmc_schema"): DmcEnvConfig,
     ("env", "highway_schema"): HighwayEnvConfig,
+    ("env", "libero_schema"): LiberoEnvConfig,
+    ("expert", "scripted_schema"): ScriptedExpertConfig,
     ("expert", "idm_schema"): IdmExpertConfig,
     ("policy", "cilrs_schema"): CilrsPolicyConfig,
     ("expert", "sac_schema"): SacExpertConfig,

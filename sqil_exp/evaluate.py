@@ -19,18 +19,23 @@ from typing import Any
 
 import numpy as np
 
+from .domains import conditions
+
 _WORKER: dict[str, Any] = {}
 
 
-def rollout(policy, env, seed: int) -> dict:
+def rollout(policy, env, seed: int, options: dict | None = None, frames: list | None = None) -> dict:
+    """One episode; ``frames``, if given, collects ``env.render()`` of every step (for a video)."""
     import torch
 
     from .obs import batch_of_one
 
-    obs, _ = env.reset(seed=seed)
+    obs, _ = env.reset(seed=seed, options=options)
     total, steps, done, info = 0.0, 0, False, {}
     with torch.no_grad():
         while not done:
+            if frames is not None:
+                frames.append(env.render())
             action = policy.act(batch_of_one(obs))[0].numpy()
             obs, r, term, trunc, info = env.step(action)
             total += r
@@ -42,46 +47,59 @@ def rollout(policy, env, seed: int) -> dict:
     return out
 
 
-def conditions(env_cfg: Any) -> list:
-    """The evaluation conditions of a domain (``[None]``: the env as configured)."""
-    return list(getattr(env_cfg, "conditions", None) or [None])
-
-
-def _init_worker(policy_file: str, env_cfg: Any) -> None:
+def _init_worker(policy_file: str, env_cfg: Any, eval_cfg: Any) -> None:
     import torch
 
     torch.set_num_threads(1)
     _WORKER["policy"] = torch.load(policy_file, weights_only=False).eval()
-    _WORKER["env_cfg"], _WORKER["envs"] = env_cfg, {}
+    _WORKER["env_cfg"], _WORKER["eval_cfg"], _WORKER["envs"] = env_cfg, eval_cfg, {}
 
 
 def _env(condition):
     from .domains import make_env
 
     if condition not in _WORKER["envs"]:
-        _WORKER["envs"][condition] = make_env(_WORKER["env_cfg"], condition=condition)
+        _WORKER["envs"][condition] = make_env(_WORKER["env_cfg"], condition=condition, eval_cfg=_WORKER["eval_cfg"])
     return _WORKER["envs"][condition]
 
 
+def _save_video(frames: list, path: str, fps: int = 10) -> None:
+    import imageio.v2 as imageio
+
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    imageio.mimwrite(path, [np.asarray(f, np.uint8) for f in frames], fps=fps, macro_block_size=1)
+
+
 def _run_episode(job: dict) -> dict:
+    from .domains import reset_options
+
     t0 = time.time()
+    frames = [] if job.get("video") else None
     try:
-        res = rollout(_WORKER["policy"], _env(job.get("condition")), job["env_seed"])
+        res = rollout(_WORKER["policy"], _env(job.get("condition")), job["env_seed"],
+                      reset_options(_WORKER["env_cfg"], job), frames)
+        if frames:
+            _save_video(frames, job["video"])
         res["ok"] = True
     except Exception:  # a crashed episode is a failed episode, logged with its seed
         res = {"ok": False, "return": 0.0, "length": 0, "error": traceback.format_exc(limit=3)}
     return {**job, **res, "seconds": round(time.time() - t0, 3)}
 
 
-def episode_jobs(eval_cfg: Any, conds: list | None = None) -> list[dict]:
+def episode_jobs(eval_cfg: Any, conds: list | None = None, video_dir: Path | None = None) -> list[dict]:
     """The (condition, seed index, episode index, env seed) list: the same for every policy, so rows
-    are paired, and the same env seeds in every condition."""
+    are paired, and the same env seeds in every condition. The first ``eval.videos`` episodes of each
+    condition also save a video into ``video_dir``."""
     jobs = []
     for c in conds or [None]:
         for s in range(eval_cfg.seeds):
             for e in range(eval_cfg.episodes):
                 job = {"eval_seed": s, "episode": e, "env_seed": eval_cfg.seed + 1000 * s + e}
-                jobs.append(job if c is None else {"condition": c, **job})
+                if c is not None:
+                    job = {"condition": c, **job}
+                if video_dir is not None and s == 0 and e < eval_cfg.videos:
+                    job["video"] = str(video_dir / f"{'' if c is None else f'{c}_'}episode_{e}.mp4")
+                jobs.append(job)
     return jobs
 
 
@@ -95,7 +113,7 @@ def evaluate_policy(cfg: Any, policy_dir: Path, out: Path) -> dict:
     log = out / "episodes.jsonl"
     done = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
     seen = {_job_id(r) for r in done}
-    todo = [j for j in episode_jobs(cfg.eval, conditions(cfg.env)) if _job_id(j) not in seen]
+    todo = [j for j in episode_jobs(cfg.eval, conditions(cfg.env), out / "videos") if _job_id(j) not in seen]
     bar = tqdm(total=len(seen) + len(todo), initial=len(seen), desc=f"eval {cfg.env.name}", unit="ep")
     with log.open("a") as fh:
         while todo:   # a broken pool ends one pass; the next pass starts a fresh pool for the rest
@@ -108,14 +126,19 @@ def evaluate_policy(cfg: Any, policy_dir: Path, out: Path) -> dict:
                 bar.update(1)
             todo = [j for j in todo if _job_id(j) not in finished]
     bar.close()
-    return summarize(done)
+    summary = summarize(done)
+    videos = sorted(r["video"] for r in done if r.get("video") and r["ok"])
+    if videos:   # LeRobot's layout: per-episode results, the aggregate, and the videos beside them
+        (out / "eval_info.json").write_text(json.dumps({"per_episode": done, "aggregated": summary,
+                                                        "video_paths": videos}, indent=1))
+    return summary
 
 
 def _pool(cfg: Any, policy_dir: Path, n: int) -> ProcessPoolExecutor:
     if mp.get_start_method(allow_none=True) not in (None, "fork", "spawn", "forkserver"):
         mp.set_start_method("spawn", force=True)   # e.g. inside a joblib (loky) worker of a multirun
     return ProcessPoolExecutor(min(cfg.eval.workers, n), mp_context=mp.get_context("spawn"),
-                               initializer=_init_worker, initargs=(str(policy_dir / "policy.pt"), cfg.env))
+                               initializer=_init_worker, initargs=(str(policy_dir / "policy.pt"), cfg.env, cfg.eval))
 
 
 def _run_pool(cfg: Any, policy_dir: Path, jobs: list[dict]):

@@ -9,10 +9,8 @@ from __future__ import annotations
 import json
 import logging
 import os
-from dataclasses import asdict
 from pathlib import Path
 
-import numpy as np
 
 from .cache import Cache, Stage
 from .config import STAGES, Config
@@ -32,36 +30,40 @@ def expert(cache: Cache, cfg: Config) -> Stage:
 
 def demos(cache: Cache, cfg: Config, expert_stage: Stage | None) -> Stage:
     from . import demos as D
-    from .domains import load_expert, make_env
+    from .domains import record_demos
 
     if cfg.demos.path is not None:   # user-provided demonstrations: validate, then use them in place
         src = Path(cfg.demos.path).resolve()
         d = D.load_demos(src)
-        stat = src.stat()
+        files = D.demo_files(src)
+        name = "demos" if src.is_dir() else "demos.hdf5"
 
         def link(out: Path) -> dict:
-            (out / "demos.hdf5").unlink(missing_ok=True)
-            (out / "demos.hdf5").symlink_to(src)
+            (out / name).unlink(missing_ok=True)
+            (out / name).symlink_to(src)
             return {"episodes": int(d.episode.max() + 1), "steps": len(d), "source": str(src)}
 
-        return cache.run("demos", {"path": str(src), "size": stat.st_size, "mtime": stat.st_mtime}, (), link)
+        stamp = [(str(f), f.stat().st_size, f.stat().st_mtime) for f in files]
+        key = {"path": str(src), "size": stamp[0][1], "mtime": stamp[0][2]} if len(files) == 1 and not src.is_dir() \
+            else {"path": str(src), "files": stamp}
+        return cache.run("demos", key, (), link)
 
     def compute(out: Path) -> dict:
-        env = make_env(cfg.env, seed=None)
-        eps = D.record(env, load_expert(cfg, expert_stage.path, env), cfg.demos.episodes, cfg.demos.seed)
-        D.write_hdf5(out / "demos.hdf5", eps, {"env": asdict(cfg.env)})
-        rets = [float(e.rewards.sum()) for e in eps]
-        return {"episodes": len(eps), "steps": int(sum(len(e) for e in eps)),
-                "demo_return_mean": float(np.mean(rets)), "demo_return_std": float(np.std(rets))}
+        return record_demos(cfg, expert_stage.path, out)
 
     return cache.run("demos", {"demos": cfg.demos}, (expert_stage,), compute)
+
+
+def demo_source(stage: Stage) -> Path:
+    """A demos stage's data: one ``demos.hdf5``, or a ``demos/`` folder of task files (LIBERO)."""
+    return stage.path / "demos" if (stage.path / "demos").is_dir() else stage.path / "demos.hdf5"
 
 
 def fp_policy(cache: Cache, cfg: Config, demo_stage: Stage) -> Stage:
     from .training import train_fp
 
     def compute(out: Path) -> dict:
-        return train_fp(cfg, demo_stage.path / "demos.hdf5", out)
+        return train_fp(cfg, demo_source(demo_stage), out)
 
     return cache.run("fp", {"policy": cfg.policy, "train": cfg.trainer.fp, "seed": cfg.seed}, (demo_stage,), compute)
 
@@ -70,7 +72,7 @@ def saliency(cache: Cache, cfg: Config, demo_stage: Stage, fp_stage: Stage) -> S
     from .saliency import compute_sis_table
 
     def compute(out: Path) -> dict:
-        return compute_sis_table(cfg, demo_stage.path / "demos.hdf5", fp_stage.path, out)
+        return compute_sis_table(cfg, demo_source(demo_stage), fp_stage.path, out)
 
     return cache.run("saliency", {"saliency": cfg.saliency}, (demo_stage, fp_stage), compute)
 
@@ -79,7 +81,7 @@ def quantize(cache: Cache, cfg: Config, demo_stage: Stage, fp_stage: Stage) -> S
     from .training import ptq
 
     def compute(out: Path) -> dict:
-        return ptq(cfg, demo_stage.path / "demos.hdf5", fp_stage.path, out)
+        return ptq(cfg, demo_source(demo_stage), fp_stage.path, out)
 
     return cache.run("quantize", {"quantizer": cfg.quantizer}, (demo_stage, fp_stage), compute)
 
@@ -96,7 +98,7 @@ def finetune(cache: Cache, cfg: Config, demo_stage: Stage, fp_stage: Stage, ptq_
     inputs = (demo_stage, fp_stage, ptq_stage) + ((sis_stage,) if sis_stage else ())
 
     def compute(out: Path) -> dict:
-        return train_quantized(cfg, demo_stage.path / "demos.hdf5", fp_stage.path, ptq_stage.path,
+        return train_quantized(cfg, demo_source(demo_stage), fp_stage.path, ptq_stage.path,
                                sis_stage.path if sis_stage else None, out)
 
     return cache.run("finetune", {"objective": objective, "quantizer": cfg.quantizer,

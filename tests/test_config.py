@@ -22,7 +22,7 @@ def _options(group: str) -> list[str]:
 OPTIONS = [(g, o) for g in GROUPS for o in _options(g)]
 EXPERIMENTS = _options("experiment")
 # a domain's env options compose beside that domain's expert (the default expert is DMC's SAC)
-DOMAIN_CONTEXT = {"highway/": ["expert=idm", "policy=cilrs", "saliency=blur"]}
+DOMAIN_CONTEXT = {"highway/": ["expert=idm", "policy=cilrs", "saliency=blur"], "libero/": ["expert=scripted"]}
 
 
 @pytest.mark.parametrize("group,option", OPTIONS, ids=[f"{g}={o}" for g, o in OPTIONS])

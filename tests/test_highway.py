@@ -123,7 +123,8 @@ def test_tiny_highway_pipeline_reports_every_condition(tmp_path):
                "demos.episodes=2", "policy.blocks=[1,1,1,1]", "policy.width=4", "policy.hidden=16",
                "trainer.fp.steps=20", "trainer.finetune.steps=10", "trainer.fp.batch_size=16",
                "trainer.finetune.batch_size=16", "trainer.checkpoint_every=10", "trainer.progress_bar=false",
-               "quantizer.calib_samples=32", "eval.episodes=2", "eval.workers=1", "saliency.batch_states=4")
+               "quantizer.calib_samples=32", "eval.episodes=2", "eval.workers=1", "saliency.batch_states=4",
+               "eval.videos=1")
     m = pipeline.run(cfg, tmp_path / "run")
     assert m["computed"][:4] == ["expert", "demos", "fp", "saliency"]
     for ev in ("evaluate", "evaluate_fp", "evaluate_quantize"):
@@ -133,6 +134,10 @@ def test_tiny_highway_pipeline_reports_every_condition(tmp_path):
     assert m["expert.expert_success_rate"] == 1.0
     rows = [json.loads(x) for x in (tmp_path / "run" / "stages" / "evaluate" / "episodes.jsonl").read_text().splitlines()]
     assert {r["condition"] for r in rows} == {"tt", "nn"} and all("infractions_per_km" in r for r in rows)
+    ev = tmp_path / "run" / "stages" / "evaluate"
+    info = json.loads((ev / "eval_info.json").read_text())             # LeRobot-style, one video per condition
+    assert sorted(Path(v).name for v in info["video_paths"]) == ["nn_episode_0.mp4", "tt_episode_0.mp4"]
+    assert all(Path(v).stat().st_size > 1000 for v in info["video_paths"])
 
 
 def _metrics(root: Path, method: str, seed: int, sr: dict):

@@ -36,8 +36,10 @@ def test_every_env_is_a_real_simulator_that_steps(option):
     obs, _ = env.reset(seed=0)
     obs2, r, term, trunc, _ = env.step(env.action_space.sample())
     assert env.observation_space.contains(obs) and env.observation_space.contains(obs2) and np.isfinite(r)
-    first, second = (o["image"] if isinstance(o, dict) else o for o in (obs, obs2))
-    assert not np.allclose(first, second)
+    if isinstance(obs, dict):
+        assert any(not np.allclose(obs[k], obs2[k]) for k in obs)
+    else:
+        assert not np.allclose(obs, obs2)
 
 
 @pytest.mark.parametrize("option", _options("policy"))

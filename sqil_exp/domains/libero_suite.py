@@ -1,0 +1,156 @@
+"""A LIBERO suite as the pipeline sees it: one evaluation condition per task, demonstrations from the
+scripted expert in LIBERO's own HDF5 layout (one file per task, the instruction in
+``data.attrs['problem_info']``), and the instruction carried with every observation.
+
+Evaluation follows OpenVLA's LIBERO protocol: episode i of a task starts from the suite's fixed
+initial state i, after 10 no-op steps, with the suite's step budget; success is the env's done flag.
+Demonstrations come from randomised resets (never the evaluation states); only successful
+episodes are kept, as in OpenVLA's LIBERO data.
+"""
+from __future__ import annotations
+
+import json
+import re
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..demos import Episode, encode_instruction, write_hdf5
+
+STATE_KEYS = ("ee_pos", "ee_ori", "gripper_states", "joint_states")
+
+
+def paraphrase(text: str, verb: str | None) -> str:
+    """The paper's instruction generalization: the leading "pick up" becomes grab / remove / lift."""
+    if verb is None:
+        return text
+    return re.sub(r"^pick up\b", verb, text)
+
+
+class LiberoTask:
+    """One task of a suite; observations gain ``instruction`` (UTF-8 bytes of the task's instruction)."""
+
+    def __init__(self, env_cfg: Any, task_id: int, render: bool = True, brightness: float = 1.0,
+                 verb: str | None = None):
+        from .libero import LiberoEnv
+
+        self.env = LiberoEnv(env_cfg.suite, int(task_id), env_cfg.image_size, tuple(env_cfg.cameras),
+                             env_cfg.max_steps, env_cfg.wait_steps, render=render, brightness=brightness)
+        self.instruction = paraphrase(self.env.instruction, verb)
+        self._text = encode_instruction(self.instruction)
+        import gymnasium as gym
+
+        from ..demos import INSTRUCTION_BYTES
+
+        self.observation_space = gym.spaces.Dict({**self.env.observation_space.spaces,
+                                                  "instruction": gym.spaces.Box(0, 255, (INSTRUCTION_BYTES,), np.uint8)})
+        self.action_space = self.env.action_space
+
+    def _obs(self, obs: dict) -> dict:
+        return {**obs, "instruction": self._text}
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        return self._obs(obs), info
+
+    def step(self, action):
+        obs, r, term, trunc, info = self.env.step(action)
+        return self._obs(obs), r, term, trunc, info
+
+    def render(self):
+        return self.env.render()
+
+    def close(self):
+        self.env.close()
+
+
+def task_file_name(env_cfg: Any, task_id: int) -> str:
+    from .libero import task_names
+
+    return f"{task_names(env_cfg.suite)[task_id]}_demo.hdf5"
+
+
+def _record_task(job: dict) -> dict:
+    """The successful demos of one task, written to ``job['file']`` (skipped if already there)."""
+    import torch
+
+    from .libero_expert import ScriptedExpert
+
+    torch.set_num_threads(1)
+    out = Path(job["file"])
+    if out.exists():
+        return json.loads(out.with_suffix(".json").read_text())
+    task = LiberoTask(job["env_cfg"], job["task"], render=True)
+    expert = ScriptedExpert(task.env)
+    eps, tried = [], 0
+    keys = [task.env.image_key(c) for c in job["env_cfg"].cameras] + list(STATE_KEYS)
+    while len(eps) < job["episodes"] and tried < job["episodes"] * job["max_attempts"]:
+        obs, _ = task.reset(seed=job["seed"] + tried)
+        tried += 1
+        expert.reset()
+        o, a, done, info = [], [], False, {}
+        while not done:
+            action = np.asarray(expert.act(obs), np.float32)
+            o.append({k: obs[k] for k in keys})
+            a.append(action)
+            obs, _, term, trunc, info = task.step(action)
+            done = term or trunc
+        if info.get("success"):
+            rewards = np.zeros(len(a), np.float32)
+            rewards[-1] = 1.0
+            eps.append(Episode({k: np.stack([x[k] for x in o]) for k in keys}, np.stack(a), rewards))
+    if not eps:
+        raise RuntimeError(f"{job['env_cfg'].suite} task {job['task']} ({task.instruction!r}): the scripted "
+                           f"expert succeeded in none of {tried} attempts; drop the task from env.tasks")
+    problem = {"problem_name": task.env.task.problem, "domain_name": "robosuite",
+               "language_instruction": task.env.instruction}
+    write_hdf5(out, eps, {"suite": job["env_cfg"].suite, "task": job["task"]},
+               {"problem_info": json.dumps(problem), "bddl_file_name": task.env.bddl_file})
+    meta = {"task": job["task"], "instruction": task.env.instruction, "demos": len(eps), "attempts": tried,
+            "steps": int(sum(len(e) for e in eps))}
+    out.with_suffix(".json").write_text(json.dumps(meta))
+    task.close()
+    return meta
+
+
+def record_suite(cfg: Any, out_dir: Path) -> dict:
+    """``demos.episodes`` successful demos per task into ``out_dir`` (a folder of task files), in parallel."""
+    import multiprocessing as mp
+
+    from tqdm.auto import tqdm
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    jobs = [{"env_cfg": cfg.env, "task": t, "episodes": cfg.demos.episodes, "max_attempts": cfg.demos.max_attempts,
+             "seed": cfg.demos.seed + 10_000 * t, "file": str(out_dir / task_file_name(cfg.env, t))}
+            for t in cfg.env.tasks]
+    metas = []
+    with ProcessPoolExecutor(min(cfg.demos.workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
+        for meta in tqdm(pool.map(_record_task, jobs), total=len(jobs), desc="demos (tasks)", unit="task"):
+            metas.append(meta)
+    return {"tasks": len(metas), "episodes": sum(m["demos"] for m in metas),
+            "steps": sum(m["steps"] for m in metas), "attempts": sum(m["attempts"] for m in metas),
+            "per_task": {str(m["task"]): m["demos"] for m in metas}}
+
+
+def measure_expert(env_cfg: Any, episodes: int, seed: int = 50_000) -> dict:
+    """The scripted expert's success per task, without cameras (seeds disjoint from demos and evaluation)."""
+    from .libero_expert import ScriptedExpert
+
+    per_task = {}
+    for t in env_cfg.tasks:
+        task = LiberoTask(env_cfg, t, render=False)
+        expert, wins = ScriptedExpert(task.env), 0
+        for i in range(episodes):
+            obs, _ = task.reset(seed=seed + 1000 * t + i)
+            expert.reset()
+            done, info = False, {}
+            while not done:
+                obs, _, term, trunc, info = task.step(expert.act(obs))
+                done = term or trunc
+            wins += bool(info.get("success"))
+        per_task[str(t)] = wins / episodes
+        task.close()
+    return {"expert_success_rate": float(np.mean(list(per_task.values()))), "expert_episodes": episodes * len(per_task),
+            "expert_success_per_task": per_task}
