@@ -153,9 +153,15 @@ class DemosConfig:
     path: Optional[str] = None   # an existing HDF5 file (or a folder of LIBERO task files) instead of recording
     max_attempts: int = field(default=3, metadata=KEYED_IF_SET)   # x episodes: expert tries for successful demos
     workers: int = field(default=2, metadata=NOT_KEYED)           # parallel recording processes
+    # noise injection (DART / CIL): the executed action is the expert's plus Ornstein-Uhlenbeck noise of this
+    # std per action dimension, the recorded one the expert's own, so the demos show recoveries from drift
+    action_noise: List[float] = field(default_factory=list, metadata=KEYED_IF_SET)
+    noise_correlation: float = field(default=0.8, metadata=KEYED_IF_SET)   # OU: x' = c x + sqrt(1 - c^2) sigma e
 
     def check(self, key: str) -> None:
         _require(self.episodes >= 1, f"{key}.episodes", "must be >= 1 (N, the number of demo episodes)")
+        _require(all(x >= 0 for x in self.action_noise) and 0 <= self.noise_correlation < 1, key,
+                 "action_noise stds >= 0 and noise_correlation in [0, 1)")
 
 
 # ---------------------------------------------------------------- policies
@@ -204,6 +210,14 @@ class QuantizerConfig:
     quantize_last: bool = True
     step_init: str = "ptq"         # LSQ steps start from the PTQ scales (ptq) or LSQ's 2 mean|x|/sqrt(Qp)
     learn_steps: bool = True
+    # weight-only PTQ of the VLA (name: awq | quarot) and its QLoRA fine-tuning
+    group_size: int = field(default=128, metadata=KEYED_IF_SET)      # weights per scale; -1: one per output channel
+    parts: str = field(default="decoder", metadata=KEYED_IF_SET)     # decoder | vision | both
+    clip_search: bool = field(default=False, metadata=KEYED_IF_SET)  # AWQ's clipping search
+    alpha_grid: int = field(default=20, metadata=KEYED_IF_SET)       # AWQ's scale-search grid
+    rotation_seed: int = field(default=0, metadata=KEYED_IF_SET)     # QuaRot's random Hadamard signs
+    lora_rank: int = field(default=32, metadata=KEYED_IF_SET)        # QLoRA adapters on the frozen base
+    lora_alpha: float = field(default=16.0, metadata=KEYED_IF_SET)
 
     def check(self, key: str) -> None:
         _require(2 <= self.weight_bits <= 16, f"{key}.weight_bits",
@@ -216,6 +230,11 @@ class QuantizerConfig:
         _require(0 < self.act_percentile <= 100, f"{key}.act_percentile", "must lie in (0, 100]")
         _require(self.step_init in ("ptq", "lsq"), f"{key}.step_init", "ptq | lsq")
         _require(self.calib_samples >= 1, f"{key}.calib_samples", "must be >= 1")
+        _require(self.name in ("rtn_lsq", "awq", "quarot"), f"{key}.name",
+                 f"got {self.name!r}; rtn_lsq (MLP/CNN: RTN PTQ, LSQ fine-tuning) | awq | quarot (VLA, weight-only)")
+        _require(self.parts in ("decoder", "vision", "both"), f"{key}.parts", "decoder | vision | both")
+        _require(self.group_size == -1 or self.group_size >= 8, f"{key}.group_size", "-1 (per channel) or >= 8")
+        _require(self.lora_rank >= 1 and self.alpha_grid >= 2, key, "lora_rank >= 1 and alpha_grid >= 2")
 
 
 # ---------------------------------------------------------------- method (objective)

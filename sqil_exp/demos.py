@@ -47,20 +47,41 @@ class Demos:
         return len(self.actions)
 
 
-def record(env, act, episodes: int, seed: int, obs_key: str = "state", progress: bool = True) -> list[Episode]:
-    """Roll out ``act(obs) -> action`` for ``episodes`` episodes from env seeds seed, seed+1, ..."""
+class OuNoise:
+    """Ornstein-Uhlenbeck noise with stationary std ``sigma`` per dimension and step correlation ``c``."""
+
+    def __init__(self, sigma, c: float, seed: int):
+        self.sigma, self.c = np.asarray(sigma, np.float32), c
+        self.rng = np.random.default_rng(seed)
+        self.x = self.rng.normal(size=self.sigma.shape).astype(np.float32) * self.sigma
+
+    def __call__(self) -> np.ndarray:
+        e = self.rng.normal(size=self.sigma.shape).astype(np.float32)
+        self.x = self.c * self.x + np.sqrt(1 - self.c ** 2) * self.sigma * e
+        return self.x
+
+
+def record(env, act, episodes: int, seed: int, obs_key: str = "state", progress: bool = True,
+           noise: list[float] | None = None, noise_correlation: float = 0.8) -> list[Episode]:
+    """Roll out ``act(obs) -> action`` for ``episodes`` episodes from env seeds seed, seed+1, ...
+
+    With ``noise``, the env executes the expert's action plus OU noise and the demo records the
+    expert's action: the states drift off the expert's path and the labels say how to recover.
+    """
     from tqdm.auto import tqdm
 
     out = []
     for i in tqdm(range(episodes), desc="demos", unit="ep", disable=not progress):
         obs, _ = env.reset(seed=seed + i)
+        ou = OuNoise(noise, noise_correlation, seed + i) if noise else None
         o, a, r = [], [], []
         done = False
         while not done:
             action = np.asarray(act(obs), np.float32)
             o.append(obs)
             a.append(action)
-            obs, rew, term, trunc, _ = env.step(action)
+            executed = action if ou is None else np.clip(action + ou(), env.action_space.low, env.action_space.high)
+            obs, rew, term, trunc, _ = env.step(executed)
             r.append(rew)
             done = term or trunc
         stacked = {k: np.stack([x[k] for x in o]) for k in o[0]} if isinstance(o[0], dict) else {obs_key: np.stack(o)}

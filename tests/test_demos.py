@@ -4,11 +4,12 @@ from __future__ import annotations
 import json
 import pickle
 
+import gymnasium as gym
 import h5py
 import numpy as np
 import pytest
 
-from sqil_exp.demos import DemoFileError, DiskColumn, Episode, decode_instruction, load_demos, write_hdf5
+from sqil_exp.demos import DemoFileError, DiskColumn, Episode, decode_instruction, load_demos, record, write_hdf5
 
 
 def _episodes(n=3, T=7):
@@ -92,3 +93,23 @@ def test_images_beyond_the_memory_budget_stay_on_disk_and_read_the_same(tmp_path
     np.testing.assert_array_equal(col[idx], full.obs["agentview_rgb"][idx])
     np.testing.assert_array_equal(col[2:5], full.obs["agentview_rgb"][2:5])
     assert pickle.loads(pickle.dumps(col))[[1]].shape == (1, 8, 8, 3)
+
+
+def test_noise_injection_executes_a_perturbed_action_but_records_the_experts():
+    class Line(gym.Env):     # x' = x + a: the state shows what was executed
+        action_space = gym.spaces.Box(-1, 1, (1,), np.float32)
+
+        def reset(self, seed=None, options=None):
+            self.x, self.t = np.zeros(1, np.float32), 0
+            return self.x.copy(), {}
+
+        def step(self, a):
+            self.x, self.t = self.x + a, self.t + 1
+            return self.x.copy(), 0.0, False, self.t >= 50, {}
+
+    clean = record(Line(), lambda o: np.zeros(1), 1, seed=0, progress=False)[0]
+    noisy = record(Line(), lambda o: np.zeros(1), 1, seed=0, progress=False, noise=[0.1])[0]
+    assert np.all(clean.actions == 0) and np.all(noisy.actions == 0)           # labels: the expert's own
+    steps = np.diff(noisy.obs["state"][:, 0])
+    assert np.all(clean.obs["state"] == 0) and 0.03 < steps.std() < 0.3        # states: perturbed
+    assert np.corrcoef(steps[:-1], steps[1:])[0, 1] > 0.3                      # correlated in time (OU)

@@ -12,6 +12,7 @@ defaults:
 
 demos:
   episodes: 80       # CILRS's 80 demonstration episodes
+  action_noise: [0.1, 0.05]   # noise injection as in CIL's data (acceleration, steering): recoveries from drift
 quantizer:
   calib_samples: 512
 eval:

@@ -77,7 +77,8 @@ def record_demos(cfg: Any, expert_path: Path, out: Path) -> dict:
         from .libero_suite import record_suite
         return record_suite(cfg, out / "demos")
     env = make_env(cfg.env, seed=None)
-    eps = D.record(env, load_expert(cfg, expert_path, env), cfg.demos.episodes, cfg.demos.seed)
+    eps = D.record(env, load_expert(cfg, expert_path, env), cfg.demos.episodes, cfg.demos.seed,
+                   noise=list(cfg.demos.action_noise) or None, noise_correlation=cfg.demos.noise_correlation)
     D.write_hdf5(out / "demos.hdf5", eps, {"env": asdict(cfg.env)})
     rets = [float(e.rewards.sum()) for e in eps]
     return {"episodes": len(eps), "steps": int(sum(len(e) for e in eps)),
