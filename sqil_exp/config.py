@@ -196,6 +196,19 @@ class CilrsPolicyConfig:
         _require(self.width >= 4 and self.hidden >= 8, key, "width >= 4 and hidden >= 8")
 
 
+@dataclass
+class VlaPolicyConfig:
+    kind: str = "vla"
+    size: str = "default"         # tiny | small (= default) | base | base_p16 | deploy (policies/vla.py SIZES)
+    cameras: List[str] = field(default_factory=lambda: ["agentview_rgb", "eye_in_hand_rgb"])
+    max_instr_len: int = 24
+
+    def check(self, key: str) -> None:
+        from .policies.vla import SIZES   # noqa: PLC0415 (torch-free module import is cheap)
+        _require(self.size in SIZES, f"{key}.size", f"got {self.size!r}; one of {', '.join(SIZES)}")
+        _require(len(self.cameras) >= 1, f"{key}.cameras", "needs at least one camera key")
+
+
 # ---------------------------------------------------------------- quantizer
 @dataclass
 class QuantizerConfig:
@@ -370,6 +383,7 @@ _SCHEMAS = {
     ("expert", "scripted_schema"): ScriptedExpertConfig,
     ("expert", "idm_schema"): IdmExpertConfig,
     ("policy", "cilrs_schema"): CilrsPolicyConfig,
+    ("policy", "vla_schema"): VlaPolicyConfig,
     ("expert", "sac_schema"): SacExpertConfig,
     ("policy", "mlp_schema"): MlpPolicyConfig,
     ("demos", "schema"): DemosConfig,

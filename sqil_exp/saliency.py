@@ -75,10 +75,10 @@ class PatchPerturbation:
     """
 
     def __init__(self, kind: str, grid: int, key: str = "image", blur_sigma: float = 3.0,
-                 noise_scale: float = 1.0, pixel_std: float = 1.0):
+                 noise_scale: float = 1.0, pixel_std: float = 1.0, channels_last: bool = False):
         if kind not in ("blur", "mean", "noise"):
             raise ValueError(f"saliency.perturbation: {kind!r} is not an image perturbation (blur | mean | noise)")
-        self.kind, self.grid, self.key = kind, grid, key
+        self.kind, self.grid, self.key, self.channels_last = kind, grid, key, channels_last
         self.blur_sigma, self.sigma = blur_sigma, noise_scale * pixel_std
 
     def positions(self, obs_shape) -> int:
@@ -96,6 +96,8 @@ class PatchPerturbation:
 
     def __call__(self, obs: dict, gen: torch.Generator) -> dict:
         img = obs[self.key]
+        if self.channels_last:    # camera images (B, H, W, 3), as LIBERO stores them
+            img = img.permute(0, 3, 1, 2)
         x = img.float()
         b, _, h, w = x.shape
         if self.kind == "blur":
@@ -110,14 +112,17 @@ class PatchPerturbation:
             out = out.round().clamp(0, 255).to(torch.uint8)
         k = m.shape[1]
         pert = {key: v[:, None].expand(v.shape[0], k, *v.shape[1:]) for key, v in obs.items() if key != self.key}
-        pert[self.key] = out
+        pert[self.key] = out.permute(0, 1, 3, 4, 2) if self.channels_last else out
         return pert
 
 
 def make_perturbation(cfg: Any, obs: Any) -> Perturbation:
-    if isinstance(obs, dict) and "image" in obs:
-        return PatchPerturbation(cfg.perturbation, cfg.grid, "image", cfg.blur_sigma, cfg.noise_scale,
-                                 float(obs["image"][:4096].std()))
+    """Patches of the image (``image``, or the first camera ``*_rgb``, the agent view) or state dimensions."""
+    cams = sorted(k for k in obs if k.endswith("_rgb")) if isinstance(obs, dict) else []
+    if isinstance(obs, dict) and ("image" in obs or cams):
+        key = "image" if "image" in obs else cams[0]
+        return PatchPerturbation(cfg.perturbation, cfg.grid, key, cfg.blur_sigma, cfg.noise_scale,
+                                 float(np.asarray(obs[key][:256]).std()), channels_last=key != "image")
     if not isinstance(obs, dict) and obs.ndim == 2:
         return DimensionNoise(cfg.perturbation, torch.as_tensor(obs.std(0)).clamp_min(1e-6), cfg.noise_scale)
     shape = {k: v.shape[1:] for k, v in obs.items()} if isinstance(obs, dict) else obs.shape[1:]

@@ -8,6 +8,7 @@ only, SIS weights. SQIL (Eq. 7): both. LPPD: distillation only, uniform weights.
 from __future__ import annotations
 
 import copy
+import json
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +22,11 @@ from torch.utils.data import DataLoader, Dataset, RandomSampler
 
 from .demos import load_demos
 from .obs import batched_act, length, take, to_tensor
+
+
+def forward(policy: nn.Module, obs, action: torch.Tensor) -> torch.Tensor:
+    """The policy's distribution parameters; a token policy (the VLA) is teacher-forced on the demo action."""
+    return policy(obs, action) if getattr(policy, "teacher_forced", False) else policy(obs)
 
 
 @dataclass(frozen=True)
@@ -40,7 +46,7 @@ class ImitationModule(L.LightningModule):
         self.teacher = teacher.eval().requires_grad_(False) if teacher is not None else None
 
     def loss(self, obs: torch.Tensor, action: torch.Tensor, weight: torch.Tensor) -> dict[str, torch.Tensor]:
-        out = self.student(obs)
+        out = forward(self.student, obs, action)
         head = self.student.head
         terms: dict[str, torch.Tensor] = {}
         loss = out.new_zeros(())
@@ -52,7 +58,7 @@ class ImitationModule(L.LightningModule):
                 loss = loss + self.objective.bc_weight * terms["aux"]
         if self.objective.distill_weight > 0:
             with torch.no_grad():
-                target = self.teacher(obs)
+                target = forward(self.teacher, obs, action)
             terms["distill"] = (weight * head.distance(out, target, self.objective.distance)).mean()
             loss = loss + self.objective.distill_weight * terms["distill"]
         terms["loss"] = loss
@@ -131,6 +137,10 @@ def train_fp(cfg: Any, demo_file: Path, out: Path) -> dict:
     policy = make_policy(cfg.policy, shape, d.actions.shape[-1])
     if hasattr(policy, "set_normalizer"):
         policy.set_normalizer(torch.as_tensor(d.obs), cfg.policy.obs_std_min)
+    if hasattr(policy, "set_tokenizers"):   # the VLA: action quantiles and the suite's instruction vocabulary
+        from .demos import decode_instruction
+        rows = np.unique(np.asarray(d.obs["instruction"]), axis=0)
+        policy.set_tokenizers(d.actions, [decode_instruction(r) for r in rows])
     module = ImitationModule(policy, Objective(bc_weight=1.0), cfg.trainer.fp.lr, cfg.trainer.fp.weight_decay)
     meta = fit(module, _loader(d.obs, d.actions, np.ones(len(d), np.float32), cfg.trainer.fp, cfg.seed),
                cfg, cfg.trainer.fp, out, "fp")
@@ -140,10 +150,13 @@ def train_fp(cfg: Any, demo_file: Path, out: Path) -> dict:
 
 
 @torch.no_grad()
-def action_mse(policy: nn.Module, d, reference: nn.Module | None = None) -> float:
-    """Mean squared action error on the demo states (against the demo actions, or a reference policy)."""
-    target = torch.as_tensor(d.actions) if reference is None else batched_act(reference, d.obs)
-    return float((batched_act(policy, d.obs) - target).pow(2).mean())
+def action_mse(policy: nn.Module, d, reference: nn.Module | None = None, max_states: int = 4096) -> float:
+    """Mean squared action error on (at most ``max_states`` evenly spaced) demo states, against the
+    demo actions or a reference policy."""
+    idx = np.unique(np.linspace(0, len(d) - 1, min(len(d), max_states)).round().astype(int))
+    obs = take(d.obs, idx)
+    target = torch.as_tensor(d.actions[idx]) if reference is None else batched_act(reference, obs, 64)
+    return float((batched_act(policy, obs, 64) - target).pow(2).mean())
 
 
 def ptq(cfg: Any, demo_file: Path, fp_dir: Path, out: Path) -> dict:
@@ -156,10 +169,23 @@ def ptq(cfg: Any, demo_file: Path, fp_dir: Path, out: Path) -> dict:
     d = load_demos(demo_file)
     fp = torch.load(fp_dir / "policy.pt", weights_only=False).eval()
     policy = copy.deepcopy(fp)
+    q = cfg.quantizer
     rng = np.random.default_rng(cfg.seed)
-    calib = take(d.obs, np.sort(rng.choice(len(d), min(cfg.quantizer.calib_samples, len(d)), replace=False)))
-    quantize_(fold_batchnorm_(policy), cfg.quantizer, to_tensor(calib))
+    idx = np.sort(rng.choice(len(d), min(q.calib_samples, len(d)), replace=False))
+    calib = to_tensor(take(d.obs, idx))
+    extra: dict = {}
+    if q.name == "rtn_lsq":
+        quantize_(fold_batchnorm_(policy), q, calib)
+    elif q.name == "awq":     # weight-only, activation-aware scales folded into the preceding norms / linears
+        from .quant.awq import awq_quantize_
+        awq_quantize_(policy, (calib, torch.as_tensor(d.actions[idx])), q.weight_bits, q.group_size, q.parts,
+                      clip=q.clip_search, n_grid=q.alpha_grid, report=extra)
+    elif q.name == "quarot":  # weight-only, Hadamard-rotated residual stream, then RTN
+        from .quant.quarot import quarot_quantize_
+        quarot_quantize_(policy, q.weight_bits, q.group_size, q.parts, seed=q.rotation_seed)
     torch.save(policy, out / "policy.pt")
+    if extra:   # AWQ: the chosen alpha and block-output MSE of every scaled layer group
+        (out / "awq_search.json").write_text(json.dumps(extra, indent=1, default=float))
     return {"action_mse": action_mse(policy, d), "action_mse_to_fp": action_mse(policy, d, fp)}
 
 
@@ -173,6 +199,11 @@ def train_quantized(cfg: Any, demo_file: Path, fp_dir: Path, ptq_dir: Path, sis_
     d = load_demos(demo_file)
     teacher = torch.load(fp_dir / "policy.pt", weights_only=False)
     student = torch.load(ptq_dir / "policy.pt", weights_only=False)
+    if cfg.quantizer.name in ("awq", "quarot"):   # QLoRA: the quantized base stays frozen, adapters train
+        from .quant.awq import WeightOnlyQuantLinear
+        from .quant.lora import add_lora_
+        targets = [n for n, m in student.named_modules() if isinstance(m, WeightOnlyQuantLinear)]
+        add_lora_(student, cfg.quantizer.lora_rank, cfg.quantizer.lora_alpha, targets=targets)
     sis = load_sis(sis_dir) if sis_dir is not None else None
     weights = state_weights(sis, len(d), m.weighting if m.distill_weight > 0 else "uniform", m.beta, m.p)
     module = ImitationModule(student, Objective(m.bc_weight, m.distill_weight, m.distance),

@@ -161,3 +161,12 @@ def test_the_cilrs_report_has_success_and_driving_score_per_condition(tmp_path):
     assert "tt SR" in text and "nn DS" in text and "80.0 ± 14.1" in text     # fp tt: mean and std over seeds
     assert "Expert (IDM)" in text and "sqil (10 ep, 1 seeds)" in text
     assert (tmp_path / "r" / "cilrs_main.png").stat().st_size > 1000
+
+
+def test_camera_images_stored_channels_last_are_perturbed_patch_by_patch_too():
+    pert = PatchPerturbation("mean", grid=2, key="agentview_rgb", channels_last=True)
+    obs = {"agentview_rgb": torch.randint(0, 255, (1, 6, 6, 3), dtype=torch.uint8)}
+    out = pert(obs, torch.Generator())["agentview_rgb"]
+    assert out.shape == (1, 4, 6, 6, 3)
+    changed = (out != obs["agentview_rgb"][:, None]).any(-1)[0]                # (K, H, W)
+    assert changed[0, :3, :3].any() and not changed[0, 3:, :].any() and not changed[0, :, 3:].any()

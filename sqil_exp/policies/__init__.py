@@ -11,8 +11,12 @@ def make_policy(policy_cfg: Any, obs_shape: Any, act_dim: int):
         return CilrsPolicy(obs_shape["image"][0], act_dim, list(policy_cfg.blocks), policy_cfg.width,
                            policy_cfg.hidden, policy_cfg.speed_scale, policy_cfg.speed_loss_weight,
                            dropout=policy_cfg.dropout)
+    if policy_cfg.kind == "vla":
+        from .vla import make_compact_vla
+        return make_compact_vla(policy_cfg.size, list(policy_cfg.cameras), action_dim=act_dim,
+                                max_instr_len=policy_cfg.max_instr_len)
     if policy_cfg.kind == "mlp":
         from .mlp import GaussianMlpPolicy
         return GaussianMlpPolicy(obs_shape, act_dim, list(policy_cfg.hidden),
                                  policy_cfg.log_std_min, policy_cfg.log_std_max, policy_cfg.std)
-    raise ValueError(f"policy.kind: unknown policy {policy_cfg.kind!r} (known: mlp, cilrs)")
+    raise ValueError(f"policy.kind: unknown policy {policy_cfg.kind!r} (known: mlp, cilrs, vla)")

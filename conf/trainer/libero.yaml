@@ -1,0 +1,14 @@
+# The VLA on LIBERO at a budget sized for a 2-core CPU (the paper: 50k steps at lr 5e-4, QLoRA r=32).
+defaults:
+  - cpu
+  - _self_
+fp:
+  steps: 2500
+  lr: 5.0e-4
+  batch_size: 16
+finetune:
+  steps: 800
+  lr: 5.0e-4
+  batch_size: 16
+checkpoint_every: 250
+log_every: 25

@@ -1,0 +1,227 @@
+"""Weight-only quantizers for the VLA: the storage format, AWQ, QuaRot (+ GPTQ), LoRA on a frozen quantized base.
+
+Errors are measured as the MSE of the teacher-forced action-token logits against the FP policy on
+the calibration batch.
+"""
+from __future__ import annotations
+
+import copy
+import io
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from sqil_exp.policies.vla import CompactVLA
+from sqil_exp.quant.awq import (ScaledActivation, WeightOnlyQuantLinear, awq_quantize_, awq_scale_, quantize_groups,
+                                rtn_quantize_)
+from sqil_exp.quant.lora import LoraLinear, add_lora_, lora_parameters, merge_lora, merged_weights
+from sqil_exp.quant.quarot import hadamard_matrix, quarot_quantize_, random_rotation, rotate_
+
+CAMERAS = ["agentview_rgb", "eye_in_hand_rgb"]
+TEXTS = ["pick up the red bowl", "put the mug on the plate"]
+GROUP = 32
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny models run fastest on one thread (on a busy 2-core machine two threads were ~100x slower)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def tiny_vla(seed: int = 0) -> CompactVLA:
+    torch.manual_seed(seed)
+    policy = CompactVLA(CAMERAS, image_size=32, patch=16, vit_dim=32, vit_depth=1, vit_heads=2, dim=64, depth=2,
+                        heads=2, mlp_ratio=2.0, max_instr_len=8, vocab=32)
+    policy.set_tokenizers(np.random.default_rng(seed).normal(size=(300, 7)), TEXTS)
+    return policy.eval()
+
+
+def calib(policy: CompactVLA, b: int = 6) -> tuple[dict, torch.Tensor]:
+    g = torch.Generator().manual_seed(1)
+    obs = {c: torch.randint(0, 256, (b, 32, 32, 3), dtype=torch.uint8, generator=g) for c in CAMERAS}
+    obs["instruction"] = policy.encode_instructions([TEXTS[i % 2] for i in range(b)])
+    return obs, torch.randn(b, 7, generator=g)
+
+
+def logits_mse(model: nn.Module, ref: torch.Tensor, batch) -> float:
+    with torch.no_grad():
+        return (model(*batch) - ref).pow(2).mean().item()
+
+
+@torch.no_grad()
+def with_activation_outliers(policy: CompactVLA) -> CompactVLA:
+    """A few residual channels 25x larger at every linear's input (the RMSNorm weights): AWQ's case."""
+    for blk in policy.decoder.layers:
+        blk.input_layernorm.weight[:3] = 25.0
+        blk.post_attention_layernorm.weight[:3] = 25.0
+    return policy
+
+
+@torch.no_grad()
+def with_weight_outliers(policy: CompactVLA) -> CompactVLA:
+    """A few input columns 20x larger in every linear reading the residual stream or the MLP hidden state
+    (as after folding outlying norm weights): they blow up their groups' scales, QuaRot's case."""
+    for blk in policy.decoder.layers:
+        for lin in (blk.self_attn.q_proj, blk.self_attn.k_proj, blk.self_attn.v_proj, blk.mlp.gate_proj,
+                    blk.mlp.up_proj, blk.mlp.down_proj):
+            lin.weight[:, :3] *= 20.0
+    return policy
+
+
+# ----------------------------------------------------------------------------- the storage format
+@pytest.mark.parametrize("sym", [False, True])
+@pytest.mark.parametrize("group_size", [GROUP, -1])
+def test_weight_only_layer_stores_uint_codes_group_scales_and_zero_points(sym, group_size):
+    lin = nn.Linear(64, 16)
+    q = WeightOnlyQuantLinear.from_linear(lin, bits=4, group_size=group_size, sym=sym)
+    groups = 64 // (64 if group_size == -1 else group_size)
+    assert q.codes.shape == (16, 64) and q.codes.dtype == torch.uint8 and int(q.codes.max()) <= 15
+    assert q.scales.shape == q.zeros.shape == (16, groups) and q.zeros.dtype == torch.uint8
+    assert q.group_size == 64 // groups and q.bits == 4
+    if sym:
+        assert (q.zeros == 8).all()
+    # W = (codes - zeros) * scales, group by group (what MatMulNBits reads)
+    g = q.group_size
+    w = torch.stack([(q.codes[:, j].float() - q.zeros[:, j // g].float()) * q.scales[:, j // g] for j in range(64)], 1)
+    assert torch.allclose(q.dequantized_weight(), w) and torch.allclose(q.weight, w)
+    assert (q.dequantized_weight() - lin.weight).abs().max() <= q.scales.max() * 0.51
+    x = torch.randn(5, 64)
+    assert torch.allclose(q(x), x @ w.T + lin.bias, atol=1e-6)
+    assert not any(p.requires_grad for p in q.parameters())
+
+
+def test_group_size_must_divide_the_input_width():
+    with pytest.raises(ValueError, match="group_size"):
+        quantize_groups(torch.randn(4, 48), 4, 32)
+
+
+# ----------------------------------------------------------------------------- AWQ
+def test_awq_scale_fold_keeps_the_fp_function():
+    policy = with_activation_outliers(tiny_vla())
+    batch = calib(policy)
+    ref = policy(*batch).detach()
+    norm_before = policy.decoder.layers[0].input_layernorm.weight.clone()
+    report = {}
+    awq_scale_(policy, batch, bits=4, group_size=GROUP, clip=False, report=report)
+    assert not torch.equal(policy.decoder.layers[0].input_layernorm.weight, norm_before)   # the scales went in
+    assert logits_mse(policy, ref, batch) < 1e-9
+    assert len(report) == 2 * 4 and any(r["alpha"] > 0 for r in report.values())
+    assert all(r["mse"] <= r["mse_alpha0"] for r in report.values())      # alpha = 0 is plain RTN
+
+
+def test_awq_w8_is_near_lossless_and_w4_beats_rtn_when_some_input_channels_are_large():
+    base = with_activation_outliers(tiny_vla())
+    batch = calib(base)
+    ref = base(*batch).detach()
+    spread = ref.var().item()
+    w8 = awq_quantize_(copy.deepcopy(base), batch, bits=8, group_size=GROUP)
+    assert logits_mse(w8, ref, batch) < 1e-3 * spread
+    rtn4 = logits_mse(rtn_quantize_(copy.deepcopy(base), bits=4, group_size=GROUP), ref, batch)
+    awq4_model = awq_quantize_(copy.deepcopy(base), batch, bits=4, group_size=GROUP)
+    awq4 = logits_mse(awq4_model, ref, batch)
+    assert awq4 < 0.6 * rtn4
+    assert all(isinstance(awq4_model.get_submodule(n), WeightOnlyQuantLinear) for n in base.decoder_linears())
+    assert not any(p.requires_grad for p in awq4_model.parameters())
+
+
+def test_awq_on_both_parts_scales_the_vit_through_its_gelu_and_saves():
+    policy = tiny_vla()
+    batch = calib(policy)
+    ref = policy(*batch).detach()
+    awq_quantize_(policy, batch, bits=8, group_size=GROUP, parts="both", n_grid=5)
+    assert isinstance(policy.vision.blocks[0].mlp.act, ScaledActivation)
+    for n in policy.quant_targets("both"):
+        assert isinstance(policy.get_submodule(n), WeightOnlyQuantLinear)
+    assert isinstance(policy.projector.fc1, nn.Linear) and isinstance(policy.lm_head, nn.Linear)   # kept FP
+    assert logits_mse(policy, ref, batch) < 1e-3 * ref.var().item()
+    buf = io.BytesIO()
+    torch.save(policy, buf)
+    buf.seek(0)
+    assert torch.equal(torch.load(buf, weights_only=False).act(batch[0]), policy.act(batch[0]))
+
+
+# ----------------------------------------------------------------------------- QuaRot
+@pytest.mark.parametrize("n", [64, 12, 20, 28, 384, 704])
+def test_hadamard_constructions_including_non_powers_of_two(n):
+    h = hadamard_matrix(n)
+    assert set(h.unique().tolist()) == {-1.0, 1.0}
+    assert torch.equal(h @ h.T, n * torch.eye(n, dtype=h.dtype))
+    q = random_rotation(n, torch.Generator().manual_seed(0))
+    assert torch.allclose(q @ q.T, torch.eye(n, dtype=q.dtype), atol=1e-12)
+
+
+def test_orders_without_a_known_hadamard_fall_back_to_a_random_orthogonal_matrix():
+    assert hadamard_matrix(52) is None
+    q = random_rotation(52, torch.Generator().manual_seed(0))
+    assert torch.allclose(q @ q.T, torch.eye(52, dtype=q.dtype), atol=1e-12)
+
+
+def test_quarot_rotation_preserves_the_fp_function():
+    policy = with_activation_outliers(tiny_vla())
+    batch = calib(policy)
+    ref = policy(*batch).detach()
+    tokens = policy.act_tokens(batch[0])
+    rotate_(policy, seed=3)
+    assert policy.decoder.layers[0].mlp.online_rotation is not None
+    assert (policy.decoder.layers[0].input_layernorm.weight == 1).all()          # folded into q/k/v
+    assert torch.allclose(policy(*batch), ref, atol=2e-5)
+    assert torch.equal(policy.act_tokens(batch[0]), tokens)
+
+
+def test_quarot_w4_beats_rtn_w4_with_outlier_channels_and_gptq_does_better_still():
+    base = with_weight_outliers(tiny_vla())
+    batch = calib(base)
+    ref = base(*batch).detach()
+    rtn = logits_mse(rtn_quantize_(copy.deepcopy(base), bits=4, group_size=GROUP), ref, batch)
+    quarot = logits_mse(quarot_quantize_(copy.deepcopy(base), bits=4, group_size=GROUP), ref, batch)
+    gptq_model = quarot_quantize_(copy.deepcopy(base), bits=4, group_size=GROUP, method="gptq", calib=batch)
+    gptq = logits_mse(gptq_model, ref, batch)
+    assert quarot < 0.8 * rtn
+    assert gptq < quarot
+    assert all(isinstance(gptq_model.get_submodule(n), WeightOnlyQuantLinear) for n in base.decoder_linears())
+
+
+# ----------------------------------------------------------------------------- LoRA on the quantized base
+def test_lora_on_a_quantized_base_starts_identical_trains_only_adapters_and_merges_to_the_same_function():
+    policy = rtn_quantize_(tiny_vla(), bits=4, group_size=GROUP)
+    batch = calib(policy)
+    ref = policy(*batch).detach()
+    add_lora_(policy, r=4, alpha=8, targets=policy.decoder_linears())
+    lora = policy.get_submodule(policy.decoder_linears()[0])
+    assert isinstance(lora, LoraLinear) and isinstance(lora.base, WeightOnlyQuantLinear)
+    assert torch.equal(policy(*batch), ref)                                        # B = 0 at init
+    trainable = [p for p in policy.parameters() if p.requires_grad]
+    assert len(trainable) == 2 * 14 and {id(p) for p in trainable} == {id(p) for p in lora_parameters(policy)}
+
+    opt = torch.optim.Adam(trainable, lr=1e-2)
+    codes = lora.base.codes.clone()
+    for _ in range(3):
+        loss = policy.head.nll(policy(*batch), batch[1]).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert torch.equal(lora.base.codes, codes)                                      # the base stays frozen
+    assert not torch.allclose(policy(*batch), ref)
+
+    merged = merge_lora(policy)
+    assert all(type(merged.get_submodule(n)) is nn.Linear for n in policy.decoder_linears())
+    assert torch.allclose(merged(*batch), policy(*batch), atol=1e-5)
+    w = merged_weights(policy)[policy.decoder_linears()[0]]
+    assert torch.allclose(w, lora.base.dequantized_weight() + lora.scaling * lora.lora_B @ lora.lora_A, atol=1e-6)
+
+
+def test_lora_wraps_plain_linears_too():
+    policy = tiny_vla()
+    batch = calib(policy)
+    ref = policy(*batch).detach()
+    add_lora_(policy, r=2, alpha=2, dropout=0.1, targets=policy.vision_linears())
+    assert isinstance(policy.vision.blocks[0].attn.qkv.base, nn.Linear)
+    assert torch.allclose(policy.eval()(*batch), ref)
+    assert sum(p.requires_grad for p in policy.parameters()) == 2 * 4
+    with pytest.raises(ValueError, match="already"):
+        add_lora_(policy, targets=policy.vision_linears()[:1])

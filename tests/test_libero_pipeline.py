@@ -1,0 +1,50 @@
+"""The manipulation chain on the real LIBERO simulator at tiny budgets: scripted demos in LIBERO's
+layout -> a tiny VLA -> SIS on camera patches -> AWQ INT4 -> QLoRA SQIL -> evaluation from the
+suite's fixed initial states."""
+from __future__ import annotations
+
+import json
+
+import h5py
+import pytest
+import torch
+
+from sqil_exp import pipeline
+from sqil_exp.config import to_typed
+from sqil_exp.quant.awq import WeightOnlyQuantLinear
+from sqil_exp.quant.lora import LoraLinear
+
+from .conftest import compose_cfg
+
+TINY_LIBERO = ["+experiment=libero_awq", "env.tasks=[0]", "env.image_size=32", "demos.episodes=1",
+               "demos.workers=1", "expert.eval_episodes=1", "policy.size=tiny", "quantizer.group_size=32",
+               "quantizer.calib_samples=16", "quantizer.lora_rank=4", "trainer.fp.steps=6",
+               "trainer.finetune.steps=4", "trainer.fp.batch_size=4", "trainer.finetune.batch_size=4",
+               "trainer.checkpoint_every=2", "trainer.progress_bar=false", "saliency.grid=2",
+               "saliency.every_k=40", "eval.episodes=1", "eval.workers=1", "eval.references=false"]
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_tiny_libero_chain_runs_every_stage(tmp_path):
+    cfg = to_typed(compose_cfg(TINY_LIBERO + ["method=sqil", f"cache_dir={tmp_path}"]))
+    m = pipeline.run(cfg, tmp_path / "run")
+    assert m["computed"] == ["expert", "demos", "fp", "saliency", "quantize", "finetune", "evaluate"]
+    stages = tmp_path / "run" / "stages"
+    (task_file,) = (stages / "demos" / "demos").glob("*.hdf5")              # LIBERO's one file per task
+    with h5py.File(task_file) as f:
+        info = json.loads(f["data"].attrs["problem_info"])
+        assert info["language_instruction"] and "agentview_rgb" in f["data/demo_0/obs"]
+        assert f["data/demo_0/rewards"][-1] == 1.0                            # kept: a successful demo
+    student = torch.load(stages / "finetune" / "policy.pt", weights_only=False)
+    lora = [m for m in student.modules() if isinstance(m, LoraLinear)]
+    assert lora and all(isinstance(m.base, WeightOnlyQuantLinear) for m in lora)
+    assert m["evaluate.0.episodes"] == 1 and 0.0 <= m["evaluate.success_rate"] <= 1.0
+    (row,) = [json.loads(x) for x in (stages / "evaluate" / "episodes.jsonl").read_text().splitlines()]
+    assert row["ok"] and row["condition"] == "0" and row["length"] <= 280
