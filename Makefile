@@ -1,10 +1,13 @@
 # make run    - install into .venv, then the main job: the DMC table (sweeps/mujoco.yaml) -> reports/mujoco.*
 # make test   - install into .venv, then the test suite (the long tests are marked slow and skipped)
 # make smoke  - the whole pipeline on cartpole-balance with tiny budgets (~2 minutes)
+# make driving - the NoCrash-style driving table (sweeps/cilrs_main.yaml) -> reports/cilrs_main.*
+# make libero  - the LIBERO headline run (+experiment=libero_awq); make libero-experts: the scripted expert's record
+# make deploy-bench - ONNX Runtime latency / size / memory of the exported policies -> reports/deploy.*
 PY := .venv/bin/python
 STAMP := .venv/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
 
-.PHONY: install run test test-all smoke report bench clean-cache
+.PHONY: install run test test-all smoke report bench driving libero libero-experts deploy-bench clean-cache
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv .venv
@@ -32,6 +35,18 @@ report: install
 
 bench: install
 	$(PY) benchmarks/objective_cost.py
+
+driving: install
+	$(PY) -m sqil_exp.sweep sweeps/cilrs_main.yaml
+
+libero: install
+	$(PY) -m sqil_exp +experiment=libero_awq
+
+libero-experts: install
+	$(PY) scripts/libero_experts.py --suites libero_object libero_spatial libero_goal libero_10 --episodes 10
+
+deploy-bench: install
+	$(PY) benchmarks/deploy.py
 
 clean-cache:
 	rm -rf .cache

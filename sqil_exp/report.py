@@ -95,8 +95,20 @@ def _header(spec: dict, runs: pd.DataFrame, command: str, cells: str) -> list[st
             f"Scale: {_scale(runs)}. Cells: {cells}.", ""]
 
 
-def _footer(spec: dict, failed: list[Path]) -> list[str]:
+def _pending(spec: dict, runs: pd.DataFrame) -> list[str]:
+    """The sweep's (method, seed) cells that have no finished run yet (an interrupted sweep resumes them)."""
+    params = spec.get("params", {})
+    methods = str(params.get("method", "")).split(",") if "method" in params else []
+    seeds = [int(x) for x in str(params.get("seed", "")).split(",")] if "seed" in params else []
+    done = set(zip(runs["method"], runs["seed"].astype(int))) if not runs.empty else set()
+    missing = [f"{m}/seed {sd}" for m in methods for sd in seeds if (m, sd) not in done]
+    return ["", "Not run yet (rerun the sweep command to resume them): " + ", ".join(missing) + "."] if missing else []
+
+
+def _footer(spec: dict, failed: list[Path], runs: pd.DataFrame | None = None) -> list[str]:
     lines = ["", spec["notes"].strip()] if spec.get("notes") else []
+    if runs is not None:
+        lines += _pending(spec, runs)
     if failed:
         lines += ["", "Failed runs (traceback in each folder's error.txt):"] + [f"- `{p}`" for p in failed]
     return lines
@@ -124,7 +136,7 @@ def render_conditions(spec: dict, runs: pd.DataFrame, failed: list[Path], comman
     metrics = ", ".join(f"{m.get('label', m['name'])} = {m.get('doc', m['name'])}" for m in table["metrics"])
     lines = _header(spec, runs, command, f"mean ± std over training seeds; {metrics}")
     lines += [wide.to_markdown(), "", _counts(agg.drop_duplicates(["method", "condition"])), expert]
-    lines += _footer(spec, failed)
+    lines += _footer(spec, failed, runs)
     cols = ["task", "method", "quantizer", "bits", "condition", "metric", "mean", "std", "n_episodes", "n_seeds"]
     return agg[cols], "\n".join(lines) + "\n"
 
@@ -150,7 +162,7 @@ def render(spec: dict, runs: pd.DataFrame, failed: list[Path], command: str) -> 
         wide.insert(0, "expert", runs.groupby("task")["expert.expert_return_mean"].first().round(1))
     lines = _header(spec, runs, command, f"{metric} mean ± std over seeds (the paper's figure in parentheses "
                                          "where it has one)")
-    lines += [wide.to_markdown(), "", _counts(agg)] + _footer(spec, failed)
+    lines += [wide.to_markdown(), "", _counts(agg)] + _footer(spec, failed, runs)
     cols_out = ["task", "method", "quantizer", "bits", "weight_bits", "act_bits", "metric", "mean", "std",
                 "n_episodes", "n_seeds", "paper"] + [k for k in KEYS[5:] if k in agg]
     return agg[cols_out], "\n".join(lines) + "\n"

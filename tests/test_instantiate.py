@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from sqil_exp.config import to_typed
+from sqil_exp.demos import encode_instruction
 from sqil_exp.domains import make_env
 from sqil_exp.policies import make_policy
 from sqil_exp.quant import QuantLinear, quantize_
@@ -45,11 +46,18 @@ def test_every_env_is_a_real_simulator_that_steps(option):
 @pytest.mark.parametrize("option", _options("policy"))
 def test_every_policy_acts_on_its_domains_observations(option):
     cfg = _compose(f"policy={option}")
+    act_dim = 7 if cfg.policy.kind == "vla" else 2
     if cfg.policy.kind == "cilrs":
         pi, obs = make_policy(cfg.policy, {"image": (4, 128, 64)}, 2), _image_obs(3)
+    elif cfg.policy.kind == "vla":
+        pi = make_policy(cfg.policy, None, act_dim)
+        text = np.stack([encode_instruction("pick up the bowl and place it on the plate")] * 3)
+        pi.set_tokenizers(np.random.default_rng(0).uniform(-1, 1, (64, 7)), ["pick up the bowl and place it on the plate"])
+        obs = {k: torch.randint(0, 255, (3, 128, 128, 3), dtype=torch.uint8) for k in cfg.policy.cameras}
+        obs["instruction"] = torch.as_tensor(text)                  # the pipeline's per-step UTF-8 bytes
     else:
         pi, obs = make_policy(cfg.policy, 5, 2), torch.randn(3, 5)
-    assert pi.act(obs).shape == (3, 2) and torch.isfinite(pi.act(obs)).all()
+    assert pi.act(obs).shape == (3, act_dim) and torch.isfinite(pi.act(obs)).all()
 
 
 @pytest.mark.parametrize("std", ["fixed", "learned", "state"])
