@@ -1,8 +1,9 @@
 """Deployment benchmark: batch-1 latency, model size and peak memory of FP32 vs INT8 policies.
 
     python benchmarks/deploy.py [--run-dir multirun/mujoco/walker_stand/method=sqil,seed=0]
-                                [--threads 2] [--n 1000] [--rounds 10] [--sections mlp,cnn]
+                                [--threads 2] [--n 1000] [--rounds 10] [--sections mlp,cnn,vla]
                                 [--cnn-sizes 64x128,128x128] [--cnn-widths 64] [--no-rss]
+                                [--vla-sizes small,deploy] [--vla-n 1000] [--vla-deploy-n 100]
                                 [--out reports/deploy]
 
 Sections (one function each; a new one is one more entry in SECTIONS):
@@ -17,6 +18,18 @@ Sections (one function each; a new one is one more entry in SECTIONS):
   average pool and a 512-256-3 head; random weights (seed 0), quantized with ``quantize_`` at W8A8 per-channel on
   random calibration images; ORT FP32, ORT INT8 learned (our export), ORT INT8 quantize_static,
   torch eager FP32. Inputs: 16 random images, cycled.
+- ``vla``: the compact VLA (``policies/vla.py``) at each ``--vla-sizes`` (``small`` = default, and
+  ``deploy``, FP32 decoder ~308 MB), random weights (seed 0), quantized by ``rtn_quantize_``
+  (decoder linears, group 128; INT4 and INT8), exported by ``sqil_exp.deploy.vla_export`` as
+  three ORT graphs (vision, prefill, decode; MatMulNBits from the quantizer's own codes) and run
+  by ``OrtVla``. One row per stage (vision encoder + projector; prefill; decode = argmax of a_0
+  plus the 6 KV-cache steps for a_1..a_6; the whole action step obs -> 7 actions) and precision
+  (FP32; INT4 at accuracy_level 4 and 0; INT4 with prefill at 0 and decode at 4; INT8 at 4), plus
+  torch eager rows of the action step. ``--vla-n`` calls per row for small, ``--vla-deploy-n`` for
+  deploy. The decode rows carry the decoder weight bytes read per KV step, the bandwidth that
+  achieves, and two streaming bandwidths measured in the same process (a 512 MiB numpy copy and a
+  batch-1 torch matrix-vector product over a 640 MiB FP32 matrix), before and after the timing.
+  Inputs: 16 random observations (uint8 images of both cameras, instructions of 4 lengths), cycled.
 
 Latency: each input is one ``run`` call at batch 1; the models of a section alternate in rounds
 (``--rounds``, order reversed every other round) so that drift of the machine hits all of them;
@@ -59,6 +72,11 @@ class Candidate:
     child: dict                      # how a fresh process rebuilds it (peak memory)
     baseline: bool = False           # the ORT FP32 row the ratios refer to
     note: str = ""
+    calls: int | None = None         # calls for this group (default --n)
+    warmup: int | None = None        # warm-up calls (default 20)
+    extra: dict = field(default_factory=dict)   # more columns of its row (the vla section's)
+    child_folder: str | None = None  # vla: the deployment folder (decode profile)
+    inputs_obs: list | None = None   # vla: its observations
     times: list[float] = field(default_factory=list)
     cpu: list[float] = field(default_factory=list)      # process CPU time per call (all threads)
     rss: dict | None = None
@@ -149,11 +167,48 @@ def peak_rss_kb() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 
 
+def vla_observations(cameras: list[str], image_size: int, n: int = 16, seed: int = 0) -> list[dict]:
+    """n batch-1 observations: random uint8 images of every camera, instructions of 4 lengths."""
+    rng = np.random.default_rng(seed)
+    return [{**{c: rng.integers(0, 256, (1, image_size, image_size, 3), dtype=np.uint8) for c in cameras},
+             "instruction": np.array([VLA_INSTRUCTIONS[i % len(VLA_INSTRUCTIONS)]])} for i in range(n)]
+
+
+VLA_INSTRUCTIONS = ["pick up the black bowl between the plate and the ramekin and place it on the plate",
+                    "put the mug on the plate", "open the top drawer of the cabinet",
+                    "turn on the stove and put the moka pot on it"]
+
+
 def child_main(spec: dict) -> None:
     """Fresh process: import the runtime, note the peak RSS, load the model, run it, note it again."""
     import warnings
 
     warnings.filterwarnings("ignore")
+    if spec["kind"] == "vla_ort":           # the three sessions of an OrtVla folder, CHILD_RUNS action steps
+        import onnxruntime  # noqa: F401
+        import torch
+        torch.set_num_threads(spec["threads"])
+        from sqil_exp.deploy.vla_export import OrtVla
+        base = peak_rss_kb()
+        r = OrtVla.load(spec["path"], threads=spec["threads"])
+        obs = vla_observations(r.cameras, r.image_size, 1)[0]
+        for _ in range(CHILD_RUNS):
+            r.act(obs)
+        print(json.dumps({"baseline_kb": base, "peak_kb": peak_rss_kb()}))
+        return
+    if spec["kind"] == "vla_torch":         # a saved CompactVLA, CHILD_RUNS act calls
+        import torch
+        torch.set_num_threads(spec["threads"])
+        import sqil_exp.policies.vla  # noqa: F401
+        import sqil_exp.quant.awq  # noqa: F401
+        base = peak_rss_kb()
+        policy = torch.load(spec["path"], weights_only=False).eval()
+        obs = vla_observations(policy.cameras, policy.vision.image_size, 1)[0]
+        with torch.inference_mode():
+            for _ in range(CHILD_RUNS):
+                policy.act(obs)
+        print(json.dumps({"baseline_kb": base, "peak_kb": peak_rss_kb()}))
+        return
     if spec["kind"] == "ort":
         import onnxruntime as ort
         base = peak_rss_kb()
@@ -320,7 +375,178 @@ def cnn_section(a, workdir: Path) -> list[list[Candidate]]:
     return groups
 
 
-SECTIONS: dict[str, Callable] = {"mlp": mlp_section, "cnn": cnn_section}   # a "vla" section goes here
+def stream_bandwidth(threads: int, reps: int = 5) -> dict:
+    """Two streaming figures of this machine, now: a 512 MiB -> 512 MiB numpy copy (read + write bytes
+    per second) and a batch-1 matrix-vector product over a 640 MiB FP32 matrix in torch (matrix bytes
+    read per second, ``threads`` threads); median of ``reps``."""
+    import torch
+
+    torch.set_num_threads(threads)
+    src = np.ones(512 * 2 ** 20 // 4, np.float32)
+    dst = np.empty_like(src)
+    np.copyto(dst, src)
+    t = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        np.copyto(dst, src)
+        t.append(time.perf_counter() - t0)
+    copy_gbps = 2 * src.nbytes / float(np.median(t)) / 1e9
+    del src, dst
+    w = torch.ones(16384, 10240)
+    x = torch.ones(10240)
+    torch.mv(w, x)
+    t = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        torch.mv(w, x)
+        t.append(time.perf_counter() - t0)
+    gemv_gbps = w.numel() * 4 / float(np.median(t)) / 1e9
+    return {"numpy_copy_gbps": copy_gbps, "torch_gemv_gbps": gemv_gbps, "gemv_matrix_mb": w.numel() * 4 / 2 ** 20}
+
+
+def _graph_bytes(model) -> int:
+    from onnx import helper
+    return sum(int(np.prod(t.dims)) * helper.tensor_dtype_to_np_dtype(t.data_type).itemsize
+               for t in model.graph.initializer)
+
+
+def _folder_bytes(folder: Path) -> int:
+    return sum(f.stat().st_size for f in folder.iterdir() if f.suffix in (".onnx", ".bin"))
+
+
+VLA_STAGES = ("vision encoder + projector", "prefill", "decode: a_0 argmax + 6 KV steps",
+              "action step (obs -> 7 actions)")
+
+
+def vla_section(a, workdir: Path) -> list[list[Candidate]]:
+    import onnxruntime as ort
+    import torch
+
+    from sqil_exp.deploy.vla_export import (GRAPHS, OrtVla, decode_weight_bytes, export_vla, save_graphs, save_meta,
+                                            set_accuracy_level)
+    from sqil_exp.policies.vla import make_compact_vla
+    from sqil_exp.quant.awq import rtn_quantize_
+
+    torch.set_num_threads(a.threads)
+    groups = []
+    for size in a.vla_sizes.split(","):
+        torch.manual_seed(0)
+        cams = ["agentview_rgb", "eye_in_hand_rgb"]
+        fp = make_compact_vla(size, cams)
+        fp.set_tokenizers(np.random.default_rng(0).normal(size=(2000, 7)), VLA_INSTRUCTIONS)
+        fp.eval()
+        gs = a.vla_group
+        q4 = rtn_quantize_(copy.deepcopy(fp), bits=4, group_size=gs)
+        q8 = rtn_quantize_(copy.deepcopy(fp), bits=8, group_size=gs)
+        pc = fp.param_counts()
+        name = (f"CompactVLA {size} ({pc['decoder'] / 1e6:.1f}M decoder, {pc['vision'] / 1e6:.1f}M vision params, "
+                f"FP32 decoder {pc['decoder'] * 4 / 1e6:.0f} MB)")
+        e4 = export_vla(q4, "nbits", accuracy_level=4)
+        variants = {   # precision -> (graphs, policy, note)
+            "FP32": (export_vla(fp, "float").graphs, fp, "ORT MatMul (sgemm / sgemv)"),
+            f"INT4 g{gs}, accuracy_level 4": (e4.graphs, q4, "MatMulNBits bits=4, A quantized to int8 per block"),
+            f"INT4 g{gs}, accuracy_level 0": ({g: set_accuracy_level(e4.graphs[g], 0) for g in GRAPHS}, q4,
+                                            "MatMulNBits bits=4, fp32 compute"),
+            f"INT4 g{gs}, prefill acc 0 + decode acc 4": (
+                {"vision": e4.graphs["vision"], "prefill": set_accuracy_level(e4.graphs["prefill"], 0),
+                 "decode": e4.graphs["decode"]}, q4, "the faster level for each graph"),
+            f"INT8 g{gs}, accuracy_level 4": (export_vla(q8, "nbits", accuracy_level=4).graphs, q8,
+                                            "MatMulNBits bits=8, A quantized to int8 per block"),
+        }
+        obs = vla_observations(cams, fp.vision.image_size)
+        n = a.vla_deploy_n if size == "deploy" else a.vla_n
+        warm = 3 if size == "deploy" else 20
+        cands: list[Candidate] = []
+        runtime = f"onnxruntime {ort.__version__}"
+        for prec, (graphs, pol, note) in variants.items():
+            folder = workdir / f"vla_{size}_{abs(hash(prec))}"
+            save_graphs(graphs, folder)
+            save_meta(pol, folder)
+            r = OrtVla.load(folder, threads=a.threads)
+            imgs = [r.images(o) for o in obs]
+            ids = [r.instruction_ids(o) for o in obs]
+            vis = [r.encode(x) for x in imgs]
+            pre = [r.prefill(v, i) for v, i in zip(vis, ids)]
+            dec_bytes = decode_weight_bytes(graphs["decode"])["matmul_weights"]
+            base = prec == "FP32"
+            mixed = "prefill acc 0" in prec
+            stage_runs = [(VLA_STAGES[0], lambda i, r=r, imgs=imgs: r.encode(imgs[i]), _graph_bytes(graphs["vision"]),
+                           {}),
+                          (VLA_STAGES[1], lambda i, r=r, vis=vis, ids=ids: r.prefill(vis[i], ids[i]),
+                           _graph_bytes(graphs["prefill"]), {}),
+                          (VLA_STAGES[2], lambda i, r=r, pre=pre: r.decode(*pre[i]), _graph_bytes(graphs["decode"]),
+                           {"decode_weight_bytes_per_step": dec_bytes}),
+                          (VLA_STAGES[3], lambda i, r=r: r.act(obs[i]), _folder_bytes(folder), {})]
+            if mixed:
+                stage_runs = stage_runs[3:]      # its stages are the acc-0 prefill and the acc-4 decode rows
+            for stage, run, nbytes, extra in stage_runs:
+                whole = stage == VLA_STAGES[3]
+                cands.append(Candidate(
+                    f"{name}: {stage}", runtime, prec, run, len(obs), nbytes,
+                    {"kind": "vla_ort", "path": str(folder), "threads": a.threads} if whole else {},
+                    baseline=base, note=note + ("" if whole else "; bytes: this graph's weights"), calls=n,
+                    warmup=warm, extra={"section": "vla", "size": size, "stage": stage, **extra},
+                    child_folder=str(folder) if extra else None, inputs_obs=obs))
+        torch_rows = [("FP32", fp, "eager policy.act")]
+        if size != "deploy":
+            torch_rows.append((f"INT4 g{gs} fake-quant (float)", q4,
+                               "eager policy.act; dequantizes every weight per call"))
+        for prec, pol, note in torch_rows:
+            f = workdir / f"vla_{size}_torch_{abs(hash(prec))}.pt"
+            torch.save(pol, f)
+
+            def run(i, pol=pol):
+                with torch.inference_mode():
+                    return pol.act(obs[i])
+
+            cands.append(Candidate(f"{name}: {VLA_STAGES[3]}", f"torch {torch.__version__.split('+')[0]} eager", prec,
+                                   run, len(obs), f.stat().st_size,
+                                   {"kind": "vla_torch", "path": str(f), "threads": a.threads}, note=note, calls=n,
+                                   warmup=warm, extra={"section": "vla", "size": size, "stage": VLA_STAGES[3]}))
+        groups.append(cands)
+    return groups
+
+
+def decode_profile(folder: str, obs: list[dict], threads: int, actions: int = 10) -> dict[str, float]:
+    """ORT's profiler on the decode session: ms per KV step by op type (top 8, the rest summed)."""
+    import onnxruntime as ort
+
+    from sqil_exp.deploy.vla_export import OrtVla
+
+    r = OrtVla.load(folder, threads=threads)
+    so = ort.SessionOptions()
+    so.intra_op_num_threads, so.inter_op_num_threads, so.log_severity_level = threads, 1, 3
+    so.enable_profiling = True
+    so.profile_file_prefix = str(Path(folder) / "decode_profile")
+    r.sessions["decode"] = ort.InferenceSession(str(Path(folder) / "decode.onnx"), so,
+                                                providers=["CPUExecutionProvider"])
+    for i in range(actions):
+        r.act_tokens(obs[i % len(obs)])
+    f = Path(r.sessions["decode"].end_profiling())
+    per: dict[str, float] = {}
+    for e in json.loads(f.read_text()):
+        if e.get("cat") == "Node" and e.get("name", "").endswith("_kernel_time"):
+            op = e["args"]["op_name"]
+            per[op] = per.get(op, 0.0) + e["dur"] / 1e3 / (actions * 6)
+    f.unlink()
+    top = dict(sorted(per.items(), key=lambda kv: -kv[1])[:8])
+    top["other ops"] = sum(per.values()) - sum(top.values())
+    return top
+
+
+def vla_after_timing(cands: list[Candidate], bw_before: dict, bw_after: dict) -> None:
+    """Decode rows: achieved weight bandwidth next to the measured streaming bandwidths."""
+    for c in cands:
+        c.extra.update({f"bw_before_{k}": v for k, v in bw_before.items() if k.endswith("gbps")})
+        c.extra.update({f"bw_after_{k}": v for k, v in bw_after.items() if k.endswith("gbps")})
+        b = c.extra.get("decode_weight_bytes_per_step")
+        if b:
+            step = float(np.median(c.times)) / 6
+            c.extra["decode_step_ms"] = step * 1e3
+            c.extra["decode_weight_gbps"] = b / step / 1e9
+
+
+SECTIONS: dict[str, Callable] = {"mlp": mlp_section, "cnn": cnn_section, "vla": vla_section}
 
 
 # ---------------------------------------------------------------- measurement
@@ -386,6 +612,7 @@ def table(cands: list[Candidate]) -> list[dict]:
             "peak_rss_mb": (c.rss or {}).get("peak_mb"), "abs_peak_rss_mb": (c.rss or {}).get("abs_peak_mb"),
             "cpu_ms_median": float(np.median(c.cpu) * 1e3),
             "note": c.note + (f"; rss error: {c.rss['error']}" if c.rss and "error" in c.rss else ""),
+            **c.extra,
         })
     return rows
 
@@ -397,7 +624,7 @@ def _f(v, fmt):
 def write(rows: list[dict], info: dict, a, out: Path) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(out.with_suffix(".csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))
         w.writeheader()
         w.writerows(rows)
     lines = [
@@ -411,7 +638,8 @@ def write(rows: list[dict], info: dict, a, out: Path) -> None:
         f"Energy: {info['energy']}.",
         f"Load average before / after: {' '.join(info['load_before'])} / {' '.join(info['load_after'])}"
         " (1, 5, 15 min): another process was running unless these are near 0.",
-        f"Latency: batch 1, {a.n} calls per model, interleaved in {a.rounds} rounds; speed-up and size ratio "
+        f"Latency: batch 1, {a.n} calls per model (vla section: the calls column of its table), interleaved in "
+        f"{a.rounds} rounds; speed-up and size ratio "
         "vs the ORT FP32 row of the same model; peak RSS: peak resident set (VmHWM) of a fresh process after "
         f"loading and {CHILD_RUNS} runs, minus before loading (after the runtime's imports).",
         "",
@@ -419,11 +647,80 @@ def write(rows: list[dict], info: dict, a, out: Path) -> None:
         "| peak RSS MB | CPU ms/call | note |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for r in rows:
+    for r in [r for r in rows if r.get("section") != "vla"]:      # the vla rows have their own table below
         lines.append(f"| {r['model']} | {r['runtime']} | {r['precision']} | {r['latency_median_ms']:.3f} | "
                      f"{r['latency_p90_ms']:.3f} | {_f(r['speedup_vs_fp32'], '.2f')} | {_f(r['model_mb'], '.3f')} | "
                      f"{_f(r['size_ratio'], '.3f')} | {_f(r['peak_rss_mb'], '.1f')} | {r['cpu_ms_median']:.3f} | {r['note']} |")
+    lines += vla_markdown([r for r in rows if r.get("section") == "vla"])
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+
+
+def vla_markdown(rows: list[dict]) -> list[str]:
+    """The vla section's own table (stages, decode bandwidth) and the issue's targets as measured ratios."""
+    if not rows:
+        return []
+    out = ["", "## VLA (CompactVLA, ORT three-graph deployment)", "",
+           "Stage rows: `model MB` is the weights of that stage's graph (prefill and decode hold the same decoder "
+           "weights); action-step rows: the deployment folder on disk (3 graphs + one weights.bin holding each "
+           "tensor once) and peak RSS of a fresh process running 20 action steps with all three sessions. "
+           "Decode: a_0 is the argmax of the prefill's logits, a_1..a_6 take one KV-cache step each; "
+           "`ms/step` = decode median / 6; `GB/s` = decoder weight bytes the decode graph's matrix products "
+           "read per step (MatMulNBits packed codes + scales + zero points, FP32 MatMul weights: lm_head) / ms/step.",
+           "",
+           "| size | stage | runtime | precision | calls | median ms | p90 ms | speed-up vs FP32 | model MB | size ratio "
+           "| peak RSS MB | decode ms/step | weight MB/step | weight GB/s | note |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        wb = r.get("decode_weight_bytes_per_step")
+        out.append(f"| {r['size']} | {r['stage']} | {r['runtime']} | {r['precision']} | {r['calls']} | "
+                   f"{r['latency_median_ms']:.2f} | {r['latency_p90_ms']:.2f} | {_f(r['speedup_vs_fp32'], '.2f')} | "
+                   f"{_f(r['model_mb'], '.1f')} | {_f(r['size_ratio'], '.3f')} | {_f(r['peak_rss_mb'], '.1f')} | "
+                   f"{_f(r.get('decode_step_ms'), '.2f')} | {_f(wb / 1e6 if wb else None, '.1f')} | "
+                   f"{_f(r.get('decode_weight_gbps'), '.2f')} | {r['note']} |")
+    for size in dict.fromkeys(r["size"] for r in rows):
+        rs = [r for r in rows if r["size"] == size]
+        r0 = rs[0]
+        out += ["", f"Streaming bandwidth measured in the same process, {size} group, before / after its timing: "
+                f"numpy 512 MiB copy {r0['bw_before_numpy_copy_gbps']:.2f} / {r0['bw_after_numpy_copy_gbps']:.2f} "
+                f"GB/s (read + write), torch batch-1 GEMV over a 640 MiB FP32 matrix "
+                f"{r0['bw_before_torch_gemv_gbps']:.2f} / {r0['bw_after_torch_gemv_gbps']:.2f} GB/s (matrix read)."]
+        for r in rs:
+            prof = r.get("decode_profile_ms_per_step")
+            if prof:
+                tot = sum(prof.values())
+                out.append(f"- decode step, {r['precision']} (ORT profiler, kernel time {tot:.2f} ms per KV step): "
+                           + ", ".join(f"{k} {v:.2f} ms ({100 * v / tot:.0f}%)" for k, v in prof.items()))
+    dep = [r for r in rows if r["size"] == "deploy"] or rows
+    size = dep[0]["size"]
+
+    def get(stage, prec, key, runtime="onnxruntime"):
+        for r in dep:
+            if r["stage"].startswith(stage) and r["precision"] == prec and r["runtime"].startswith(runtime):
+                return r.get(key)
+        return None
+
+    a4 = next((r["precision"] for r in dep if r["precision"].startswith("INT4")
+               and r["precision"].endswith("level 4")), "")
+    mixed = next((r["precision"] for r in dep if "prefill acc 0" in r["precision"]), "")
+    dec = get("decode", a4, "speedup_vs_fp32")
+    whole = get("action step", a4, "speedup_vs_fp32")
+    whole_m = get("action step", mixed, "speedup_vs_fp32")
+    size_r = get("action step", a4, "size_ratio")
+    dec_r = get("decode", a4, "size_ratio")
+    fp_step = get("decode", "FP32", "decode_weight_bytes_per_step")
+    q_step = get("decode", a4, "decode_weight_bytes_per_step")
+    step_r = q_step / fp_step if fp_step and q_step else None
+    ok = lambda v, t, ge=True: "-" if v is None else ("met" if (v >= t if ge else v <= t) else "not met")  # noqa: E731
+    out += ["", f"Targets (the issue's, at the {size} size, ORT INT4 vs ORT FP32, measured ratios):", "",
+            "| target | measured | |", "|---|---|---|",
+            f"| INT4 decode >= 6x FP32 | {_f(dec, '.2f')}x (accuracy_level 4) | {ok(dec, 6)} |",
+            f"| whole action step >= 4x | {_f(whole, '.2f')}x (accuracy_level 4); {_f(whole_m, '.2f')}x "
+            f"(prefill acc 0 + decode acc 4) | {ok(max(v for v in (whole, whole_m, 0) if v is not None), 4)} |",
+            f"| INT4 model bytes <= 1/6 of FP32 | {_f(size_r, '.3f')} of FP32 on disk (decoder linears INT4; vision, "
+            f"projector, embeddings, lm_head FP32); decode graph's weights {_f(dec_r, '.3f')}; weights its matrix "
+            f"products read per step (decoder linears + lm_head) {_f(step_r, '.3f')} | {ok(size_r, 1 / 6, ge=False)} "
+            f"(folder); {ok(dec_r, 1 / 6, ge=False)} (decode graph); {ok(step_r, 1 / 6, ge=False)} (per step) |"]
+    return out
 
 
 def main() -> None:
@@ -432,9 +729,13 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--n", type=int, default=1000)
     ap.add_argument("--rounds", type=int, default=10)
-    ap.add_argument("--sections", default="mlp,cnn")
+    ap.add_argument("--sections", default="mlp,cnn,vla")
     ap.add_argument("--cnn-sizes", default="64x128,128x128")
     ap.add_argument("--cnn-widths", default="64", help="ResNet widths, e.g. 64,8 (8: conf/policy/cilrs.yaml)")
+    ap.add_argument("--vla-sizes", default="small,deploy", help="policies/vla.py SIZES")
+    ap.add_argument("--vla-group", type=int, default=128, help="rtn_quantize_ group size (vla section)")
+    ap.add_argument("--vla-n", type=int, default=1000, help="calls per row, vla section (small)")
+    ap.add_argument("--vla-deploy-n", type=int, default=100, help="calls per row, vla section (deploy size)")
     ap.add_argument("--no-rss", action="store_true")
     ap.add_argument("--out", default=str(ROOT / "reports" / "deploy"))
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
@@ -458,11 +759,21 @@ def main() -> None:
             built = SECTIONS[sec](a, workdir)
             groups = built if built and isinstance(built[0], list) else [built]
             for cands in groups:
-                print(f"[{sec}] {cands[0].model}: {len(cands)} models, {a.n} calls each", file=sys.stderr)
-                interleaved(cands, a.n, a.rounds)
+                print(f"[{sec}] {cands[0].model}: {len(cands)} models, {cands[0].calls or a.n} calls each",
+                      file=sys.stderr)
+                bw0 = stream_bandwidth(a.threads) if sec == "vla" else None
+                interleaved(cands, cands[0].calls or a.n, a.rounds,
+                            warmup=20 if cands[0].warmup is None else cands[0].warmup)
+                if sec == "vla":
+                    vla_after_timing(cands, bw0, stream_bandwidth(a.threads))
+                    for c in cands:
+                        if c.extra.get("decode_weight_bytes_per_step") and c.child_folder:
+                            c.extra["decode_profile_ms_per_step"] = decode_profile(c.child_folder, c.inputs_obs,
+                                                                                   a.threads)
                 if not a.no_rss:
                     for c in cands:
-                        c.rss = measure_rss(c)
+                        if c.child:
+                            c.rss = measure_rss(c)
                 rows = table(cands)
                 all_rows += rows
                 info["load_after"] = Path("/proc/loadavg").read_text().split()[:3]

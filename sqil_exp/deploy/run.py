@@ -14,6 +14,12 @@ Files written to ``<run_dir>/deploy/`` (or ``out=...``):
 - ``*.optimized.onnx``: the graph ORT actually runs after its optimizations (machine-specific,
   for inspection: which integer kernels run);
 - ``check.json``: one entry per mode.
+
+A run whose policy is a ``CompactVLA`` (an awq / quarot run) goes to :func:`sqil_exp.deploy.vla_export.deploy_vla`
+instead: INT4 / INT8 weight-only ``MatMulNBits`` graphs (vision, prefill, decode) built from the
+run's own codes, checked token by token against its torch policy on demo states (no rollout);
+``accuracy_level``, ``lora`` and ``vla_batch`` are its keys, ``bits`` does not apply (the codes'
+width is the run's).
 """
 from __future__ import annotations
 
@@ -52,6 +58,9 @@ class DeployConfig:
     fine_bias: bool = True           # learned mode: finer int32 conv-bias grid via a code multiplier
     per_channel: bool = True         # static_ptq: per-channel weights
     reduce_range: Optional[bool] = None   # static_ptq: 7-bit weights; null: on for x86 without VNNI
+    accuracy_level: int = 4          # VLA: MatMulNBits accuracy_level (4: int8 compute; 0: fp32 compute)
+    lora: str = "side"               # VLA: LoRA as an FP32 side path (side) | re-rounded onto the base grid (requant)
+    vla_batch: int = 16              # VLA: states per ORT / torch call in the check
 
     def check(self) -> None:
         if self.run_dir in ("???", "", None):
@@ -68,6 +77,8 @@ class DeployConfig:
                 raise DeployError(f"{key}: must be >= 1")
         if self.rollout < 0 or self.threads < 1 or self.tol <= 0:
             raise DeployError("rollout must be >= 0, threads >= 1, tol > 0")
+        if self.accuracy_level not in (0, 1, 2, 3, 4) or self.lora not in ("side", "requant") or self.vla_batch < 1:
+            raise DeployError("accuracy_level must be 0..4, lora side | requant, vla_batch >= 1")
 
     def qdq_options(self) -> QdqOptions:
         return QdqOptions(self.act_dtype, self.weight_dtype, self.linear, self.requant, self.fine_bias)
@@ -317,6 +328,18 @@ def _summary(eps: list[dict]) -> dict:
 
 
 # ---------------------------------------------------------------- the whole thing
+def is_vla_run(run: RunFolder) -> bool:
+    """The run's policy is a CompactVLA (by its config, else by loading its FP policy)."""
+    import torch
+    from omegaconf import OmegaConf
+
+    if str(OmegaConf.select(run.cfg, "policy.kind", default="")) == "vla":
+        return True
+    from ..policies.vla import CompactVLA
+
+    return isinstance(torch.load(run.fp_policy, weights_only=False), CompactVLA)
+
+
 def _versions() -> dict:
     import onnx
     import onnxruntime
@@ -337,6 +360,10 @@ def deploy(cfg: DeployConfig) -> dict:
 
     cfg.check()
     run = open_run(cfg.run_dir, cfg.policy)
+    if is_vla_run(run):
+        from .vla_export import deploy_vla
+
+        return deploy_vla(cfg, run)
     if cfg.mode == "learned" and run.q_policy is None:
         raise DeployError(f"{run.path}: no quantized policy (stages finetune / quantize); method="
                           f"{run.cfg.method.name} is full precision: use mode=static_ptq to quantize it with ORT")
@@ -529,6 +556,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _printable(entry: dict) -> dict:
+    if entry.get("policy_kind") == "CompactVLA":
+        c = entry["action_check"]
+        return {k: entry[k] for k in ("mode", "run_dir", "method", "env", "quantizer", "bytes", "seconds")} | {
+            "action_check": {k: v for k, v in c.items() if isinstance(v, dict)}}
     keep = ("mode", "run_dir", "method", "env", "quantizer", "integer_kernels_run", "rollout", "seconds")
     out = {k: entry[k] for k in keep if k in entry}
     out["kernels"] = entry["kernels"]["integer_kernels"]
