@@ -1,0 +1,143 @@
+"""LIBERO adapter and scripted expert, as documentation.
+
+Building a LIBERO env compiles its MuJoCo model (~5 s), so the envs are module-scoped and shared.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("libero")
+
+from sqil_exp.domains.libero import MAX_STEPS, LiberoEnv, task_names  # noqa: E402
+from sqil_exp.domains.libero_expert import ScriptedExpert  # noqa: E402
+
+SIZE = 64
+
+
+@pytest.fixture(scope="module")
+def camera_env():
+    env = LiberoEnv("libero_object", 0, image_size=SIZE)
+    yield env
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def state_env():
+    env = LiberoEnv("libero_object", 0, render=False)
+    yield env
+    env.close()
+
+
+def test_the_four_suites_have_ten_tasks_and_openvla_budgets():
+    for suite, budget in [("libero_spatial", 220), ("libero_object", 280), ("libero_goal", 300), ("libero_10", 520)]:
+        assert len(task_names(suite)) == 10
+        assert MAX_STEPS[suite] == budget
+    assert task_names("libero_object")[0] == "pick up the alphabet soup and place it in the basket"
+
+
+def test_unknown_suite_or_task_id_raises_a_clear_error():
+    with pytest.raises(ValueError, match=r"valid ids: 0\.\.9"):
+        LiberoEnv("libero_object", 10)
+    with pytest.raises(ValueError, match="valid suites: .*libero_spatial"):
+        LiberoEnv("libero_objects", 0)
+
+
+def test_reset_from_evaluation_state_is_deterministic(camera_env):
+    env = camera_env
+    obs, info = env.reset(options={"init_state": 0})
+    again, _ = env.reset(options={"init_state": 0})
+    assert info["init_state"] == 0 and env.num_init_states == 50
+    assert env.instruction == "pick up the alphabet soup and place it in the basket"
+    np.testing.assert_allclose(obs["joint_states"], again["joint_states"])
+    np.testing.assert_array_equal(obs["agentview_rgb"], again["agentview_rgb"])
+    other, _ = env.reset(options={"init_state": 1})
+    assert not np.allclose(obs["joint_states"], other["joint_states"])
+
+
+def test_observation_layout(camera_env):
+    obs, _ = camera_env.reset(seed=123)
+    assert set(obs) == {"agentview_rgb", "eye_in_hand_rgb", "ee_pos", "ee_ori", "ee_quat", "gripper_states",
+                        "joint_states"}
+    for key in ("agentview_rgb", "eye_in_hand_rgb"):
+        assert obs[key].shape == (SIZE, SIZE, 3) and obs[key].dtype == np.uint8
+    assert obs["ee_pos"].shape == (3,) and obs["ee_ori"].shape == (3,)      # ee_ori: axis-angle
+    assert obs["gripper_states"].shape == (2,) and obs["joint_states"].shape == (7,)
+    assert camera_env.observation_space.contains(obs)
+    # the hand starts pointing down: an axis-angle of ~pi about a horizontal axis
+    assert abs(np.linalg.norm(obs["ee_ori"]) - np.pi) < 0.2
+
+
+def test_randomised_resets_differ_by_seed_and_repeat_per_seed(state_env):
+    a, _ = state_env.reset(seed=7)
+    b, _ = state_env.reset(seed=7)
+    c, _ = state_env.reset(seed=8)
+    np.testing.assert_allclose(a["joint_states"], b["joint_states"])
+    assert not np.allclose(a["joint_states"], c["joint_states"])
+
+
+def test_brightness_scales_the_images(camera_env):
+    env = camera_env
+    full, _ = env.reset(options={"init_state": 0})
+    try:
+        for level in (0.8, 0.6):
+            env.brightness = level
+            dim, _ = env.reset(options={"init_state": 0})
+            for key in ("agentview_rgb", "eye_in_hand_rgb"):
+                expected = np.clip(full[key].astype(np.float32) * level, 0, 255).astype(np.uint8)
+                assert np.abs(dim[key].astype(int) - expected.astype(int)).max() <= 1
+                assert dim[key].mean() < full[key].mean()
+    finally:
+        env.brightness = 1.0
+
+
+def test_step_contract_and_truncation(state_env):
+    env = state_env
+    env.reset(seed=1)
+    budget, env.max_steps = env.max_steps, 3
+    try:
+        for t in range(3):
+            obs, reward, terminated, truncated, info = env.step(np.zeros(7))
+            assert reward == 0.0 and not terminated and info["success"] is False
+        assert truncated and info["steps"] == 3
+    finally:
+        env.max_steps = budget
+
+
+def test_privileged_state_comes_from_the_bddl_goal(state_env):
+    env = state_env
+    env.reset(seed=2)
+    priv = env.privileged()
+    assert priv["goal"] == [("in", "alphabet_soup_1", "basket_1_contain_region")]
+    soup = priv["objects"]["alphabet_soup_1"]
+    assert soup["points"].shape[1] == 3 and 0.06 < soup["aabb_max"][2] - soup["aabb_min"][2] < 0.09  # a can
+    assert priv["sites"]["basket_1_contain_region"]["parent"] == "basket_1"
+
+
+def test_scripted_expert_solves_a_libero_object_task(state_env):
+    env = state_env
+    expert = ScriptedExpert(env)
+    obs, _ = env.reset(seed=50_123)
+    expert.reset()
+    for _ in range(env.max_steps):
+        obs, reward, terminated, truncated, info = env.step(expert.act(obs))
+        if terminated or truncated:
+            break
+    assert info["success"] and terminated and reward == 1.0, expert.log
+
+
+@pytest.mark.slow
+def test_scripted_expert_solves_a_bowl_task_by_the_rim():
+    env = LiberoEnv("libero_spatial", 0, render=False)
+    try:
+        expert = ScriptedExpert(env)
+        obs, _ = env.reset(seed=50_123)
+        expert.reset()
+        for _ in range(env.max_steps):
+            obs, _, terminated, truncated, info = env.step(expert.act(obs))
+            if terminated or truncated:
+                break
+        assert info["success"], expert.log
+        assert any("Grasp(rim" in line for line in expert.log)
+    finally:
+        env.close()
