@@ -26,6 +26,18 @@ def compose_cfg(overrides: list[str] | None = None):
         return compose("config", overrides=list(overrides or []))
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Every test runs torch on one thread: tiny models are fastest so, and on a busy 2-core machine
+    two threads were ~100x slower."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="session")
 def shared_cache(tmp_path_factory):
     """One cache for the session: the tiny expert and demos are trained once and shared."""

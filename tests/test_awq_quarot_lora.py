@@ -24,15 +24,6 @@ TEXTS = ["pick up the red bowl", "put the mug on the plate"]
 GROUP = 32
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny models run fastest on one thread (on a busy 2-core machine two threads were ~100x slower)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def tiny_vla(seed: int = 0) -> CompactVLA:
     torch.manual_seed(seed)
     policy = CompactVLA(CAMERAS, image_size=32, patch=16, vit_dim=32, vit_depth=1, vit_heads=2, dim=64, depth=2,

@@ -37,14 +37,6 @@ INSTRUCTIONS = ["pick up the black bowl and place it on the plate", "Put the mug
                 "open the top drawer of the cabinet", "turn on the stove"]
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def tiny_vla(seed: int = 0):
     torch.manual_seed(seed)
     policy = make_compact_vla("tiny", CAMERAS)

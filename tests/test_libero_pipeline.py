@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 
 import h5py
-import pytest
 import torch
 
 from sqil_exp import pipeline
@@ -22,14 +21,6 @@ TINY_LIBERO = ["+experiment=libero_awq", "env.tasks=[0]", "env.image_size=32", "
                "trainer.finetune.steps=4", "trainer.fp.batch_size=4", "trainer.finetune.batch_size=4",
                "trainer.checkpoint_every=2", "trainer.progress_bar=false", "saliency.grid=2",
                "saliency.every_k=40", "eval.episodes=1", "eval.workers=1", "eval.references=false"]
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def test_tiny_libero_chain_runs_every_stage(tmp_path):

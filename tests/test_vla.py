@@ -15,15 +15,6 @@ INSTRUCTIONS = ["pick up the black bowl and place it on the plate", "Put the mug
                 "open the top drawer of the cabinet"]
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny models run fastest on one thread (on a busy 2-core machine two threads were ~100x slower)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def tiny_vla(seed: int = 0) -> CompactVLA:
     torch.manual_seed(seed)
     policy = make_compact_vla("tiny", CAMERAS)          # 2 cameras x 4 patches, 2 decoder layers of width 64
