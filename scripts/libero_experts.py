@@ -128,32 +128,48 @@ def main(argv: list[str] | None = None) -> int:
             for i in range(args.episodes)]
     results: list[dict] = []
     bar = tqdm(total=len(jobs), desc="libero expert", unit="ep", smoothing=0.05)
-    pending = list(jobs)
-    while pending:       # a worker that dies (segfault) breaks the pool: its episodes fail, the rest go on
-        with ProcessPoolExecutor(max_workers=max(1, args.workers)) as pool:
-            futures = {pool.submit(run_episode, *job): job for job in pending}
-            pending = []
+    def record(r: dict) -> None:
+        results.append(r)
+        bar.update(1)
+        ok = sum(x["success"] for x in results)
+        bar.set_postfix(success=f"{ok}/{len(results)}", task=f"{r['suite'][7:]}:{r['task_id']}")
+        if not r["success"] and (args.show_failures or r["error"]):
+            tqdm.write(f"FAIL {r['suite']} {r['task_id']} seed {r['seed']} steps {r['steps']} "
+                       f"{r['error'] or ''}\n    " + "\n    ".join(r["log"]))
+
+    pending = list(reversed(jobs))
+    solo: list = []              # episodes that were in flight when a worker died: re-run one at a time
+    workers = max(1, args.workers)
+    while pending or solo:
+        # At most `workers` episodes in flight.  If a worker process dies (a segfault, the OOM killer) the pool
+        # breaks and we cannot tell which in-flight episode killed it, so those are re-run alone; one that kills
+        # its worker when alone is recorded as a crashed failure.  A fresh pool runs the rest.
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            running: dict = {}
             try:
-                for fut in as_completed(futures):
-                    r = fut.result()
-                    results.append(r)
-                    bar.update(1)
-                    ok = sum(x["success"] for x in results)
-                    bar.set_postfix(success=f"{ok}/{len(results)}", task=f"{r['suite'][7:]}:{r['task_id']}")
-                    if not r["success"] and (args.show_failures or r["error"]):
-                        tqdm.write(f"FAIL {r['suite']} {r['task_id']} seed {r['seed']} steps {r['steps']} "
-                                   f"{r['error'] or ''}\n    " + "\n    ".join(r["log"]))
-            except BrokenProcessPool:
-                done = {(x["suite"], x["task_id"], x["seed"]) for x in results}
-                for fut, job in futures.items():
-                    if job in done:
-                        continue
-                    if fut.done() and not fut.exception():
-                        results.append(fut.result())
+                while pending or solo or running:
+                    if solo:
+                        if not running:
+                            job = solo.pop()
+                            running[pool.submit(run_episode, *job)] = job
                     else:
-                        results.append({"suite": job[0], "task_id": job[1], "seed": job[2], "success": False,
-                                        "steps": 0, "seconds": 0.0, "error": "worker process crashed", "log": []})
-                    bar.update(1)
+                        while pending and len(running) < workers:
+                            job = pending.pop()
+                            running[pool.submit(run_episode, *job)] = job
+                    fut = next(as_completed(running))
+                    r = fut.result()            # raises BrokenProcessPool if its worker died
+                    del running[fut]
+                    record(r)
+            except BrokenProcessPool:
+                alone = len(running) == 1             # then it is the one that killed its worker
+                for fut, job in running.items():
+                    if fut.done() and fut.exception() is None:
+                        record(fut.result())
+                    elif alone:
+                        record({"suite": job[0], "task_id": job[1], "seed": job[2], "success": False, "steps": 0,
+                                "seconds": 0.0, "error": "worker process crashed", "log": []})
+                    else:
+                        solo.append(job)
     bar.close()
 
     rows = []

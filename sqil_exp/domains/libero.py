@@ -341,7 +341,7 @@ class LiberoEnv(gym.Env):
         axis / anchor); ``fixture``; ``category``.  ``sites[name]``: the BDDL region sites (``pos``, ``mat``,
         ``size`` half-extents, ``parent`` object, ``body``, the ``joints`` that move it).  Plus the parsed BDDL
         ``goal`` (e.g. ``[("on", "akita_black_bowl_1", "plate_1")]``), the end-effector (grip site) pose
-        ``eef_pos`` / ``eef_mat``, ``robot_base`` and the gripper finger qpos.  ``points=False`` skips the point
+        ``eef_pos`` / ``eef_mat``, ``robot_base``, the arm's joint angles ``arm_qpos`` and the gripper finger qpos.  ``points=False`` skips the point
         clouds (poses only: cheap enough to call every step).
         """
         sim = self.inner.sim
@@ -376,6 +376,7 @@ class LiberoEnv(gym.Env):
         return {"goal": self.goal, "objects": objects, "sites": sites,
                 "eef_pos": np.array(self.inner._eef_xpos), "eef_mat": np.array(self.inner._eef_xmat),
                 "robot_base": np.array(data.get_body_xpos(robot.robot_model.root_body)),
+                "arm_qpos": np.array(data.qpos[robot._ref_joint_pos_indexes]),
                 "gripper_qpos": np.array(data.qpos[robot._ref_gripper_joint_pos_indexes]),
                 "t": self._t}
 

@@ -67,14 +67,27 @@ def _wrap_pi(a: float) -> float:
     return float((a + np.pi) % (2 * np.pi) - np.pi)
 
 
-def nearest_equivalent(angle: float, current: float) -> float:
-    """The gripper is symmetric under a half turn: pick angle or angle + pi, whichever is closer to current."""
-    best = None
-    for cand in (angle, angle + np.pi, angle - np.pi):
-        d = abs(_wrap_pi(cand - current))
-        if best is None or d < best[0]:
-            best = (d, current + _wrap_pi(cand - current))
-    return best[1]
+WRIST_LIMIT = 2.4         # |q7| we let the Panda's last joint reach (its range is +-2.90; the map is not exactly 1:1)
+
+
+def wrist_equivalent(angle: float, current: float, q7: float, reserve: float = 0.0,
+                     dazimuth: tuple[float, ...] = (0.0,)) -> float:
+    """The closing angle equivalent to ``angle`` (mod pi: the gripper is symmetric) that the wrist can reach.
+    With the hand pointing down, its yaw is about (q1 + q3 + q5) - q7: turning the hand by +d moves the last joint
+    by about -d, and carrying it (same yaw) to a place whose azimuth around the robot base differs by +e moves
+    the last joint by about +e.  Keep q7 inside its range at every pose to visit (``dazimuth``: their azimuth
+    changes from now), also after the further ``reserve`` turn a skill adds (twisting a knob); among those,
+    the smallest turn."""
+    cands = [current + _wrap_pi(angle - current) + k * np.pi for k in (-2, -1, 0, 1, 2)]
+
+    def worst(c):
+        q = [q7 - (c - current) + e for e in dazimuth]
+        return max(abs(x) for x in q + [q[-1] - reserve])
+
+    ok = [c for c in cands if worst(c) <= WRIST_LIMIT]
+    if ok:
+        return min(ok, key=lambda c: abs(c - current))
+    return min(cands, key=worst)
 
 
 def width_along(xy: np.ndarray, angle: float) -> tuple[float, float, float, float]:
@@ -235,10 +248,17 @@ class ScriptedExpert:
         return float(np.linalg.norm(pos[:2] - priv["robot_base"][:2]))
 
     # ---------------------------------------------------------------- grasp planning
-    def plan_grasp(self, priv: dict, name: str, place_xy: np.ndarray | None = None) -> Grasp:
+    def plan_grasp(self, priv: dict, name: str, place_xy: np.ndarray | None = None,
+                   reserve: float = 0.0) -> Grasp:
         """Top-down grasp of object ``name``; ``place_xy`` (where its body will be put down) lets the choice
-        favour grasps that keep the arm within easy reach at both ends."""
+        favour grasps that keep the arm within easy reach at both ends; ``reserve``: a wrist turn the skill will
+        add after grasping."""
         obj = priv["objects"][name]
+        q7 = float(priv["arm_qpos"][6])
+        az = lambda xy: float(np.arctan2(xy[1] - priv["robot_base"][1], xy[0] - priv["robot_base"][0]))
+        az0 = az(priv["eef_pos"])
+        dazs = lambda g: (az(g) - az0,) if place_xy is None else \
+            (az(g) - az0, az(place_xy + (g[:2] - obj["pos"][:2])) - az0)
         P = obj["points"]
         top, bottom = float(P[:, 2].max()), float(P[:, 2].min())
         obstacles = self._others(priv, {name})
@@ -261,7 +281,7 @@ class ScriptedExpert:
                 room = min(self._finger_room(obstacles, center, s * np.r_[u], gz, 0.0) for s in (1.0, -1.0))
                 # a finger landing on something is worse than the palm brushing a neighbour
                 bad = 1000 * int(room < 0.069) + self._palm_cost(obstacles, center, a)
-                turn = abs(_wrap_pi(nearest_equivalent(a, current) - current))
+                turn = abs(wrist_equivalent(a, current, q7, dazimuth=dazs(center)) - current)
                 # prefer: collision-free, narrow, fingers on the long sides (w2 large), little wrist turn
                 cands.append((bad, w - 0.2 * min(w2 - w, 0.03) + 0.01 * turn, a, center, "pinch"))
         if not cands or (band_w > MAX_PINCH - 0.01 and min(c[0] for c in cands) > 0):
@@ -290,7 +310,7 @@ class ScriptedExpert:
                 if self._finger_hits(P, g, a, -1.0):
                     continue
                 bad = self._palm_cost(obstacles, g, a)
-                turn = abs(_wrap_pi(nearest_equivalent(a, current) - current))
+                turn = abs(wrist_equivalent(a, current, q7, dazimuth=dazs(g)) - current)
                 reach = self._reach(priv, g)
                 if place_xy is not None:
                     reach = max(reach, self._reach(priv, place_xy + (g[:2] - obj["pos"][:2])))
@@ -307,7 +327,8 @@ class ScriptedExpert:
             cands.append((9999, 0.0, current, c, "fallback"))
         cands.sort(key=lambda c: (c[0], c[1]))
         bad, _, a, g, kind = cands[0]
-        return Grasp(g, nearest_equivalent(a, current), kind + ("?" if bad else ""), g - obj["pos"])
+        return Grasp(g, wrist_equivalent(a, current, q7, reserve, dazs(g)), kind + ("?" if bad else ""),
+                     g - obj["pos"])
 
     def _escape_overhang(self, priv: dict, name: str) -> np.ndarray | None:
         """Horizontal shift that moves the object's footprint out from under obstacles above it (a cabinet top
@@ -346,6 +367,7 @@ class ScriptedExpert:
                            grip[2] + PALM_ABOVE).any())
 
     def _sampled_grasps(self, priv: dict, name: str, obstacles: np.ndarray, current: float) -> list:
+        q7 = float(priv["arm_qpos"][6])
         """Top-down pinches sampled over the object's footprint: the pads must close on a narrow part of the
         object (at most MAX_PINCH wide), the open fingers and the palm must touch nothing; as deep as the
         palm allows.  Finds handles of pots and similar parts a whole-object grasp cannot take."""
@@ -382,7 +404,7 @@ class ScriptedExpert:
                         continue
                     offc = abs(span.max() + span.min()) / 2       # material off-centre: pushed when closing
                     dist = float(np.linalg.norm(xy - obj["pos"][:2]))
-                    turn = abs(_wrap_pi(nearest_equivalent(a, current) - current))
+                    turn = abs(wrist_equivalent(a, current, q7) - current)
                     # thin parts (handles) are held firmly; a wide strip near the opening is not
                     width = float(span.max() - span.min())
                     out.append((0, offc + width + 0.2 * dist + 0.01 * turn, a,
@@ -655,7 +677,8 @@ class ScriptedExpert:
             return
         h, d, jname = self._handle(p, region)
         # push the handle / front with the closed fingers, hand pointing down
-        angle = nearest_equivalent(float(np.arctan2(d[1], d[0])) + np.pi / 2, closing_angle(p["eef_mat"]))
+        angle = wrist_equivalent(float(np.arctan2(d[1], d[0])) + np.pi / 2, closing_angle(p["eef_mat"]),
+                                 float(p["arm_qpos"][6]))
         R = down_mat(angle)
         contact = h + 0.03 * d                      # closed fingers ~1 cm in front of the handle bar
         self._say(f"close {region}: push at {np.round(contact, 3)} along {np.round(-d, 2)}")
@@ -688,8 +711,8 @@ class ScriptedExpert:
                                  name + "::knob": {**p["objects"][name], "points": knob[grip]},
                                  name + "::rest": {**p["objects"][name], "points": np.concatenate(
                                      [pts[body != j["body"]], knob[~grip]])}}}
-        g = self.plan_grasp(view, name + "::knob")
         sign = 1.0 if j["axis"][2] > 0 else -1.0      # +qpos turns counter-clockwise about +z
+        g = self.plan_grasp(view, name + "::knob", reserve=sign * 1.0)
         self._say(f"turn on {name}: {g}, axis {np.round(j['axis'], 2)}")
         R = down_mat(g.angle)
         start = p["eef_pos"]
@@ -757,7 +780,7 @@ class ScriptedExpert:
             cost = self._palm_cost(Q, np.r_[spot, zdip], a) + 0.1 * abs(np.cos(a - np.arctan2(e[1], e[0]) - np.pi / 2))
             if best is None or cost < best[0]:
                 best = (cost, a)
-        R = down_mat(nearest_equivalent(best[1], cur))
+        R = down_mat(wrist_equivalent(best[1], cur, float(p["arm_qpos"][6])))
         start = p["eef_pos"]
         high = max(start[2], float(P[:, 2].max()) + 0.08)
         yield from self._move(np.r_[start[:2], high], None, CLOSE, tol=0.02, max_steps=30, settle=0.02)
