@@ -74,7 +74,7 @@ def _counts(agg: pd.DataFrame) -> str:
     """How many episodes and seeds stand behind the cells, and which cells have fewer."""
     full = agg["n_episodes"].max(), agg["n_seeds"].max()
     short = agg[(agg["n_episodes"] < full[0]) | (agg["n_seeds"] < full[1])]
-    text = f"Each cell: {int(full[0])} evaluation episodes over {int(full[1])} seeds"
+    text = f"Each cell: {int(full[0])} evaluation episodes over {int(full[1])} seed{'s' if full[1] > 1 else ''}"
     if short.empty:
         return text + "."
     return text + ", except " + ", ".join(f"{r.task}/{r.method} ({int(r.n_episodes)} ep, {int(r.n_seeds)} seeds)"
@@ -141,12 +141,24 @@ def render_conditions(spec: dict, runs: pd.DataFrame, failed: list[Path], comman
     return agg[cols], "\n".join(lines) + "\n"
 
 
+def binomial_se(agg: pd.DataFrame, scale: float) -> pd.DataFrame:
+    """Where one seed stands behind a success rate, its spread is the binomial standard error of the
+    episodes, sqrt(p (1 - p) / n), not a (zero) std over seeds; ``error`` says which one a cell shows."""
+    one = agg["n_seeds"] <= 1
+    p = (agg["mean"] / scale).clip(0, 1)
+    se = (p * (1 - p) / agg["n_episodes"].clip(lower=1)) ** 0.5 * scale
+    return agg.assign(std=agg["std"].where(~one, se), error=["binomial s.e." if o else "std over seeds" for o in one])
+
+
 def render(spec: dict, runs: pd.DataFrame, failed: list[Path], command: str) -> tuple[pd.DataFrame, str]:
     table = spec["table"]
     if table.get("conditions"):
         return render_conditions(spec, runs, failed, command)
-    metric = table.get("metric", "return")
-    agg = aggregate(runs, metric)
+    metric, scale = table.get("metric", "return"), table.get("scale", 1.0)
+    agg = aggregate(runs, metric, scale=scale)
+    rate = table.get("rate", False)      # a success rate: one seed's spread is the binomial s.e.
+    if rate:
+        agg = binomial_se(agg, scale)
     paper = table.get("paper", {})
     agg["paper"] = [paper.get(m, {}).get(t) for m, t in zip(agg["method"], agg["task"])]
     order = table.get("order")
@@ -156,16 +168,38 @@ def render(spec: dict, runs: pd.DataFrame, failed: list[Path], command: str) -> 
                             for m, s, p in zip(agg["mean"], agg["std"], agg["paper"])])
     rows, cols = table.get("rows", "task"), table.get("columns", "method")
     wide = cell.pivot_table(index=rows, columns=cols, values="cell", aggfunc="first", sort=False)
-    if order:
+    if order and cols == "method":
         wide = wide[[c for c in order if c in wide.columns]]
+    if order and rows == "method":
+        wide = wide.loc[[r for r in order if r in wide.index]]
+    if rows == "method":
+        wide.insert(0, "episodes", agg.groupby("method")["n_episodes"].min().reindex(wide.index).astype(int))
     if "expert.expert_return_mean" in runs and rows == "task":
         wide.insert(0, "expert", runs.groupby("task")["expert.expert_return_mean"].first().round(1))
-    lines = _header(spec, runs, command, f"{metric} mean ± std over seeds (the paper's figure in parentheses "
-                                         "where it has one)")
-    lines += [wide.to_markdown(), "", _counts(agg)] + _footer(spec, failed, runs)
+    spread = "std over seeds, or the binomial standard error of the episodes where one seed ran" if rate \
+        else "std over seeds"
+    lines = _header(spec, runs, command, f"{metric}{' (%)' if scale == 100 else ''} mean ± {spread} (the "
+                                         "paper's figure in parentheses where it has one)")
+    lines += [wide.to_markdown(), "", _counts(agg)]
+    if table.get("per_condition"):
+        lines += ["", per_condition(runs, metric, scale, order, table.get("condition_label", "condition"))]
+    lines += _footer(spec, failed, runs)
     cols_out = ["task", "method", "quantizer", "bits", "weight_bits", "act_bits", "metric", "mean", "std",
-                "n_episodes", "n_seeds", "paper"] + [k for k in KEYS[5:] if k in agg]
+                "n_episodes", "n_seeds", "paper"] + (["error"] if rate else []) + [k for k in KEYS[5:] if k in agg]
     return agg[cols_out], "\n".join(lines) + "\n"
+
+
+def per_condition(runs: pd.DataFrame, metric: str, scale: float, order: list | None, label: str) -> str:
+    """Each condition's (e.g. each LIBERO task's) metric per method, pooled over seeds."""
+    cols = sorted({c.split(".")[1] for c in runs if c.startswith("evaluate.") and c.count(".") == 2
+                   and c.endswith(f".{metric}")}, key=lambda c: (len(c), c))
+    if not cols:
+        return ""
+    g = runs.groupby("method")[[f"evaluate.{c}.{metric}" for c in cols]].mean() * scale
+    g.columns = cols
+    if order:
+        g = g.loc[[m for m in order if m in g.index]]
+    return f"{metric}{' (%)' if scale == 100 else ''} per {label}:\n\n" + g.round(0).astype(int).to_markdown()
 
 
 def plot(agg: pd.DataFrame, path: Path, title: str) -> None:

@@ -15,6 +15,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from hydra.experimental.callback import Callback
+
 from .report import load_spec, write_report
 
 
@@ -49,6 +51,31 @@ def commands(spec: dict, paper: bool = False, extra: list[str] | None = None) ->
     cmds.append(base + [f"{k}={v}" for k, v in params.items()] + fixed
                 + _launcher(spec) + [f"hydra.sweep.dir={sweep_dir(spec)}"])
     return cmds
+
+
+class WriteReport(Callback):
+    """A Hydra callback: when a multirun ends, write the sweep file's report from its run folders.
+
+    An experiment that is a whole table (``+experiment=libero_awq``) names it in its config::
+
+        hydra:
+          mode: MULTIRUN
+          callbacks:
+            report: {_target_: sqil_exp.sweep.WriteReport, sweep: sweeps/libero_awq.yaml}
+    """
+
+    def __init__(self, sweep: str) -> None:
+        self.spec = load_spec(sweep)
+
+    def on_multirun_end(self, config, **kwargs) -> None:
+        root = Path(config.hydra.sweep.dir)
+        if not any(root.rglob("metrics.json")):
+            print(f"no finished run under {root}: no report written", flush=True)
+            return
+        command = "python -m sqil_exp " + " ".join(config.hydra.overrides.task)
+        csv, md = write_report(self.spec, root, Path("reports"), command)
+        print(md.read_text())
+        print(f"wrote {csv} and {md}", flush=True)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -26,6 +26,13 @@ def compose_cfg(overrides: list[str] | None = None):
         return compose("config", overrides=list(overrides or []))
 
 
+def compose_cfg_with_hydra(overrides: list[str] | None = None):
+    """The composed config with its ``hydra`` node (mode, sweeper, callbacks)."""
+    register()
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        return compose("config", overrides=list(overrides or []), return_hydra_config=True)
+
+
 @pytest.fixture(autouse=True)
 def one_thread():
     """Every test runs torch on one thread: tiny models are fastest so, and on a busy 2-core machine

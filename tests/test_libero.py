@@ -68,6 +68,12 @@ def test_observation_layout(camera_env):
     assert abs(np.linalg.norm(obs["ee_ori"]) - np.pi) < 0.2
 
 
+def test_a_video_frame_is_the_agent_view_the_policy_just_saw(camera_env):
+    camera_env.reset(seed=5)
+    obs, *_ = camera_env.step(np.array([0.3, 0, 0, 0, 0, 0, -1.0]))
+    np.testing.assert_array_equal(camera_env.render(), obs["agentview_rgb"])
+
+
 def test_randomised_resets_differ_by_seed_and_repeat_per_seed(state_env):
     a, _ = state_env.reset(seed=7)
     b, _ = state_env.reset(seed=7)

@@ -20,7 +20,8 @@ TINY_LIBERO = ["+experiment=libero_awq", "env.tasks=[0]", "env.image_size=32", "
                "quantizer.calib_samples=16", "quantizer.lora_rank=4", "trainer.fp.steps=6",
                "trainer.finetune.steps=4", "trainer.fp.batch_size=4", "trainer.finetune.batch_size=4",
                "trainer.checkpoint_every=2", "trainer.progress_bar=false", "saliency.grid=2",
-               "saliency.every_k=40", "eval.episodes=1", "eval.workers=1", "eval.references=false"]
+               "saliency.every_k=40", "eval.episodes=1", "eval.workers=1", "eval.references=false",
+               "trainer.threads=1"]
 
 
 def test_tiny_libero_chain_runs_every_stage(tmp_path):

@@ -54,3 +54,49 @@ def test_sweep_prepares_shared_stages_then_runs_the_table():
     assert "method=fp,ptq,qat,lppd,qrd,sqil" in cmds[2] and "hydra.sweep.dir=multirun/mujoco" in cmds[2]
     paper = commands(load_spec(ROOT / "sweeps" / "mujoco.yaml"), paper=True)
     assert "trainer=paper" in paper[2] and "eval=paper" in paper[2]
+
+
+def _libero_run(root: Path, suite: str, method: str, per_task: list[int], episodes: int = 5) -> None:
+    """A finished LIBERO run: ``per_task[i]`` successes out of ``episodes`` on task i."""
+    d = root / suite / f"method={method}"
+    d.mkdir(parents=True)
+    q = method != "fp"
+    n = episodes * len(per_task)
+    m = {"task": suite, "method": method, "seed": 0, "quantizer": "awq" if q else "none",
+         "weight_bits": 4 if q else 32, "act_bits": 32, "beta": 2.0, "p": 0.2, "distance": "l2",
+         "weighting": "sis", "every_k": 16, "perturbation": "blur", "demo_episodes": 10,
+         "evaluate.success_rate": sum(per_task) / n, "evaluate.episodes": n}
+    m.update({f"evaluate.{i}.success_rate": s / episodes for i, s in enumerate(per_task)})
+    (d / "metrics.json").write_text(json.dumps(m))
+
+
+def test_a_libero_table_has_methods_as_rows_suites_as_columns_and_each_tasks_rate(tmp_path):
+    _libero_run(tmp_path / "runs", "libero_object", "fp", [5, 4, 3])
+    _libero_run(tmp_path / "runs", "libero_object", "ptq", [2, 1, 0])
+    spec = load_spec(ROOT / "sweeps" / "libero_awq.yaml")
+    csv, md = write_report(spec, tmp_path / "runs", tmp_path / "reports", command="python -m sqil_exp +experiment=x")
+    df = pd.read_csv(csv).set_index("method")
+    assert df.loc["fp", "mean"] == pytest.approx(80.0) and df.loc["fp", "n_episodes"] == 15
+    # one seed: the spread is the binomial standard error of its 15 episodes, sqrt(.8 * .2 / 15)
+    assert df.loc["fp", "std"] == pytest.approx(100 * (0.8 * 0.2 / 15) ** 0.5)
+    assert df.loc["fp", "error"] == "binomial s.e." and df.loc["ptq", "paper"] == 81.3
+    text = md.read_text()
+    assert "| fp       |         15 | 80.0 ± 10.3 (83.9) |" in text      # episodes, then the suite's cell
+    assert "| ptq      |  40 |  20 |   0 |" in text                      # each task's success rate (%)
+    assert "Not run yet (rerun the sweep command to resume them): qat/seed 0, sqil/seed 0." in text
+
+
+@pytest.mark.parametrize("experiment", ["libero_awq", "libero_quarot"])
+def test_the_libero_headline_command_is_its_sweep_files_table(experiment):
+    """``python -m sqil_exp +experiment=libero_awq`` is a multirun over the sweep file's methods that
+    ends by writing the sweep file's report."""
+    from omegaconf import OmegaConf
+
+    from .conftest import compose_cfg_with_hydra
+
+    cfg = compose_cfg_with_hydra([f"+experiment={experiment}"])
+    spec = load_spec(ROOT / "sweeps" / f"{experiment}.yaml")
+    assert str(cfg.hydra.mode) == "RunMode.MULTIRUN"
+    assert cfg.hydra.sweeper.params.method == spec["params"]["method"]
+    assert cfg.hydra.callbacks.report.sweep == f"sweeps/{experiment}.yaml"
+    assert OmegaConf.select(cfg, "hydra.sweep.dir") == f"multirun/{spec['name']}"

@@ -1,22 +1,13 @@
 # @package _global_
-# The paper's manipulation setting (Table "libero_comparison") at a CPU-sized protocol: scripted
-# demonstrations on one LIBERO suite -> FP compact VLA -> SIS (8 x 8 blurred patches of the agent view)
-# -> QuaRot INT4 weight-only PTQ -> QLoRA fine-tuning (QAT / SQIL) -> LIBERO evaluation from
-# the suite's fixed initial states. env=libero/spatial|object|goal|long picks the suite; eval=libero_paper
-# runs the paper's protocol (50 episodes per task, 3 rounds).
+# libero_awq with QuaRot as the INT4 quantizer (the paper's Table "libero_comparison", QuaRot rows):
+# norms folded, a random Hadamard rotation fused into the weights (online where it cannot be), then RTN.
 defaults:
-  - override /env: libero/object
-  - override /expert: scripted
-  - override /policy: vla
+  - libero_awq
   - override /quantizer: quarot_w4
-  - override /saliency: blur
-  - override /trainer: libero
 
-demos:
-  episodes: 10          # successful scripted demos per task (randomised resets)
-saliency:
-  every_k: 16           # CPU-sized: every 16th frame is scored (the paper: k = 4)
-  batch_states: 4       # x 64 perturbed copies per forward pass
-eval:
-  episodes: 5           # per task, from the suite's fixed initial states 0..4
-  episode_timeout: 900.0
+hydra:
+  sweep:
+    dir: multirun/libero_quarot
+  callbacks:
+    report:
+      sweep: sweeps/libero_quarot.yaml

@@ -10,5 +10,6 @@ finetune:
   steps: 800
   lr: 5.0e-4
   batch_size: 16
+threads: 2              # the table's runs go one after another (hydra/launcher=basic), each on both cores
 checkpoint_every: 250
 log_every: 25

@@ -261,11 +261,15 @@ class LiberoEnv(gym.Env):
             self._env = None
 
     def render(self):
-        """The current agent-view image (already rotated), for rgb_array rendering."""
+        """The current agent-view image (already rotated), for rgb_array rendering: the last observation's
+        frame, so a recorded episode costs no extra render calls."""
         if not self.render_images:
             raise RuntimeError("LiberoEnv(render=False) has no cameras")
-        self.inner._update_observables(force=True)
-        return self._obs(self.inner._get_observations())[self.image_key(self.cameras[0])]
+        last = getattr(self, "_last_frame", None)
+        if last is None:
+            self.inner._update_observables(force=True)
+            self._obs(self.inner._get_observations())
+        return self._last_frame
 
     def _obs(self, raw: dict) -> dict[str, np.ndarray]:
         obs = {"ee_pos": np.array(raw["robot0_eef_pos"], dtype=np.float64),
@@ -279,6 +283,7 @@ class LiberoEnv(gym.Env):
                 if self.brightness != 1.0:
                     img = np.clip(img.astype(np.float32) * self.brightness, 0, 255)
                 obs[self.image_key(cam)] = np.ascontiguousarray(img, dtype=np.uint8)
+            self._last_frame = obs[self.image_key(self.cameras[0])]
         return obs
 
     # ----------------------------------------------------------- privileged state

@@ -1,0 +1,31 @@
+# The paper's Table "libero_comparison", AWQ rows: LIBERO success rates of the compact VLA at INT4.
+# Run:     python -m sqil_exp +experiment=libero_quarot    (the same multirun; or python -m sqil_exp.sweep sweeps/libero_quarot.yaml)
+#          env=libero/spatial|goal|long picks another suite; eval=libero_paper the paper's protocol
+# Report:  python -m sqil_exp.report sweeps/libero_quarot.yaml
+name: libero_quarot
+title: "LIBERO, compact VLA at INT4 weight-only (QuaRot) (paper Table \"libero_comparison\")"
+experiment: libero_quarot
+params:
+  method: fp,ptq,qat,sqil
+  seed: "0"
+paper_scale: [eval=libero_paper, "seed=0,1,2"]
+table:
+  rows: method
+  columns: task
+  metric: success_rate
+  scale: 100
+  rate: true                    # one seed: the binomial standard error of its episodes
+  per_condition: true           # and each task's success rate
+  condition_label: task (task index in the suite)
+  order: [fp, ptq, qat, sqil]
+  paper:                        # the paper's Table "libero_comparison" (OpenVLA, INT4 QuaRot)
+    fp: {libero_spatial: 84.0, libero_object: 83.9, libero_goal: 76.6, libero_10: 50.7}
+    ptq: {libero_spatial: 81.2, libero_object: 81.7, libero_goal: 74.8, libero_10: 47.6}
+    qat: {libero_spatial: 81.8, libero_object: 82.8, libero_goal: 75.2, libero_10: 48.0}
+    sqil: {libero_spatial: 83.8, libero_object: 83.7, libero_goal: 76.3, libero_10: 49.4}
+notes: |
+  The paper's figures are OpenVLA (7B, pretrained, fine-tuned on LIBERO's human demonstrations);
+  ours is a 6.7M-parameter VLA trained from scratch on scripted demonstrations on a CPU, so only
+  the ordering PTQ < QAT < SQIL ~ FP is comparable. Episodes start from the suite's fixed initial
+  states 0..E-1; per-episode results (seconds, steps, success, crashes) are in each run's
+  stages/evaluate*/episodes.jsonl, videos in stages/evaluate*/videos when eval.videos > 0.
