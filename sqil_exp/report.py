@@ -183,10 +183,35 @@ def render(spec: dict, runs: pd.DataFrame, failed: list[Path], command: str) -> 
     lines += [wide.to_markdown(), "", _counts(agg)]
     if table.get("per_condition"):
         lines += ["", per_condition(runs, metric, scale, order, table.get("condition_label", "condition"))]
+    if table.get("stage_times"):
+        lines += ["", stage_times(runs)]
     lines += _footer(spec, failed, runs)
     cols_out = ["task", "method", "quantizer", "bits", "weight_bits", "act_bits", "metric", "mean", "std",
                 "n_episodes", "n_seeds", "paper"] + (["error"] if rate else []) + [k for k in KEYS[5:] if k in agg]
     return agg[cols_out], "\n".join(lines) + "\n"
+
+
+def stage_times(runs: pd.DataFrame) -> str:
+    """Wall time of every stage the table's runs used, each cached stage once (whichever run computed it;
+    a stage resumed from a checkpoint counts its last session only)."""
+    from .cache import DONE
+
+    seen, rows = set(), []
+    for r in runs.itertuples():
+        f = Path(r.run_dir) / "stages.json"
+        for name, st in (json.loads(f.read_text()).items() if f.exists() else ()):
+            meta = Path(st["path"]) / DONE
+            if st["path"] in seen or not meta.exists():
+                continue
+            seen.add(st["path"])
+            label = {"evaluate": f"evaluate {r.method}", "evaluate_fp": "evaluate fp",
+                     "evaluate_quantize": "evaluate ptq", "finetune": f"finetune {r.method}"}.get(name, name)
+            rows.append((label, json.loads(meta.read_text()).get("seconds", float("nan")) / 60))
+    if not rows:
+        return ""
+    t = pd.DataFrame(rows, columns=["stage", "minutes"]).round(1)
+    return (f"Wall time of each stage on this machine (computed once, then cached; {t['minutes'].sum():.0f} "
+            "minutes in all):\n\n" + t.to_markdown(index=False))
 
 
 def per_condition(runs: pd.DataFrame, metric: str, scale: float, order: list | None, label: str) -> str:

@@ -17,6 +17,7 @@ table:
   rate: true                    # one seed: the binomial standard error of its episodes
   per_condition: true           # and each task's success rate
   condition_label: task (task index in the suite)
+  stage_times: true             # the wall time of every stage
   order: [fp, ptq, qat, sqil]
   paper:                        # the paper's Table "libero_comparison" (OpenVLA, INT4 AWQ)
     fp: {libero_spatial: 84.0, libero_object: 83.9, libero_goal: 76.6, libero_10: 50.7}

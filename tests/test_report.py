@@ -68,6 +68,12 @@ def _libero_run(root: Path, suite: str, method: str, per_task: list[int], episod
          "evaluate.success_rate": sum(per_task) / n, "evaluate.episodes": n}
     m.update({f"evaluate.{i}.success_rate": s / episodes for i, s in enumerate(per_task)})
     (d / "metrics.json").write_text(json.dumps(m))
+    stages = {}   # the cached stages the run used: the FP policy is shared, each evaluation its own
+    for name, folder, seconds in [("fp", "fp/k1", 1200.0), ("evaluate", f"evaluate/{method}", 300.0)]:
+        (root / "cache" / folder).mkdir(parents=True, exist_ok=True)
+        (root / "cache" / folder / "_done.json").write_text(json.dumps({"seconds": seconds}))
+        stages[name] = {"key": folder, "path": str(root / "cache" / folder)}
+    (d / "stages.json").write_text(json.dumps(stages))
 
 
 def test_a_libero_table_has_methods_as_rows_suites_as_columns_and_each_tasks_rate(tmp_path):
@@ -84,6 +90,8 @@ def test_a_libero_table_has_methods_as_rows_suites_as_columns_and_each_tasks_rat
     assert "| fp       |         15 | 80.0 ± 10.3 (83.9) |" in text      # episodes, then the suite's cell
     assert "| ptq      |  40 |  20 |   0 |" in text                      # each task's success rate (%)
     assert "Not run yet (rerun the sweep command to resume them): qat/seed 0, sqil/seed 0." in text
+    # the shared FP policy's 20 minutes count once, beside each method's own 5-minute evaluation
+    assert "30 minutes in all" in text and "| evaluate ptq |         5 |" in text
 
 
 @pytest.mark.parametrize("experiment", ["libero_awq", "libero_quarot"])
