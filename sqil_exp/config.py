@@ -98,6 +98,7 @@ class LiberoEnvConfig:
     cameras: List[str] = field(default_factory=lambda: ["agentview", "robot0_eye_in_hand"])
     max_steps: Optional[int] = None  # null: OpenVLA's budget (spatial 220, object 280, goal 300, long 520)
     wait_steps: int = 10             # no-op steps after a reset, as OpenVLA's LIBERO evaluation
+    init_states: int = field(default=50, metadata=NOT_KEYED)   # the suite's fixed evaluation states per task
 
     def check(self, key: str) -> None:
         _require(self.suite in LIBERO_SUITES, f"{key}.suite", f"got {self.suite!r}; one of {', '.join(LIBERO_SUITES)}")
@@ -420,4 +421,7 @@ def to_typed(cfg: DictConfig) -> Config:
                               f"(add e.g. '- {f.name}_schema' is missing in its defaults list)")
     if obj.stop_after is not None:
         _require(obj.stop_after in STAGES, "stop_after", f"got {obj.stop_after!r}; one of {', '.join(STAGES)}")
+    if isinstance(obj.env, LiberoEnvConfig):   # episode i starts from the suite's fixed initial state i
+        _require(obj.eval.episodes <= obj.env.init_states, "eval.episodes",
+                 f"got {obj.eval.episodes}; a LIBERO task has {obj.env.init_states} fixed initial states")
     return obj

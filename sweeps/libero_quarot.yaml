@@ -1,6 +1,6 @@
 # The paper's Table "libero_comparison", AWQ rows: LIBERO success rates of the compact VLA at INT4.
 # Run:     python -m sqil_exp +experiment=libero_quarot    (the same multirun; or python -m sqil_exp.sweep sweeps/libero_quarot.yaml)
-#          env=libero/spatial|goal|long picks another suite; eval=libero_paper the paper's protocol
+#          env=libero/spatial|goal|long picks another suite; eval=paper the paper's protocol
 # Report:  python -m sqil_exp.report sweeps/libero_quarot.yaml
 name: libero_quarot
 title: "LIBERO, compact VLA at INT4 weight-only (QuaRot) (paper Table \"libero_comparison\")"
@@ -8,7 +8,7 @@ experiment: libero_quarot
 params:
   method: fp,ptq,qat,sqil
   seed: "0"
-paper_scale: [eval=libero_paper, "seed=0,1,2"]
+paper_scale: [eval=paper, "seed=0,1,2"]
 table:
   rows: method
   columns: task

@@ -37,6 +37,18 @@ def test_every_experiment_composes(experiment):
     to_typed(compose_cfg([f"+experiment={experiment}"]))
 
 
+@pytest.mark.parametrize("experiment,episodes", [("dmc_w4a4", 10), ("libero_awq", 50)])
+def test_eval_paper_is_each_domains_paper_protocol(experiment, episodes):
+    """eval=paper: 3 rounds; on LIBERO one episode from each of a task's 50 fixed initial states."""
+    cfg = to_typed(compose_cfg([f"+experiment={experiment}", "eval=paper"]))
+    assert (cfg.eval.episodes, cfg.eval.seeds) == (episodes, 3)
+
+
+def test_libero_cannot_evaluate_more_episodes_than_fixed_initial_states():
+    with pytest.raises(ConfigError, match="eval.episodes: got 51; a LIBERO task has 50 fixed initial states"):
+        to_typed(compose_cfg(["+experiment=libero_awq", "eval.episodes=51"]))
+
+
 @pytest.mark.parametrize("name", ["fp", "ptq", "qat", "qrd", "sqil", "lppd"])
 def test_every_method_builds_its_objective(name, tiny):
     """The objective each method names is the paper's: which terms are on, and how states are weighed."""

@@ -2,7 +2,7 @@
 # The paper's manipulation setting (Table "libero_comparison") at a CPU-sized protocol: scripted
 # demonstrations on one LIBERO suite -> FP compact VLA -> SIS (8 x 8 blurred patches of the agent view)
 # -> AWQ INT4 weight-only PTQ -> QLoRA fine-tuning (QAT / SQIL) -> LIBERO evaluation from
-# the suite's fixed initial states. env=libero/spatial|object|goal|long picks the suite; eval=libero_paper
+# the suite's fixed initial states. env=libero/spatial|object|goal|long picks the suite; eval=paper
 # runs the paper's protocol (50 episodes per task, 3 rounds). The command is the whole table: a multirun over
 # the methods (FP, PTQ, QAT, SQIL share the demos, the FP policy and the PTQ model through the cache) that
 # ends by writing reports/libero_awq.{csv,md}; method=sqil picks one row.
@@ -13,16 +13,13 @@ defaults:
   - override /quantizer: awq_w4
   - override /saliency: blur
   - override /trainer: libero
+  - override /eval: libero
 
 demos:
   episodes: 10          # successful scripted demos per task (randomised resets)
 saliency:
   every_k: 16           # CPU-sized: every 16th frame is scored (the paper: k = 4)
   batch_states: 4       # x 64 perturbed copies per forward pass
-eval:
-  episodes: 3           # per task, from the suite's fixed initial states 0..2 (30 per method on a 10-task suite)
-  episode_timeout: 900.0
-  videos: 1             # the first episode of each task as mp4, with a LeRobot-style eval_info.json
 
 hydra:
   mode: MULTIRUN
