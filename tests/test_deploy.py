@@ -283,6 +283,29 @@ def test_dict_observations_export_one_input_per_key():
     assert np.abs(got - want).mean() < 0.02 * np.abs(want).mean()
 
 
+def test_a_cilrs_policy_exports_with_any_batch_size_and_picks_each_states_branch():
+    """The command selects a branch by gather, not by arange indexing, so the exported graph keeps
+    a free batch dimension and every state of a batch uses its own command's branch."""
+    from sqil_exp.deploy.run import batch_size_for
+    from sqil_exp.policies.cilrs import CilrsPolicy
+    from sqil_exp.quant import fold_batchnorm_
+
+    torch.manual_seed(0)
+    n = 48
+    obs = {"image": torch.randint(0, 255, (n, 4, 64, 32), dtype=torch.uint8), "speed": 30 * torch.rand(n, 1),
+           "command": torch.randint(0, 3, (n,))}
+    pi = fold_batchnorm_(CilrsPolicy(4, 2, [1, 1, 1, 1], 4, 16, 30.0, 0.05).eval())
+    q = quantize_(pi, QuantizerConfig(weight_bits=8, act_bits=8), obs)
+    model, _ = export_qdq(q, {k: v[:1] for k, v in obs.items()}, calib={k: v.numpy() for k, v in obs.items()})
+    sess = ort_session(model)
+    states = {k: v.numpy() for k, v in obs.items()}
+    assert batch_size_for(sess, q, states) == 256
+    with torch.no_grad():
+        want = q.act(obs).numpy()
+    got = run_batched(sess, states, batch=n)[0]
+    assert np.abs(got - want).max() < 0.05 * np.abs(want).max()
+
+
 # ---------------------------------------------------------------- 5. run folders
 def _fake_run(root: Path) -> Path:
     """A run folder as python -m sqil_exp leaves it: config, stage links, FP + W4A4 policies, demos."""

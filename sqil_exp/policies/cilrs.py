@@ -99,7 +99,7 @@ class CilrsPolicy(nn.Module):
         feat = self.encoder(x)
         j = self.join(torch.cat([feat, self.speed_in(speed)], -1))
         every = torch.stack([b(j) for b in self.branches], 1)
-        mean = every[torch.arange(len(command)), command]
+        mean = every.gather(1, command[:, None, None].expand(-1, 1, every.shape[-1])).squeeze(1)   # its command's branch
         return torch.cat([mean, self.log_std.expand_as(mean), self.speed_out(feat), speed], -1)
 
     def act(self, obs: dict) -> torch.Tensor:
