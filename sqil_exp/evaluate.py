@@ -56,11 +56,16 @@ def _init_worker(policy_file: str, env_cfg: Any, eval_cfg: Any) -> None:
 
 
 def _env(condition):
+    """The worker's env for ``condition``; one at a time (a LIBERO scene holds ~0.3 GB, and the jobs come
+    condition after condition), so the previous condition's env is closed first."""
     from .domains import make_env
 
-    if condition not in _WORKER["envs"]:
-        _WORKER["envs"][condition] = make_env(_WORKER["env_cfg"], condition=condition, eval_cfg=_WORKER["eval_cfg"])
-    return _WORKER["envs"][condition]
+    envs = _WORKER["envs"]
+    if condition not in envs:
+        for old in list(envs):
+            envs.pop(old).close()
+        envs[condition] = make_env(_WORKER["env_cfg"], condition=condition, eval_cfg=_WORKER["eval_cfg"])
+    return envs[condition]
 
 
 def _save_video(frames: list, path: str, fps: int = 10) -> None:

@@ -143,3 +143,27 @@ def test_the_smoke_experiment_prints_its_results_table(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     table = proc.stdout[proc.stdout.index("policy"):]
     assert all(row in table for row in ("FP", "PTQ", "SQIL"))
+
+
+def test_an_evaluation_worker_holds_one_env_at_a_time(monkeypatch):
+    """Jobs come condition after condition; a worker closes the last condition's env before it makes
+    the next one (ten LIBERO scenes at ~0.3 GB each would otherwise stay alive in every worker)."""
+    from sqil_exp import domains, evaluate
+
+    made, closed = [], []
+
+    class Env:
+        def __init__(self, condition):
+            self.condition = condition
+            made.append(condition)
+
+        def close(self):
+            closed.append(self.condition)
+
+    monkeypatch.setattr(domains, "make_env", lambda cfg, condition=None, eval_cfg=None: Env(condition))
+    monkeypatch.setitem(evaluate._WORKER, "envs", {})
+    monkeypatch.setitem(evaluate._WORKER, "env_cfg", None)
+    monkeypatch.setitem(evaluate._WORKER, "eval_cfg", None)
+    for c in ["0", "0", "1", "1", "2"]:
+        assert evaluate._env(c).condition == c
+    assert made == ["0", "1", "2"] and closed == ["0", "1"] and list(evaluate._WORKER["envs"]) == ["2"]
