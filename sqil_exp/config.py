@@ -203,6 +203,7 @@ class VlaPolicyConfig:
     size: str = "default"         # tiny | small (= default) | base | base_p16 | deploy (policies/vla.py SIZES)
     cameras: List[str] = field(default_factory=lambda: ["agentview_rgb", "eye_in_hand_rgb"])
     max_instr_len: int = 24
+    proprio: List[str] = field(default_factory=list, metadata=KEYED_IF_SET)   # e.g. [ee_pos, ee_ori, gripper_states]
 
     def check(self, key: str) -> None:
         from .policies.vla import SIZES   # noqa: PLC0415 (torch-free module import is cheap)

@@ -140,7 +140,7 @@ def train_fp(cfg: Any, demo_file: Path, out: Path) -> dict:
     if hasattr(policy, "set_tokenizers"):   # the VLA: action quantiles and the suite's instruction vocabulary
         from .demos import decode_instruction
         rows = np.unique(np.asarray(d.obs["instruction"]), axis=0)
-        policy.set_tokenizers(d.actions, [decode_instruction(r) for r in rows])
+        policy.set_tokenizers(d.actions, [decode_instruction(r) for r in rows], d.obs)
     module = ImitationModule(policy, Objective(bc_weight=1.0), cfg.trainer.fp.lr, cfg.trainer.fp.weight_decay)
     meta = fit(module, _loader(d.obs, d.actions, np.ones(len(d), np.float32), cfg.trainer.fp, cfg.seed),
                cfg, cfg.trainer.fp, out, "fp")

@@ -37,10 +37,15 @@ INSTRUCTIONS = ["pick up the black bowl and place it on the plate", "Put the mug
                 "open the top drawer of the cabinet", "turn on the stove"]
 
 
-def tiny_vla(seed: int = 0):
+PROPRIO = {"ee_pos": 3, "gripper_states": 2}
+
+
+def tiny_vla(seed: int = 0, proprio: dict | None = None):
     torch.manual_seed(seed)
-    policy = make_compact_vla("tiny", CAMERAS)
-    policy.set_tokenizers(np.random.default_rng(seed).normal(size=(500, 7)), INSTRUCTIONS)
+    policy = make_compact_vla("tiny", CAMERAS, proprio=proprio)
+    rng = np.random.default_rng(seed)
+    obs = {k: rng.normal(size=(500, d)) * 0.1 + 0.3 for k, d in (proprio or {}).items()}
+    policy.set_tokenizers(rng.normal(size=(500, 7)), INSTRUCTIONS, obs)
     return policy.eval()
 
 
@@ -48,6 +53,7 @@ def observations(policy, n: int = 6, seed: int = 1, as_bytes: bool = False) -> d
     rng = np.random.default_rng(seed)
     s = policy.vision.image_size
     obs = {c: rng.integers(0, 256, (n, s, s, 3), dtype=np.uint8) for c in CAMERAS}
+    obs.update({k: rng.normal(size=(n, PROPRIO[k])) * 0.1 + 0.3 for k in policy.proprio_keys})
     texts = [INSTRUCTIONS[i % len(INSTRUCTIONS)] for i in range(n)]
     obs["instruction"] = np.stack([encode_instruction(t) for t in texts]) if as_bytes else np.array(texts)
     return obs
@@ -136,6 +142,21 @@ def test_int4_ort_actions_equal_the_torch_policys(tmp_path):
     saved = onnx.load(str(tmp_path / "int4" / "decode.onnx"), load_external_data=False)
     names = [i.name for i in saved.graph.initializer]
     assert "decoder.layers.0.mlp.up_proj.qweight" in names
+
+
+def test_a_policy_reading_proprioception_exports_it_into_the_vision_graph(tmp_path):
+    q = rtn_quantize_(tiny_vla(seed=2, proprio=PROPRIO), bits=4, group_size=64)
+    exp = export_vla(q, "nbits", accuracy_level=0)
+    assert [i.name for i in exp.graphs["vision"].graph.input] == ["images", "proprio"]
+    obs = observations(q, n=6, seed=4)
+    _all_equal(check_vla(q, _runner(exp, q), obs, batch=3))
+    save_vla(exp, q, tmp_path / "int4")
+    one = {k: v[:1] for k, v in obs.items()}
+    assert torch.equal(OrtVla.load(tmp_path / "int4").act(one), q.act(one))
+    moved = {**one, "gripper_states": one["gripper_states"] + 5.0}    # the proprioception token is read
+    with torch.no_grad():
+        assert not torch.equal(q.vision_tokens(moved)[:, -1], q.vision_tokens(one)[:, -1])
+        assert torch.equal(q.vision_tokens(moved)[:, :-1], q.vision_tokens(one)[:, :-1])
 
 
 def test_fp32_export_matches_fp32_torch():

@@ -7,3 +7,4 @@ defaults:
 size: default
 cameras: [agentview_rgb, eye_in_hand_rgb]
 max_instr_len: 24
+proprio: [ee_pos, ee_ori, gripper_states]   # one standardised proprioception token after the vision tokens ([] for images only, as OpenVLA)

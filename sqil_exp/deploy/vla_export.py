@@ -1,7 +1,7 @@
 """ONNX Runtime deployment of the compact VLA (:mod:`sqil_exp.policies.vla`): three graphs and a greedy loop.
 
-    vision.onnx   images (C, B, 3, S, S) in [-1, 1]             -> vision_tokens (B, C*N, dim)
-                  (ViT + projector)
+    vision.onnx   images (C, B, 3, S, S) in [-1, 1]             -> vision_tokens (B, C*N [+ 1], dim)
+                  [, proprio (B, P) raw]  (ViT + projector [, the proprioception token])
     prefill.onnx  vision_tokens, instruction_ids (B, L) int64    -> logits of a_0 (B, 256), key_valid (B, P),
                   ([vision; instruction; START] through the        n_real (B,), present_key_i / present_value_i
                   decoder, positions and masks as the policy)      (B, H, P, hd) for each layer i
@@ -346,12 +346,18 @@ class _Rope(nn.Module):
 
 
 class VisionGraph(nn.Module):
+    """Images (and the raw proprioception, for a policy that reads it) -> the prefix's vision tokens."""
+
     def __init__(self, policy):
         super().__init__()
-        self.vision, self.projector = policy.vision, policy.projector
+        self.p = policy
 
-    def forward(self, images):
-        return self.projector(self.vision(images))
+    def forward(self, images, proprio=None):
+        p = self.p
+        vis = p.projector(p.vision(images))
+        if proprio is None:
+            return vis
+        return torch.cat([vis, p.proprio_projector((proprio - p.proprio_mean) / p.proprio_std)[:, None]], 1)
 
 
 class PrefillGraph(nn.Module):
@@ -469,16 +475,19 @@ def trace_graphs(policy, weights: str = "float") -> tuple[dict[str, onnx.ModelPr
     depth = len(policy.decoder.layers)
     max_pos = policy.n_tokens() + 1
     images, ids = example_inputs(policy)
+    proprio = torch.randn(images.shape[1], len(policy.proprio_mean)) if policy.proprio_keys else None
+    vision_args = (images,) if proprio is None else (images, proprio)
     with torch.no_grad():
-        vis = policy.projector(policy.vision(images))
+        vis = VisionGraph(policy)(*vision_args)
         pre = PrefillGraph(policy, max_pos)(vis, ids)
         logits, valid, n_real, *kv = pre
         token = logits.argmax(-1)
         key_valid = torch.cat([valid, torch.ones_like(valid[:, :1])], 1)
     graphs = {}
     with export_form(policy, weights) as rotations:
-        graphs["vision"] = _trace(VisionGraph(policy), (images,), ["images"], ["vision_tokens"],
-                                  {"images": {1: "batch"}, "vision_tokens": {0: "batch"}})
+        names = ["images", "proprio"][:len(vision_args)]
+        graphs["vision"] = _trace(VisionGraph(policy), vision_args, names, ["vision_tokens"],
+                                  {"images": {1: "batch"}, "proprio": {0: "batch"}, "vision_tokens": {0: "batch"}})
         pk = kv_names(depth, "present")
         dyn = {"vision_tokens": {0: "batch"}, "instruction_ids": {0: "batch", 1: "instr_len"},
                "logits": {0: "batch"}, "key_valid": {0: "batch", 1: "prefix_len"}, "n_real": {0: "batch"}}
@@ -704,7 +713,8 @@ def save_meta(policy, out: Path, info: dict | None = None) -> None:
                 "instruction_tokenizer": copy.deepcopy(policy.instruction_tokenizer),
                 "cameras": list(policy.cameras), "image_size": int(policy.vision.image_size),
                 "max_instr_len": int(policy.max_instr_len), "action_dim": int(policy.action_dim),
-                "depth": len(policy.decoder.layers), "info": info or {}}, out / META_FILE)
+                "depth": len(policy.decoder.layers), "proprio_keys": list(policy.proprio_keys),
+                "info": info or {}}, out / META_FILE)
 
 
 def save_vla(export: VlaExport, policy, out: str | Path) -> dict[str, int]:
@@ -734,12 +744,13 @@ class OrtVla:
             meta = {"action_tokenizer": policy.action_tokenizer, "instruction_tokenizer": policy.instruction_tokenizer,
                     "cameras": list(policy.cameras), "image_size": int(policy.vision.image_size),
                     "max_instr_len": int(policy.max_instr_len), "action_dim": int(policy.action_dim),
-                    "depth": len(policy.decoder.layers)}
+                    "depth": len(policy.decoder.layers), "proprio_keys": list(policy.proprio_keys)}
         self.meta = meta
         self.action_tokenizer = meta["action_tokenizer"]
         self.instruction_tokenizer = meta["instruction_tokenizer"]
         self.cameras, self.image_size = meta["cameras"], meta["image_size"]
         self.action_dim, self.depth = meta["action_dim"], meta["depth"]
+        self.proprio_keys = list(meta.get("proprio_keys", []))
         self.sessions = {}
         for name in GRAPHS:
             opt = None if optimized_dir is None else Path(optimized_dir) / f"{name}.optimized.onnx"
@@ -781,9 +792,19 @@ class OrtVla:
         ids = ids[:, : int(used.max()) + 1 if len(used) else 1]
         return np.ascontiguousarray(ids.numpy())
 
+    def proprio(self, obs: dict) -> np.ndarray | None:
+        """The raw proprioception keys side by side, (B, P) float32 (the graph standardises them)."""
+        if not self.proprio_keys:
+            return None
+        return np.concatenate([np.asarray(obs[k], np.float32).reshape(len(obs[k]), -1) for k in self.proprio_keys], -1)
+
     # -- the three stages
-    def encode(self, images: np.ndarray) -> np.ndarray:
-        return self.sessions["vision"].run(None, {"images": images})[0]
+    def encode(self, images: np.ndarray, proprio: np.ndarray | None = None) -> np.ndarray:
+        feed = {"images": images} if proprio is None else {"images": images, "proprio": proprio}
+        return self.sessions["vision"].run(None, feed)[0]
+
+    def encode_obs(self, obs: dict) -> np.ndarray:
+        return self.encode(self.images(obs), self.proprio(obs))
 
     def prefill(self, vision_tokens: np.ndarray, ids: np.ndarray):
         logits, valid, n_real, *kv = self.sessions["prefill"].run(
@@ -806,7 +827,7 @@ class OrtVla:
         return np.stack(tokens, 1)
 
     def act_tokens(self, obs: dict) -> np.ndarray:
-        logits, valid, n_real, kv = self.prefill(self.encode(self.images(obs)), self.instruction_ids(obs))
+        logits, valid, n_real, kv = self.prefill(self.encode_obs(obs), self.instruction_ids(obs))
         return self.decode(logits, valid, n_real, kv)
 
     def act(self, obs: dict) -> torch.Tensor:
@@ -817,7 +838,7 @@ class OrtVla:
 # ---------------------------------------------------------------- the action-equality check
 def batches_of(policy, obs: dict, size: int):
     """Slices of the observation keys the policy reads (arrays, tensors or string arrays), unconverted."""
-    keys = list(policy.cameras) + ["instruction"]
+    keys = list(policy.cameras) + list(getattr(policy, "proprio_keys", [])) + ["instruction"]
     n = len(obs[keys[0]])
     for i in range(0, n, size):
         sl = slice(i, min(i + size, n))
@@ -859,7 +880,7 @@ def check_vla(policy, runner: OrtVla, obs: dict, batch: int = 16, ref_tokens: np
     got, dlog = [], 0.0
     for _, b in batches_of(policy, obs, batch):
         got.append(runner.act_tokens(b))
-        lo, _, _, _ = runner.prefill(runner.encode(runner.images(b)), runner.instruction_ids(b))
+        lo, _, _, _ = runner.prefill(runner.encode_obs(b), runner.instruction_ids(b))
         dlog = max(dlog, float(np.abs(lo - first_logits_torch(policy, b)).max()))
     out = compare_tokens(np.concatenate(got), ref, policy.action_tokenizer)
     out["max_abs_first_token_logit_diff"] = dlog

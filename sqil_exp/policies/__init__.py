@@ -12,9 +12,16 @@ def make_policy(policy_cfg: Any, obs_shape: Any, act_dim: int):
                            policy_cfg.hidden, policy_cfg.speed_scale, policy_cfg.speed_loss_weight,
                            dropout=policy_cfg.dropout)
     if policy_cfg.kind == "vla":
+        import numpy as np
+
         from .vla import make_compact_vla
+        missing = [k for k in policy_cfg.proprio if k not in obs_shape]
+        if missing:
+            raise ValueError(f"policy.proprio: {missing} not in the demos' observations (they have: "
+                             f"{', '.join(sorted(obs_shape))})")
         return make_compact_vla(policy_cfg.size, list(policy_cfg.cameras), action_dim=act_dim,
-                                max_instr_len=policy_cfg.max_instr_len)
+                                max_instr_len=policy_cfg.max_instr_len,
+                                proprio={k: int(np.prod(obs_shape[k])) for k in policy_cfg.proprio})
     if policy_cfg.kind == "mlp":
         from .mlp import GaussianMlpPolicy
         return GaussianMlpPolicy(obs_shape, act_dim, list(policy_cfg.hidden),

@@ -277,17 +277,25 @@ class CompactVLA(nn.Module):
     def __init__(self, cameras: list[str], image_size: int = 128, patch: int = 32, vit_dim: int = 192,
                  vit_depth: int = 4, vit_heads: int = 3, dim: int = 384, depth: int = 6, heads: int = 6,
                  mlp_ratio: float = 8 / 3, action_dim: int = 7, bins: int = 256, max_instr_len: int = 24,
-                 vocab: int = 512, rope_theta: float = 10000.0, norm_eps: float = 1e-5, mlp_multiple_of: int = 128):
+                 vocab: int = 512, rope_theta: float = 10000.0, norm_eps: float = 1e-5, mlp_multiple_of: int = 128,
+                 proprio: dict[str, int] | None = None):
         super().__init__()
         if not cameras:
             raise ValueError("policy.cameras: the VLA needs at least one camera")
         self.cameras, self.action_dim, self.bins = list(cameras), action_dim, bins
+        # proprioception (e.g. ee_pos, ee_ori, gripper_states: {key: size}), standardised, as one more
+        # prefix token after the vision tokens (as OpenVLA-OFT adds it; OpenVLA itself sees images only)
+        self.proprio_keys = list(proprio or {})
+        n_proprio = sum((proprio or {}).values())
+        self.register_buffer("proprio_mean", torch.zeros(n_proprio))
+        self.register_buffer("proprio_std", torch.ones(n_proprio))
         self.max_instr_len, self.rope_theta = max_instr_len, rope_theta
         self.hidden = mlp_multiple_of * math.ceil(mlp_ratio * dim / mlp_multiple_of)
         self.instruction_tokenizer = InstructionTokenizer(vocab)
         self.head = ActionTokenHead(ActionTokenizer(action_dim, bins))
         self.vision = VisionEncoder(len(cameras), image_size, patch, vit_dim, vit_depth, vit_heads)
         self.projector = Projector(vit_dim, dim)
+        self.proprio_projector = Projector(n_proprio, dim) if n_proprio else None
         self.embed_tokens = nn.Embedding(vocab, dim)
         self.action_embed = nn.Embedding(bins + 1, dim)           # id ``bins`` = START (before a_0)
         self.decoder = LlamaDecoder(dim, depth, heads, self.hidden, norm_eps)
@@ -306,10 +314,30 @@ class CompactVLA(nn.Module):
     def action_tokenizer(self) -> ActionTokenizer:
         return self.head.tokenizer
 
-    def set_tokenizers(self, actions_np: np.ndarray, instructions: list[str]) -> None:
-        """Fit the action quantiles on the demos' actions and the word vocabulary on the suite's instructions."""
+    def set_tokenizers(self, actions_np: np.ndarray, instructions: list[str], obs: dict | None = None) -> None:
+        """Fit the action quantiles on the demos' actions, the word vocabulary on the suite's instructions,
+        and the proprioception's mean and std on the demos' ``obs``."""
         self.action_tokenizer.fit(actions_np)
         self.instruction_tokenizer.fit(list(instructions))
+        if self.proprio_keys:
+            if obs is None:
+                raise ValueError(f"the VLA reads proprioception {self.proprio_keys}: pass the demos' obs")
+            x = self._proprio_raw(obs)
+            self.proprio_mean.copy_(x.mean(0))
+            self.proprio_std.copy_(x.std(0).clamp_min(1e-3))
+
+    def _proprio_raw(self, obs: dict) -> torch.Tensor:
+        return torch.cat([torch.as_tensor(np.asarray(obs[k]), dtype=torch.float32).reshape(len(obs[k]), -1)
+                          for k in self.proprio_keys], -1).to(self.proprio_mean.device)
+
+    def proprio_token(self, obs: dict) -> torch.Tensor:
+        """(B, 1, dim): the standardised proprioception through its projector."""
+        return self.proprio_projector((self._proprio_raw(obs) - self.proprio_mean) / self.proprio_std)[:, None]
+
+    def vision_tokens(self, obs: dict) -> torch.Tensor:
+        """(B, C*N [+ 1], dim): the projected camera patches, then the proprioception token if any."""
+        vis = self.projector(self.vision(self._images(obs)))
+        return torch.cat([vis, self.proprio_token(obs)], 1) if self.proprio_keys else vis
 
     def encode_instructions(self, texts: list[str]) -> torch.Tensor:
         """(B, max_instr_len) token ids for ``obs["instruction"]``."""
@@ -345,7 +373,7 @@ class CompactVLA(nn.Module):
     def n_tokens(self) -> int:
         """Longest decoder sequence in training: vision + instruction (padded to max_instr_len) + START +
         action_dim - 1. (A batch runs only up to its longest instruction: all-padding columns are dropped.)"""
-        return len(self.cameras) * self.vision.n_patches + self.max_instr_len + self.action_dim
+        return len(self.cameras) * self.vision.n_patches + bool(self.proprio_keys) + self.max_instr_len + self.action_dim
 
     # ------------------------------------------------------------------ the sequence
     def _images(self, obs: dict) -> torch.Tensor:
@@ -373,7 +401,7 @@ class CompactVLA(nn.Module):
 
     def _prefix(self, obs: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """[vision; instruction; START] embeddings (B, P, dim) and which positions are real tokens (B, P)."""
-        vis = self.projector(self.vision(self._images(obs)))
+        vis = self.vision_tokens(obs)
         ids = self._instruction_ids(obs)
         used = (ids != self.instruction_tokenizer.pad_id).any(0).nonzero()
         ids = ids[:, : int(used.max()) + 1 if len(used) else 1]     # drop all-padding columns (positions skip pads)
