@@ -50,10 +50,15 @@ def test_every_policy_acts_on_its_domains_observations(option):
     if cfg.policy.kind == "cilrs":
         pi, obs = make_policy(cfg.policy, {"image": (4, 128, 64)}, 2), _image_obs(3)
     elif cfg.policy.kind == "vla":
-        pi = make_policy(cfg.policy, None, act_dim)
+        sizes = {"ee_pos": 3, "ee_ori": 3, "gripper_states": 2}          # LIBERO's proprioception
+        shapes = {**{k: (128, 128, 3) for k in cfg.policy.cameras}, **{k: (d,) for k, d in sizes.items()}}
+        pi = make_policy(cfg.policy, shapes, act_dim)
+        rng = np.random.default_rng(0)
+        demo_obs = {k: rng.normal(size=(64, d)) for k, d in sizes.items()}
+        pi.set_tokenizers(rng.uniform(-1, 1, (64, 7)), ["pick up the bowl and place it on the plate"], demo_obs)
         text = np.stack([encode_instruction("pick up the bowl and place it on the plate")] * 3)
-        pi.set_tokenizers(np.random.default_rng(0).uniform(-1, 1, (64, 7)), ["pick up the bowl and place it on the plate"])
         obs = {k: torch.randint(0, 255, (3, 128, 128, 3), dtype=torch.uint8) for k in cfg.policy.cameras}
+        obs.update({k: torch.randn(3, d) for k, d in sizes.items()})
         obs["instruction"] = torch.as_tensor(text)                  # the pipeline's per-step UTF-8 bytes
     else:
         pi, obs = make_policy(cfg.policy, 5, 2), torch.randn(3, 5)

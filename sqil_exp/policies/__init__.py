@@ -15,10 +15,10 @@ def make_policy(policy_cfg: Any, obs_shape: Any, act_dim: int):
         import numpy as np
 
         from .vla import make_compact_vla
-        missing = [k for k in policy_cfg.proprio if k not in obs_shape]
+        missing = [k for k in policy_cfg.proprio if k not in (obs_shape or {})]
         if missing:
             raise ValueError(f"policy.proprio: {missing} not in the demos' observations (they have: "
-                             f"{', '.join(sorted(obs_shape))})")
+                             f"{', '.join(sorted(obs_shape or {}))})")
         return make_compact_vla(policy_cfg.size, list(policy_cfg.cameras), action_dim=act_dim,
                                 max_instr_len=policy_cfg.max_instr_len,
                                 proprio={k: int(np.prod(obs_shape[k])) for k in policy_cfg.proprio})
