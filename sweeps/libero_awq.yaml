@@ -5,6 +5,7 @@
 name: libero_awq
 title: "LIBERO, compact VLA at INT4 weight-only (AWQ) (paper Table \"libero_comparison\")"
 experiment: libero_awq
+command: python -m sqil_exp +experiment=libero_awq     # how the report names its producer
 params:
   method: fp,ptq,qat,sqil
   seed: "0"

@@ -5,6 +5,7 @@
 name: libero_quarot
 title: "LIBERO, compact VLA at INT4 weight-only (QuaRot) (paper Table \"libero_comparison\")"
 experiment: libero_quarot
+command: python -m sqil_exp +experiment=libero_quarot     # how the report names its producer
 params:
   method: fp,ptq,qat,sqil
   seed: "0"
