@@ -357,7 +357,7 @@ class VisionGraph(nn.Module):
         vis = p.projector(p.vision(images))
         if proprio is None:
             return vis
-        return torch.cat([vis, p.proprio_projector((proprio - p.proprio_mean) / p.proprio_std)[:, None]], 1)
+        return torch.cat([vis, p.proprio_embed(proprio)], 1)
 
 
 class PrefillGraph(nn.Module):

@@ -330,9 +330,12 @@ class CompactVLA(nn.Module):
         return torch.cat([torch.as_tensor(np.asarray(obs[k]), dtype=torch.float32).reshape(len(obs[k]), -1)
                           for k in self.proprio_keys], -1).to(self.proprio_mean.device)
 
+    def proprio_embed(self, raw: torch.Tensor) -> torch.Tensor:
+        """(B, P) raw proprioception -> (B, 1, dim): standardised, through its projector."""
+        return self.proprio_projector((raw - self.proprio_mean) / self.proprio_std)[:, None]
+
     def proprio_token(self, obs: dict) -> torch.Tensor:
-        """(B, 1, dim): the standardised proprioception through its projector."""
-        return self.proprio_projector((self._proprio_raw(obs) - self.proprio_mean) / self.proprio_std)[:, None]
+        return self.proprio_embed(self._proprio_raw(obs))
 
     def vision_tokens(self, obs: dict) -> torch.Tensor:
         """(B, C*N [+ 1], dim): the projected camera patches, then the proprioception token if any."""
