@@ -256,6 +256,26 @@ def test_residual_net_runs_integer_convs_and_adds(tmp_path):
     assert np.abs(got - fake).mean() < 0.02 * np.abs(fake).mean()
 
 
+def test_conv_integer_gives_the_fake_quant_actions_of_a_4_bit_residual_net(tmp_path):
+    """conv="integer" (the deploy default) runs each conv as ConvInteger with a float bias, so a W4A4
+    residual net's deployed outputs are the fake-quant ones up to float rounding; QLinearConv's
+    int32 bias grid and 8-bit residual adds are what conv="qlinear" pays for its NHWC kernels."""
+    torch.manual_seed(0)
+    x = torch.randn(200, 4, 16, 16)
+    model = _quantized(_randomise_bn(ResidualNet()), x, 4)
+    with torch.no_grad():
+        fake = model(x).numpy()
+    exact, info = export_qdq(model, x[:1], calib=x[:64].numpy(), opts=QdqOptions(conv="integer"))
+    got = _ort_actions(exact, x.numpy(), path=tmp_path / "exact.onnx")
+    kernels = kernel_report(tmp_path / "exact.onnx", [l["layer"] for l in info["layers"]])
+    assert kernels["integer_kernels"] == {"ConvInteger": 3, "MatMulInteger": 1}
+    assert kernels["layers_left_float"] == []
+    assert {l["output"] for l in info["layers"]} == {"float"}            # nothing requantized
+    assert np.abs(got - fake).max() < 1e-4 * np.abs(fake).max()
+    fast, _ = export_qdq(model, x[:1], calib=x[:64].numpy())
+    assert np.abs(_ort_actions(fast, x.numpy()) - fake).max() > 1e-3 * np.abs(fake).max()
+
+
 class DictObsPolicy(nn.Module):
     """CILRS-style: an image through a conv, a speed scalar, both into a linear head; ``act(obs)``
     takes the observation dict. The export names one ONNX input per key."""

@@ -29,7 +29,7 @@ The INT8 graph is written from the module's own quantizers; nothing is re-calibr
   commute with rounding: Relu, MaxPool, Flatten, ...), that quantizer's grid; ``aligned`` when
   float readers (a residual add) share it with such a quantizer, that grid divided by an odd k
   (the quantizer still sees exact codes); else ``calibrated``, an 8-bit range from sample inputs.
-  The last two are the export's own residual; ``requant="off"`` leaves those tensors float (the
+  The last two are the export's own residual; ``requant="float"`` leaves those tensors float (the
   convs then run in float on dequantized inputs).
 
 Quantized layers are found as :class:`QuantLinear` / :class:`QuantConv2d` modules in any
@@ -361,7 +361,7 @@ def downstream(graph: _Graph, specs: dict[str, LayerSpec], tensor: str) -> tuple
 def plan_output(graph: _Graph, specs: dict[str, LayerSpec], spec: LayerSpec, out: str, opts: "QdqOptions",
                 rng: tuple[float, float] | None) -> "OutputQ":
     """How a quantized conv's output is quantized (QLinearConv needs it quantized); see plan_tensor."""
-    if spec.kind != "conv" or spec.act is None:
+    if spec.kind != "conv" or spec.act is None or opts.conv == "integer":
         return OutputQ("float")
     return plan_tensor(graph, specs, out, opts, rng)
 
@@ -381,7 +381,7 @@ def plan_tensor(graph: _Graph, specs: dict[str, LayerSpec], out: str, opts: "Qdq
     acts, other = downstream(graph, specs, out)
     if len(acts) == 1 and not other:
         return OutputQ("exact", act=next(iter(acts)))
-    if opts.requant == "off":
+    if opts.requant == "float":
         return OutputQ("float")
     if rng is None:
         return OutputQ("probe")
@@ -487,7 +487,13 @@ class QdqOptions:
       int8 otherwise (codes of <= 7 bits cannot saturate: 255 * 64 * 2 < 32768);
     - ``linear``: integer (MatMulInteger -> Cast -> Mul(s_x s_w) -> Add(float bias): exact) | qdq
       (Q/DQ around MatMul + int32 bias: ORT makes it QGemm; the bias is rounded to s_x s_w);
-    - ``requant``: calibrated | off, for conv outputs with no exact next grid (module docstring);
+    - ``conv``: qlinear (Q/DQ around Conv with an int32 bias: ORT fuses it into QLinearConv, NHWC
+      integer form through the residual adds; the bias is rounded to s_x s_w / m) | integer
+      (ConvInteger -> Cast -> Mul(s_x s_w) -> Add(float bias): exact, like ``linear="integer"``;
+      conv outputs stay float, so nothing is requantized). At 4 bits the bias rounding of qlinear
+      moves some inputs of the next quantizer across a rounding boundary, and in a deep residual
+      network the flipped codes multiply layer by layer; integer does not;
+    - ``requant``: calibrated | float, for conv outputs with no exact next grid (module docstring);
     - ``fine_bias``: a conv's int32 bias lives on the accumulator grid s_x s_w; with codes of fewer
       than 8 bits the codes are stored times the largest integer m the container (and the U8S8
       saturation bound) allows, at scale s_w / m: the same weights, a bias grid m times finer.
@@ -498,10 +504,12 @@ class QdqOptions:
     linear: str = "integer"
     requant: str = "calibrated"
     fine_bias: bool = True
+    conv: str = "qlinear"
 
     def __post_init__(self):
         for key, allowed in (("act_dtype", ("uint8", "int8")), ("weight_dtype", ("auto", "int8", "uint8")),
-                             ("linear", ("integer", "qdq")), ("requant", ("calibrated", "off"))):
+                             ("linear", ("integer", "qdq")), ("requant", ("calibrated", "float")),
+                             ("conv", ("qlinear", "integer"))):
             if getattr(self, key) not in allowed:
                 raise DeployError(f"{key}: {getattr(self, key)!r}; one of {' | '.join(allowed)}")
 
@@ -522,7 +530,8 @@ class QdqOptions:
             dtype = "int8" if mag.max() <= limit else "uint8"
         bound = limit if dtype == "int8" else 127
         m: Any = 1
-        if self.fine_bias and spec.kind == "conv" and spec.act is not None and spec.bias is not None:
+        if (self.fine_bias and self.conv == "qlinear" and spec.kind == "conv" and spec.act is not None
+                and spec.bias is not None):
             if spec.per_channel:
                 m = np.maximum(bound // np.maximum(mag, 1), 1).astype(np.int64)
             else:
@@ -600,16 +609,26 @@ class _Emitter:
         p = spec.name
         x = node.input[0]
         w_codes, w_scale, w_zp, axis = self.weights(spec, p)
-        if spec.kind == "linear" and spec.act is not None and self.linear == "integer":
-            # MatMulInteger (int32 accumulator) -> * (s_x s_w) -> + float bias: exact, an integer kernel
+        integer = {"linear": self.linear, "conv": self.opts.conv}[spec.kind] == "integer"
+        if spec.act is not None and integer:
+            # MatMulInteger / ConvInteger (int32 accumulator) -> * (s_x s_w) -> + float bias: exact
             q, _, a_zp = self.quantize_act(x, spec.act, p)
-            self.node("MatMulInteger", [q, w_codes, a_zp, w_zp], [f"{p}/acc"], f"{p}/MatMulInteger")
+            # (rescale and bias per output channel: the last axis of a MatMul, axis 1 of an NCHW conv)
+            shape = (-1,) if spec.kind == "linear" else (1, -1, 1, 1)
+            if spec.kind == "linear":
+                self.node("MatMulInteger", [q, w_codes, a_zp, w_zp], [f"{p}/acc"], f"{p}/MatMulInteger")
+            else:                               # ConvInteger takes one weight zero point (symmetric codes)
+                dtype = self.opts.weight_layout(spec)[0]
+                zp0 = self.init(f"{p}.w_zp0", np.uint8(128) if dtype == "uint8" else np.int8(0))
+                self.node("ConvInteger", [q, w_codes, a_zp, zp0], [f"{p}/acc"], f"{p}/ConvInteger", **spec.conv)
             self.node("Cast", [f"{p}/acc"], [f"{p}/acc_f"], f"{p}/acc_cast", to=TensorProto.FLOAT)
             rescale = (np.float64(spec.act.step) * spec.w_scale.astype(np.float64)).astype(np.float32)
+            if rescale.ndim:
+                rescale = rescale.reshape(shape)
             mul_out = out if spec.bias is None else f"{p}/rescaled"
             self.node("Mul", [f"{p}/acc_f", self.init(f"{p}.rescale", rescale)], [mul_out], f"{p}/rescale")
             if spec.bias is not None:
-                self.node("Add", [mul_out, self.init(f"{p}.bias", spec.bias)], [out], f"{p}/bias_add")
+                self.node("Add", [mul_out, self.init(f"{p}.bias", spec.bias.reshape(shape))], [out], f"{p}/bias_add")
             return None
         if spec.act is not None:
             q, a_scale, a_zp = self.quantize_act(x, spec.act, p)
@@ -678,7 +697,7 @@ def expand_qlayers(proto: onnx.ModelProto, specs: dict[str, LayerSpec], opts: Qd
         if node.op_type == "QLayer":
             key = _key(node)
             plans[key] = plan_output(graph, specs, specs[key], out_names[key], opts, ranges.get(f"{key}/op_out"))
-    trunk = trunk_tensors(graph, specs, out_names) if opts.requant != "off" else []
+    trunk = trunk_tensors(graph, specs, out_names) if opts.requant != "float" and opts.conv == "qlinear" else []
     tplans = {t: plan_tensor(graph, specs, t, opts, ranges.get(t)) for t in trunk}
     em = _Emitter(graph, opts)
     probes = [f"{k}/op_out" for k, v in plans.items() if v.how == "probe"]
@@ -802,7 +821,7 @@ def export_qdq(model: nn.Module, example, calib=None, opts: QdqOptions = QdqOpti
     if probes:
         if calib is None:
             raise DeployError(f"layers {probes} need a calibrated output range: pass calibration inputs "
-                              "(or requant='off' to leave them float)")
+                              "(or requant='float' to leave them float)")
         sess = ort_session(qdq, optimize=False)
         outs = run_batched(sess, calib, batch=calib_batch, outputs=probes)
         ranges = {k: (float(o.min()), float(o.max())) for k, o in zip(probes, outs)}

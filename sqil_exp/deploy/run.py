@@ -54,8 +54,9 @@ class DeployConfig:
     act_dtype: str = "uint8"         # learned mode: activation container (uint8 | int8)
     weight_dtype: str = "auto"       # learned mode: weight container (auto | int8 | uint8)
     linear: str = "integer"          # learned mode: integer (MatMulInteger, float bias) | qdq (QGemm, int32 bias)
-    requant: str = "calibrated"      # learned mode: conv outputs without an exact next grid: calibrated | off
+    requant: str = "calibrated"      # learned mode: conv outputs without an exact next grid: calibrated | float
     fine_bias: bool = True           # learned mode: finer int32 conv-bias grid via a code multiplier
+    conv: str = "integer"            # learned mode: integer (ConvInteger, float bias: exact) | qlinear (QLinearConv)
     per_channel: bool = True         # static_ptq: per-channel weights
     reduce_range: Optional[bool] = None   # static_ptq: 7-bit weights; null: on for x86 without VNNI
     accuracy_level: int = 4          # VLA: MatMulNBits accuracy_level (4: int8 compute; 0: fp32 compute)
@@ -81,7 +82,7 @@ class DeployConfig:
             raise DeployError("accuracy_level must be 0..4, lora side | requant, vla_batch >= 1")
 
     def qdq_options(self) -> QdqOptions:
-        return QdqOptions(self.act_dtype, self.weight_dtype, self.linear, self.requant, self.fine_bias)
+        return QdqOptions(self.act_dtype, self.weight_dtype, self.linear, self.requant, self.fine_bias, self.conv)
 
 
 # ---------------------------------------------------------------- the run folder
@@ -403,7 +404,7 @@ def deploy(cfg: DeployConfig) -> dict:
                                            "granularity": str(run.cfg.quantizer.granularity)},
                              "fake_quant_policy": str(run.q_policy) if run.q_policy else None,
                              "fp_policy": str(run.fp_policy), "demos": str(run.demos),
-                             "check_states": int(len(states)), "calib_states": int(len(calib)),
+                             "check_states": int(len(check_idx)), "calib_states": int(len(calib_idx)),
                              "check_states_overlap_calibration": bool(overlap), "tol": cfg.tol,
                              "dynamic_batch": bs > 1,
                              "versions": _versions()}
@@ -500,19 +501,21 @@ def explain(entry: dict) -> str:
             n = fl["frac_states_with_any_flip"]
             parts.append(f"{100 * n:.2f}% of the check states have at least one activation code that differs "
                          "between torch and the deployed graph.")
-            dist = [l["max_dist_to_rounding_boundary_of_flips"] for l in fl["layers"]
-                    if l["max_dist_to_rounding_boundary_of_flips"] is not None]
-            if dist:
-                parts.append(f"Every flipped code had x/step within {max(dist):.2g} of a rounding boundary "
-                             "(a near-tie: float rounding of the layer's input, computed in a different order "
-                             "by ORT, tips it to the neighbouring code; one code step then propagates).")
+            first = next((l for l in fl["layers"] if l["codes_differing"]), None)
+            if first is not None:    # later layers inherit its flips: one code step changes their inputs
+                parts.append(f"The first layer with a flipped code is {first['layer']} ({first['codes_differing']} "
+                             f"of {first['elements']} codes), each with x/step within "
+                             f"{first['max_dist_to_rounding_boundary_of_flips']:.2g} of a rounding boundary: a "
+                             "near-tie that the two float computations of its input round to neighbouring codes; "
+                             "the layers after it inherit the difference.")
         layers = entry["export"]["layers"]
         if any(l["output"] in ("aligned", "calibrated") for l in layers):
             parts.append("Some conv outputs are requantized to 8 bits for QLinearConv (output 'aligned' or "
                          "'calibrated' in export.layers): a residual of the export, not of the run.")
-        if any(l["kind"] == "conv" and l["act_bits"] for l in layers):
+        if entry["export"]["options"].get("conv") == "qlinear" and any(l["kind"] == "conv" and l["act_bits"]
+                                                                        for l in layers):
             parts.append("Conv biases are int32 on the accumulator grid s_x*s_w/m (QLinearConv's format): "
-                         "a rounding of at most half that grid per output.")
+                         "a rounding of at most half that grid per output (conv=integer keeps them float).")
     else:
         parts.append(f"quantize_static re-quantizes the FP policy with its own 8-bit ranges; the differences "
                      f"to the FP policy are quantization error (max {c['int8_ort_vs_reference']['max_abs']:.2g}), "
