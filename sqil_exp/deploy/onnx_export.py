@@ -39,7 +39,6 @@ placeholder node (``sqil.deploy::QLayer``), which :func:`expand_qlayers` replace
 """
 from __future__ import annotations
 
-import contextlib
 import copy
 import io
 import warnings
@@ -54,6 +53,7 @@ from onnx import TensorProto, helper, numpy_helper
 from torch import nn
 
 from ..quant.fake import QuantConv2d, QuantLinear
+from .placeholder import Placeholder, registered
 
 OPSET = 17
 DOMAIN = "sqil.deploy"
@@ -192,53 +192,6 @@ def torch_to_onnx(model: nn.Module, example, method: str | None = None, output_n
     return onnx.load_from_string(buf.getvalue())
 
 
-_REGISTRY: dict[str, nn.Module] = {}
-_SHAPES: dict[str, list[int]] = {}
-
-
-class _QLayerFn(torch.autograd.Function):
-    """Forward: the fake-quant layer itself (outside the trace); ONNX: one placeholder node."""
-
-    @staticmethod
-    def forward(ctx, x, key):
-        state = torch._C._get_tracing_state()
-        torch._C._set_tracing_state(None)
-        try:
-            with torch.no_grad():
-                out = _REGISTRY[key](x)
-            _SHAPES[key] = list(out.shape)
-            return out
-        finally:
-            torch._C._set_tracing_state(state)
-
-    @staticmethod
-    def symbolic(g, x, key):
-        y = g.op(f"{DOMAIN}::QLayer", x, key_s=key)
-        if key in _SHAPES:   # the traced shape, batch left dynamic
-            y.setType(x.type().with_sizes([None] + _SHAPES[key][1:]))
-        return y
-
-
-class _Placeholder(nn.Module):
-    def __init__(self, layer: nn.Module, key: str):
-        super().__init__()
-        self.layer, self.key = layer, key
-
-    def forward(self, x):
-        return _QLayerFn.apply(x, self.key)
-
-
-@contextlib.contextmanager
-def _registered(layers: dict[str, nn.Module]):
-    _REGISTRY.update(layers)
-    try:
-        yield
-    finally:
-        for k in layers:
-            _REGISTRY.pop(k, None)
-            _SHAPES.pop(k, None)
-
-
 def placeholder_graph(model: nn.Module, example, method: str | None = None,
                       opset: int = OPSET) -> tuple[onnx.ModelProto, dict[str, LayerSpec]]:
     """The model exported with every quantized layer as a ``QLayer`` node, and the layers' specs."""
@@ -255,8 +208,8 @@ def placeholder_graph(model: nn.Module, example, method: str | None = None,
         parent, _, leaf = name.rpartition(".")
         owner = work.get_submodule(parent) if parent else work
         originals[name] = getattr(owner, leaf)
-        setattr(owner, leaf, _Placeholder(originals[name], name))
-    with _registered(originals):
+        setattr(owner, leaf, Placeholder(originals[name], name, DOMAIN))
+    with registered(originals):
         proto = torch_to_onnx(work, example, method, opset=opset, placeholders=True)
     found = [n.attribute[0].s.decode() for n in proto.graph.node if n.op_type == "QLayer"]
     missing = set(specs) - set(found)

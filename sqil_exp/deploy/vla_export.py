@@ -77,6 +77,7 @@ from torch import nn
 from ..quant.awq import WeightOnlyQuantLinear
 from ..quant.lora import LoraLinear
 from .onnx_export import DeployError
+from .placeholder import Placeholder, registered
 
 OPSET = 17
 MS_DOMAIN = "com.microsoft"
@@ -241,44 +242,6 @@ def rotation_module(r: torch.Tensor) -> tuple[nn.Module, str]:
 
 
 # ---------------------------------------------------------------- export-only wrappers
-_LAYERS: dict[str, nn.Module] = {}
-
-
-class _QLayerFn(torch.autograd.Function):
-    """Forward: the policy's own (LoRA-)quantized layer, outside the trace; ONNX: a placeholder node."""
-
-    @staticmethod
-    def forward(ctx, x, key):
-        state = torch._C._get_tracing_state()
-        torch._C._set_tracing_state(None)
-        try:
-            with torch.no_grad():
-                return _LAYERS[key](x)
-        finally:
-            torch._C._set_tracing_state(state)
-
-    @staticmethod
-    def symbolic(g, x, key):
-        y = g.op(f"{PLACEHOLDER_DOMAIN}::QLayer", x, key_s=key)
-        try:
-            rank = x.type().dim()
-            if rank:
-                y.setType(x.type().with_sizes([None] * (rank - 1) + [_LAYERS[key].out_features]))
-        except Exception:   # noqa: BLE001 - the type is only a hint for later symbolic functions
-            pass
-        return y
-
-
-class _Placeholder(nn.Module):
-    def __init__(self, layer: nn.Module, key: str):
-        super().__init__()
-        self.layer, self.key = layer, key
-        self.out_features = layer.out_features
-
-    def forward(self, x):
-        return _QLayerFn.apply(x, self.key)
-
-
 def quantized_layers(policy: nn.Module) -> dict[str, nn.Module]:
     """name -> WeightOnlyQuantLinear, or LoraLinear around one (its base is not listed separately)."""
     out = {}
@@ -309,29 +272,27 @@ def export_form(policy: nn.Module, weights: str):
     undo: list = []
     rotations: dict[str, str] = {}
     layers = quantized_layers(policy) if weights == "nbits" else {}
-    try:
-        for name, m in layers.items():
-            old = _set(policy, name, _Placeholder(m, name))
-            undo.append(("module", name, old))
-            _LAYERS[name] = m
-        for name, m in list(policy.named_modules()):
-            if isinstance(m, LlamaMLP) and m.online_rotation is not None:
-                rot, kind = rotation_module(m.online_rotation)
-                rotations[name] = kind
-                r = m.online_rotation
-                m.online_rotation = None
-                undo.append(("rotation", name, r))
-                old = _set(policy, f"{name}.down_proj", nn.Sequential(rot, m.down_proj))
-                undo.append(("module", f"{name}.down_proj", old))
-        yield rotations
-    finally:
-        for kind, name, old in reversed(undo):
-            if kind == "module":
-                _set(policy, name, old)
-            else:
-                policy.get_submodule(name).online_rotation = old
-        for name in layers:
-            _LAYERS.pop(name, None)
+    with registered(layers):
+        try:
+            for name, m in layers.items():
+                old = _set(policy, name, Placeholder(m, name, PLACEHOLDER_DOMAIN, free="all_but_last"))
+                undo.append(("module", name, old))
+            for name, m in list(policy.named_modules()):
+                if isinstance(m, LlamaMLP) and m.online_rotation is not None:
+                    rot, kind = rotation_module(m.online_rotation)
+                    rotations[name] = kind
+                    r = m.online_rotation
+                    m.online_rotation = None
+                    undo.append(("rotation", name, r))
+                    old = _set(policy, f"{name}.down_proj", nn.Sequential(rot, m.down_proj))
+                    undo.append(("module", f"{name}.down_proj", old))
+            yield rotations
+        finally:
+            for kind, name, old in reversed(undo):
+                if kind == "module":
+                    _set(policy, name, old)
+                else:
+                    policy.get_submodule(name).online_rotation = old
 
 
 class _Rope(nn.Module):
@@ -443,7 +404,7 @@ def kv_names(depth: int, prefix: str) -> list[str]:
 
 def _trace(module: nn.Module, args: tuple, inputs: list[str], outputs: list[str], dyn: dict) -> onnx.ModelProto:
     buf = io.BytesIO()
-    placeholders = any(isinstance(m, _Placeholder) for m in module.modules())
+    placeholders = any(isinstance(m, Placeholder) for m in module.modules())
     with warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore")
         torch.onnx.export(module.eval(), args, buf, dynamo=False, input_names=inputs, output_names=outputs,
