@@ -382,25 +382,22 @@ def stream_bandwidth(threads: int, reps: int = 5) -> dict:
     import torch
 
     torch.set_num_threads(threads)
+    def seconds(fn) -> float:              # median of reps calls, after one warm-up call
+        fn()
+        t = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            fn()
+            t.append(time.perf_counter() - t0)
+        return float(np.median(t))
+
     src = np.ones(512 * 2 ** 20 // 4, np.float32)
     dst = np.empty_like(src)
-    np.copyto(dst, src)
-    t = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        np.copyto(dst, src)
-        t.append(time.perf_counter() - t0)
-    copy_gbps = 2 * src.nbytes / float(np.median(t)) / 1e9
+    copy_gbps = 2 * src.nbytes / seconds(lambda: np.copyto(dst, src)) / 1e9
     del src, dst
     w = torch.ones(16384, 10240)
     x = torch.ones(10240)
-    torch.mv(w, x)
-    t = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        torch.mv(w, x)
-        t.append(time.perf_counter() - t0)
-    gemv_gbps = w.numel() * 4 / float(np.median(t)) / 1e9
+    gemv_gbps = w.numel() * 4 / seconds(lambda: torch.mv(w, x)) / 1e9
     return {"numpy_copy_gbps": copy_gbps, "torch_gemv_gbps": gemv_gbps, "gemv_matrix_mb": w.numel() * 4 / 2 ** 20}
 
 

@@ -120,15 +120,20 @@ def test_privileged_state_comes_from_the_bddl_goal(state_env):
     assert priv["sites"]["basket_1_contain_region"]["parent"] == "basket_1"
 
 
-def test_scripted_expert_solves_a_libero_object_task(state_env):
-    env = state_env
+def run_expert(env, seed: int = 50_123):
+    """One scripted episode from a randomised reset; returns (expert, last reward, terminated, info)."""
     expert = ScriptedExpert(env)
-    obs, _ = env.reset(seed=50_123)
+    obs, _ = env.reset(seed=seed)
     expert.reset()
     for _ in range(env.max_steps):
         obs, reward, terminated, truncated, info = env.step(expert.act(obs))
         if terminated or truncated:
             break
+    return expert, reward, terminated, info
+
+
+def test_scripted_expert_solves_a_libero_object_task(state_env):
+    expert, reward, terminated, info = run_expert(state_env)
     assert info["success"] and terminated and reward == 1.0, expert.log
 
 
@@ -136,13 +141,7 @@ def test_scripted_expert_solves_a_libero_object_task(state_env):
 def test_scripted_expert_solves_a_bowl_task_by_the_rim():
     env = LiberoEnv("libero_spatial", 0, render=False)
     try:
-        expert = ScriptedExpert(env)
-        obs, _ = env.reset(seed=50_123)
-        expert.reset()
-        for _ in range(env.max_steps):
-            obs, _, terminated, truncated, info = env.step(expert.act(obs))
-            if terminated or truncated:
-                break
+        expert, _, _, info = run_expert(env)
         assert info["success"], expert.log
         assert any("Grasp(rim" in line for line in expert.log)
     finally:
