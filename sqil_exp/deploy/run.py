@@ -277,16 +277,22 @@ def play(policies: dict[str, Any], env_cfg, seeds: list[int]) -> dict[str, list[
     from ..domains import make_env
     from ..evaluate import rollout
 
+    from tqdm import tqdm
+
     env = make_env(env_cfg)
     out = {}
+    bar = tqdm(total=len(policies) * len(seeds), desc="deploy rollouts", unit="ep", leave=False)
     for name, pol in policies.items():
         res = []
         for s in seeds:
+            bar.set_postfix_str(name)
             t0 = time.perf_counter()
             r = rollout(pol, env, s)
             r.update(env_seed=s, seconds=round(time.perf_counter() - t0, 3))
             res.append(r)
+            bar.update()
         out[name] = res
+    bar.close()
     return out
 
 
