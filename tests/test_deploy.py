@@ -368,7 +368,7 @@ def test_a_run_folder_deploys_end_to_end(tmp_path):
     assert c["int8_ort_vs_reference"]["max_abs"] < FLOAT_TOL and c["int8_ort_vs_reference"]["frac_states_over_tol"] == 0
     assert c["code_flips"]["same_actions_as_deployed_session"] and c["explanation"]
     r = saved["rollout"]
-    assert r["env_seeds"] == [100000] and r["int8_ort"]["episodes"] == 1
+    assert r["episodes"] == [{"episode": 0, "env_seed": 100000}] and r["int8_ort"]["episodes"] == 1
     assert r["on_reference_trajectory"]["episodes"][0]["steps"] == 40
     for f in ("fp32.onnx", "fakequant_fp32.onnx", "int8_learned.onnx", "int8_learned.optimized.onnx"):
         assert (run / "deploy" / f).exists()
@@ -376,6 +376,25 @@ def test_a_run_folder_deploys_end_to_end(tmp_path):
     ptq = deploy(DeployConfig(run_dir=str(run), mode="static_ptq", check_states=300, calib_states=200, rollout=0))
     assert ptq["integer_kernels_run"] and (run / "deploy" / "int8_static_ptq.onnx").exists()
     assert set(json.loads((run / "deploy" / "check.json").read_text())) == {"learned", "static_ptq"}
+
+
+def test_rollout_episodes_are_the_runs_own_evaluation_episodes_across_its_conditions():
+    """LIBERO: task after task, episode i of a task from the suite's fixed initial state i and the
+    evaluation's env seed of episode i, as the evaluate stage runs them, so the torch rollouts can
+    be matched with the evaluate stage's log."""
+    from omegaconf import OmegaConf
+
+    from sqil_exp.deploy.run import rollout_jobs
+    from sqil_exp.domains import reset_options
+
+    cfg = OmegaConf.create({"env": {"domain": "libero", "tasks": [0, 3, 7]}, "eval": {"seed": 500}})
+    jobs = rollout_jobs(cfg, 5)
+    assert [(j["condition"], j["episode"], j["env_seed"]) for j in jobs] == [
+        ("0", 0, 500), ("3", 0, 500), ("7", 0, 500), ("0", 1, 501), ("3", 1, 501)]
+    assert [reset_options(cfg.env, j)["init_state"] for j in jobs] == [0, 0, 0, 1, 1]
+    dmc = OmegaConf.create({"env": {"domain": "dmc"}, "eval": {"seed": 100000}})
+    assert rollout_jobs(dmc, 2) == [{"eval_seed": 0, "episode": 0, "env_seed": 100000},
+                                    {"eval_seed": 0, "episode": 1, "env_seed": 100001}]
 
 
 def test_a_missing_run_folder_is_an_error_that_names_the_path(tmp_path, capsys):

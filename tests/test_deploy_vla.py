@@ -282,7 +282,7 @@ def test_a_vla_run_folder_deploys_with_python_m_sqil_exp_deploy(tmp_path, capsys
                                      "policy": {"kind": "vla"}, "eval": {"seed": 0},
                                      "quantizer": {"name": "awq", "weight_bits": 4, "group_size": 64,
                                                    "parts": "decoder"}}), run / ".hydra" / "config.yaml")
-    assert main([f"run_dir={run}", "check_states=6", "vla_batch=3"]) == 0
+    assert main([f"run_dir={run}", "check_states=6", "vla_batch=3", "rollout=0"]) == 0
     entry = json.loads((run / "deploy" / "check.json").read_text())["learned"]
     c = entry["action_check"]
     for key in ("int_ort_vs_reference", "fakequant_fp32_ort_vs_reference", "fp32_ort_vs_fp_policy"):

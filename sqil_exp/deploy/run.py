@@ -17,7 +17,8 @@ Files written to ``<run_dir>/deploy/`` (or ``out=...``):
 
 A run whose policy is a ``CompactVLA`` (an awq / quarot run) goes to :func:`sqil_exp.deploy.vla_export.deploy_vla`
 instead: INT4 / INT8 weight-only ``MatMulNBits`` graphs (vision, prefill, decode) built from the
-run's own codes, checked token by token against its torch policy on demo states (no rollout);
+run's own codes, checked token by token against its torch policy on demo states and in paired
+LIBERO episodes;
 ``accuracy_level``, ``lora`` and ``vla_batch`` are its keys, ``bits`` does not apply (the codes'
 width is the run's).
 """
@@ -273,56 +274,134 @@ class Jitter:
         return a + (torch.rand(a.shape, generator=self.gen, dtype=a.dtype) * 2 - 1) * self.eps
 
 
-def play(policies: dict[str, Any], env_cfg, seeds: list[int]) -> dict[str, list[dict]]:
-    from ..domains import make_env
-    from ..evaluate import rollout
+def rollout_jobs(run_cfg, n: int) -> list[dict]:
+    """``n`` episodes as the run's evaluation lays them out (its conditions, env seeds and LIBERO
+    initial states: evaluation seed 0), taken condition by condition in turn to cover them all."""
+    from ..domains import conditions
+    from ..evaluate import episode_jobs
 
+    from types import SimpleNamespace
+
+    conds = conditions(run_cfg.env)
+    per_cond = SimpleNamespace(seed=int(run_cfg.eval.seed), seeds=1, episodes=-(-n // len(conds)), videos=0)
+    jobs = episode_jobs(per_cond, conds)
+    jobs.sort(key=lambda j: (j["episode"], conds.index(j.get("condition"))))
+    return jobs[:n]
+
+
+class _Envs:
+    """One env at a time, for the condition asked (a LIBERO scene holds ~0.3 GB)."""
+
+    def __init__(self, env_cfg, eval_cfg):
+        self.env_cfg, self.eval_cfg, self.cond, self.env = env_cfg, eval_cfg, None, None
+
+    def __call__(self, condition):
+        from ..domains import make_env
+
+        if self.env is None or condition != self.cond:
+            self.close()
+            self.env, self.cond = make_env(self.env_cfg, condition=condition, eval_cfg=self.eval_cfg), condition
+        return self.env
+
+    def close(self):
+        if self.env is not None and hasattr(self.env, "close"):
+            self.env.close()
+        self.env = None
+
+
+def play(policies: dict[str, Any], run_cfg, jobs: list[dict]) -> dict[str, list[dict]]:
+    """Each job's episode once per policy (same condition, env seed and initial state)."""
     from tqdm import tqdm
 
-    env = make_env(env_cfg)
-    out = {}
-    bar = tqdm(total=len(policies) * len(seeds), desc="deploy rollouts", unit="ep", leave=False)
-    for name, pol in policies.items():
-        res = []
-        for s in seeds:
-            bar.set_postfix_str(name)
-            t0 = time.perf_counter()
-            r = rollout(pol, env, s)
-            r.update(env_seed=s, seconds=round(time.perf_counter() - t0, 3))
-            res.append(r)
-            bar.update()
-        out[name] = res
-    bar.close()
+    from ..domains import reset_options
+    from ..evaluate import rollout
+
+    envs = _Envs(run_cfg.env, run_cfg.eval)
+    out: dict[str, list[dict]] = {name: [] for name in policies}
+    bar = tqdm(total=len(policies) * len(jobs), desc="deploy rollouts", unit="ep", leave=False)
+    try:
+        for job in jobs:
+            env = envs(job.get("condition"))
+            for name, pol in policies.items():
+                bar.set_postfix_str(name)
+                t0 = time.perf_counter()
+                r = rollout(pol, env, job["env_seed"], reset_options(run_cfg.env, job))
+                out[name].append({**job, **r, "seconds": round(time.perf_counter() - t0, 3)})
+                bar.update()
+    finally:
+        bar.close()
+        envs.close()
     return out
 
 
-def lockstep(ref, cand, env_cfg, seeds: list[int], tol: float) -> dict:
+def lockstep(ref, cand, run_cfg, jobs: list[dict], tol: float) -> dict:
     """Drive the env with ``ref`` and evaluate ``cand`` on every state ref visits: the action check
     on the reference's own closed-loop states (off the demo distribution)."""
     import torch
 
-    from ..domains import make_env
+    from ..domains import reset_options
     from ..obs import batch_of_one
 
-    env = make_env(env_cfg)
+    envs = _Envs(run_cfg.env, run_cfg.eval)
     per = []
-    for s in seeds:
-        obs, _ = env.reset(seed=s)
-        done, t, worst, over, first = False, 0, 0.0, 0, None
-        with torch.no_grad():
-            while not done:
-                o = batch_of_one(obs)
-                a = ref.act(o)[0].numpy()
-                d = float(np.abs(cand.act(o)[0].numpy().astype(np.float64) - a).max())
-                worst = max(worst, d)
-                if d > tol:
-                    over += 1
-                    first = t if first is None else first
-                obs, _, term, trunc, _ = env.step(a)
-                done, t = term or trunc, t + 1
-        per.append({"env_seed": s, "steps": t, "max_abs": worst, "steps_over_tol": over, "first_step_over_tol": first})
+    try:
+        for job in jobs:
+            env = envs(job.get("condition"))
+            obs, _ = env.reset(seed=job["env_seed"], options=reset_options(run_cfg.env, job))
+            done, t, worst, over, first = False, 0, 0.0, 0, None
+            with torch.no_grad():
+                while not done:
+                    o = batch_of_one(obs)
+                    a = ref.act(o)[0].numpy()
+                    d = float(np.abs(cand.act(o)[0].numpy().astype(np.float64) - a).max())
+                    worst = max(worst, d)
+                    if d > tol:
+                        over += 1
+                        first = t if first is None else first
+                    obs, _, term, trunc, _ = env.step(a)
+                    done, t = term or trunc, t + 1
+            per.append({**job, "steps": t, "max_abs": worst, "steps_over_tol": over, "first_step_over_tol": first})
+    finally:
+        envs.close()
     return {"episodes": per, "max_abs": max(p["max_abs"] for p in per),
             "frac_steps_over_tol": sum(p["steps_over_tol"] for p in per) / sum(p["steps"] for p in per)}
+
+
+def _episode_key(r: dict) -> tuple:
+    return r.get("condition"), r["episode"]
+
+
+def rollout_check(cfg: "DeployConfig", run: "RunFolder", ref, ref_label: str, deployed, deployed_label: str,
+                  noise_control: bool = True) -> dict:
+    """Paired simulator episodes of the deployed model and its reference (``cfg.rollout`` of the
+    run's own evaluation episodes), the deployed model's actions on the reference's trajectories,
+    and (``noise_control``) the reference under uniform action noise as large as that difference."""
+    jobs = rollout_jobs(run.cfg, cfg.rollout)
+    eps = play({ref_label: ref, deployed_label: deployed}, run.cfg, jobs)
+    pairs = list(zip(eps[ref_label], eps[deployed_label]))
+    ro = {"episodes": [{k: j[k] for k in ("condition", "episode", "env_seed") if k in j} for j in jobs],
+          ref_label: _summary(eps[ref_label]), deployed_label: _summary(eps[deployed_label]),
+          "episodes_with_equal_return": int(sum(abs(a["return"] - b["return"]) < 1e-9 for a, b in pairs)),
+          "max_abs_return_diff": float(max(abs(a["return"] - b["return"]) for a, b in pairs))}
+    if run.episodes is not None:      # the evaluate stage's own episodes of the same policy
+        logged = {}
+        for line in run.episodes.read_text().splitlines():
+            r = json.loads(line)
+            if r.get("eval_seed", 0) == 0:
+                logged.setdefault(_episode_key(r), r["return"])
+        same = [e for e in eps[ref_label] if _episode_key(e) in logged]
+        ro["evaluate_stage_returns_same_episodes"] = [round(float(logged[_episode_key(e)]), 3) for e in same]
+        ro["torch_rollouts_match_evaluate_stage"] = bool(same) and all(
+            abs(logged[_episode_key(e)] - e["return"]) < 1e-6 for e in same)
+    ro["on_reference_trajectory"] = lockstep(ref, deployed, run.cfg, jobs, cfg.tol)
+    if noise_control:   # float-level action noise alone, no quantization
+        eps_j = max(ro["on_reference_trajectory"]["max_abs"], 1e-7)
+        jit = play({"jittered": Jitter(ref, eps_j)}, run.cfg, jobs)["jittered"]
+        ro[f"{ref_label}_with_action_noise"] = {
+            "noise": eps_j, **_summary(jit),
+            "max_abs_return_diff_to_reference": float(max(abs(a["return"] - b["return"])
+                                                          for a, b in zip(eps[ref_label], jit)))}
+    return ro
 
 
 def _summary(eps: list[dict]) -> dict:
@@ -453,34 +532,10 @@ def deploy(cfg: DeployConfig) -> dict:
     entry["action_check"]["explanation"] = explain(entry)
 
     if cfg.rollout:
-        seeds = [int(run.cfg.eval.seed) + e for e in range(cfg.rollout)]
         ref_policy = q if cfg.mode == "learned" else fp
         ref_label = "torch_fakequant" if cfg.mode == "learned" else "torch_fp"
-        ort_policy = OrtPolicy(path, cfg.threads)
-        eps = play({ref_label: ref_policy, "int8_ort": ort_policy}, run.cfg.env, seeds)
-        ro = {"env_seeds": seeds, ref_label: _summary(eps[ref_label]), "int8_ort": _summary(eps["int8_ort"]),
-              "episodes_with_equal_return": int(sum(abs(a["return"] - b["return"]) < 1e-9
-                                                    for a, b in zip(eps[ref_label], eps["int8_ort"]))),
-              "max_abs_return_diff": float(max(abs(a["return"] - b["return"])
-                                               for a, b in zip(eps[ref_label], eps["int8_ort"])))}
-        if cfg.mode == "learned" and run.episodes is not None:
-            logged = {}
-            for line in run.episodes.read_text().splitlines():
-                r = json.loads(line)
-                logged.setdefault(r["env_seed"], r["return"])
-            same = [s for s in seeds if s in logged]
-            ro["evaluate_stage_returns_same_seeds"] = [round(float(logged[s]), 3) for s in same]
-            ro["torch_rollouts_match_evaluate_stage"] = bool(same) and all(
-                abs(logged[s] - e["return"]) < 1e-6 for s, e in zip(seeds, eps[ref_label]) if s in logged)
-        ro["on_reference_trajectory"] = lockstep(ref_policy, ort_policy, run.cfg.env, seeds, cfg.tol)
-        if cfg.mode == "learned":   # the control: float-level action noise alone, no quantization
-            eps_j = max(ro["on_reference_trajectory"]["max_abs"], 1e-7)
-            jit = play({"jittered": Jitter(ref_policy, eps_j)}, run.cfg.env, seeds)["jittered"]
-            ro[f"{ref_label}_with_action_noise"] = {
-                "noise": eps_j, **_summary(jit),
-                "max_abs_return_diff_to_reference": float(max(abs(a["return"] - b["return"])
-                                                              for a, b in zip(eps[ref_label], jit)))}
-        entry["rollout"] = ro
+        entry["rollout"] = rollout_check(cfg, run, ref_policy, ref_label, OrtPolicy(path, cfg.threads), "int8_ort",
+                                         noise_control=cfg.mode == "learned")
     entry["files"] = {k: {"path": v, "bytes": Path(v).stat().st_size} for k, v in files.items()}
     entry["seconds"] = round(time.time() - t_start, 2)
 

@@ -866,7 +866,7 @@ def deploy_vla(cfg, run) -> dict:
     """
     from ..demos import load_demos
     from ..obs import take
-    from .run import _versions
+    from .run import _versions, rollout_check
 
     if cfg.mode != "learned":
         raise DeployError(f"mode={cfg.mode}: a VLA deploys its own weight-only codes (mode=learned); "
@@ -936,12 +936,13 @@ def deploy_vla(cfg, run) -> dict:
              "export": {k: v for k, v in q_exp.info.items()},
              "kernels": {f"{g}_optimized_op_counts": kernel_counts(q_dir / f"{g}.optimized.onnx") for g in GRAPHS},
              "action_check": checks,
-             "rollout": "not run for a VLA: the check is on demo states (LIBERO rollouts: sqil_exp.evaluate with "
-                        "OrtVla.load(<deploy>/int4) as the policy)",
              "versions": _versions(),
              "files": files, "bytes": {"fp32": sum(v for k, v in files.items() if k.startswith("fp32/")),
                                        q_dir.name: sum(v for k, v in files.items() if k.startswith(q_dir.name))}}
     entry["bytes"]["ratio"] = entry["bytes"][q_dir.name] / entry["bytes"]["fp32"]
+    if cfg.rollout:
+        entry["rollout"] = rollout_check(cfg, run, q, "torch_quantized", deployed, f"{q_dir.name}_ort",
+                                         noise_control=False)
     entry["seconds"] = round(time.time() - t_start, 2)
     check_file = out / "check.json"
     allc = json.loads(check_file.read_text()) if check_file.exists() else {}
