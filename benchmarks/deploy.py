@@ -346,7 +346,7 @@ def cnn_section(a, workdir: Path) -> list[list[Candidate]]:
     import torch
 
     from sqil_exp.config import QuantizerConfig
-    from sqil_exp.deploy import export_qdq, static_ptq, torch_to_onnx
+    from sqil_exp.deploy import QdqOptions, export_qdq, static_ptq, torch_to_onnx
     from sqil_exp.quant import quantize_
 
     groups = []
@@ -359,14 +359,19 @@ def cnn_section(a, workdir: Path) -> list[list[Candidate]]:
             calib = torch.randn(16, 4, h, w, generator=g)
             inputs = torch.randn(16, 4, h, w, generator=g).numpy()
             q = quantize_(copy.deepcopy(fp), QuantizerConfig(weight_bits=8, act_bits=8, granularity="channel"), calib)
-            paths = {k: workdir / f"cnn{width}_{h}x{w}_{k}.onnx" for k in ("fp32", "learned", "static")}
+            paths = {k: workdir / f"cnn{width}_{h}x{w}_{k}.onnx" for k in ("fp32", "learned", "exact", "static")}
             onnx.save(torch_to_onnx(fp, calib[:1]), paths["fp32"])
             onnx.save(export_qdq(q, calib[:1], calib=calib.numpy())[0], paths["learned"])
+            onnx.save(export_qdq(q, calib[:1], opts=QdqOptions(conv="integer"))[0], paths["exact"])
             onnx.save(static_ptq(onnx.load(paths["fp32"]), calib.numpy(), batch=4)[0], paths["static"])
             groups.append([
                 ort_candidate(name, "FP32", paths["fp32"], inputs, a.threads, baseline=True),
-                ort_candidate(name, "INT8 W8A8, learned codes", paths["learned"], inputs, a.threads,
-                              note="quantize_ (RTN W8A8 per-channel, random calibration) exported by sqil_exp.deploy"),
+                ort_candidate(name, "INT8 W8A8, learned codes, QLinearConv", paths["learned"], inputs, a.threads,
+                              note="quantize_ (RTN W8A8 per-channel, random calibration) exported by sqil_exp.deploy "
+                                   "with conv=qlinear (int32 bias, 8-bit residual adds)"),
+                ort_candidate(name, "INT8 W8A8, learned codes, ConvInteger", paths["exact"], inputs, a.threads,
+                              note="the same codes with conv=integer (the deploy default: float bias and residual "
+                                   "adds, the fake-quant actions exactly)"),
                 ort_candidate(name, "INT8 W8A8 quantize_static", paths["static"], inputs, a.threads,
                               note="ORT QDQ per-channel, 16 random calibration images"),
                 torch_candidate(name, "FP32", {"build": "cnn", "seed": 0, "width": width}, inputs, a.threads,
