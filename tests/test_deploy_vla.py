@@ -264,7 +264,7 @@ def test_a_vla_run_folder_deploys_with_python_m_sqil_exp_deploy(tmp_path, capsys
     from sqil_exp.deploy.run import main
 
     run = tmp_path / "run"
-    fp = tiny_vla(seed=6)
+    fp = tiny_vla(seed=6, proprio=PROPRIO)           # as the LIBERO runs train it: images + proprioception
     q = rtn_quantize_(copy.deepcopy(fp), bits=4, group_size=64)
     for stage, pol in (("fp", fp), ("quantize", q)):
         (run / "stages" / stage).mkdir(parents=True)
@@ -274,6 +274,7 @@ def test_a_vla_run_folder_deploys_with_python_m_sqil_exp_deploy(tmp_path, capsys
     eps = []
     for e in range(2):
         obs = {c: rng.integers(0, 256, (5, 32, 32, 3), dtype=np.uint8) for c in CAMERAS}
+        obs.update({k: rng.normal(size=(5, d)).astype(np.float32) for k, d in PROPRIO.items()})
         obs["instruction"] = np.stack([encode_instruction(INSTRUCTIONS[e])] * 5)
         eps.append(Episode(obs, rng.normal(size=(5, 7)).astype(np.float32), np.zeros(5, np.float32)))
     write_hdf5(run / "stages" / "demos" / "demos.hdf5", eps, {"env_name": "test"})

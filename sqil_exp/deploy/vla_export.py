@@ -799,7 +799,7 @@ class OrtVla:
 # ---------------------------------------------------------------- the action-equality check
 def batches_of(policy, obs: dict, size: int):
     """Slices of the observation keys the policy reads (arrays, tensors or string arrays), unconverted."""
-    keys = list(policy.cameras) + list(getattr(policy, "proprio_keys", [])) + ["instruction"]
+    keys = policy.obs_keys
     n = len(obs[keys[0]])
     for i in range(0, n, size):
         sl = slice(i, min(i + size, n))
@@ -886,8 +886,7 @@ def deploy_vla(cfg, run) -> dict:
     d = load_demos(run.demos)
     rng = np.random.default_rng(cfg.seed)
     idx = np.sort(rng.permutation(len(d))[:cfg.check_states])
-    keys = list(q.cameras) + ["instruction"]
-    states = {k: np.asarray(take(d.obs[k], idx)) for k in keys}
+    states = {k: np.asarray(take(d.obs[k], idx)) for k in q.obs_keys}
 
     files: dict[str, int] = {}
     fp_dir, q_dir = out / "fp32", out / f"int{container_bits(max(bits))}"

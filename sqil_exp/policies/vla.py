@@ -309,6 +309,11 @@ class CompactVLA(nn.Module):
             if getattr(m, "bias", None) is not None:
                 nn.init.zeros_(m.bias)
 
+    @property
+    def obs_keys(self) -> list[str]:
+        """The observation keys the policy reads: its cameras, its proprioception, the instruction."""
+        return self.cameras + self.proprio_keys + ["instruction"]
+
     # ------------------------------------------------------------------ tokenizers
     @property
     def action_tokenizer(self) -> ActionTokenizer:
