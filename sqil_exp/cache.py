@@ -4,6 +4,11 @@ A stage's folder is ``<cache_dir>/<stage>/<key>`` with key = hash of the config 
 the stage and of its inputs' keys. A folder counts as done once ``_done.json`` exists; until then it
 may hold partial work (checkpoints) that the stage resumes from. A file lock lets parallel runs that
 share a stage compute it once: the second waits, then reads the result.
+
+A training stage names its step budget (``budget="train.steps"``): raising the budget continues
+from the checkpoint of the same stage at a smaller budget (same config and inputs otherwise) rather
+than training again from step 0. Training runs at a constant learning rate, so the longer run is
+the shorter one trained on.
 """
 from __future__ import annotations
 
@@ -11,12 +16,14 @@ import dataclasses
 import fcntl
 import hashlib
 import json
+import shutil
 import time
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Callable
 
 DONE = "_done.json"
+CHECKPOINT = "ckpt/last.ckpt"     # a training stage's resumable state (Lightning's last checkpoint)
 
 # Field metadata for config fields added after stages were cached: such a field enters a stage key
 # only when set away from its default, so adding it leaves every existing key (and cache) valid.
@@ -78,8 +85,34 @@ class Cache:
         self.hits: list[str] = []
         self.misses: list[str] = []
 
-    def run(self, stage: str, cfg: Any, inputs: tuple["Stage", ...], compute: Callable[[Path], dict]) -> Stage:
-        """Return the stage output, computing it with ``compute(folder) -> meta`` if absent."""
+    def shorter_budget(self, stage: str, cfg: Any, inputs: tuple["Stage", ...], budget: str) -> Path | None:
+        """The folder of ``stage`` whose config and inputs equal these except a smaller value at the
+        dotted path ``budget`` (the largest such), and that holds a checkpoint; None if there is none."""
+        def at(c: dict):
+            for part in budget.split("."):
+                c = c.get(part) if isinstance(c, dict) else None
+            return c
+
+        want = json.loads(json.dumps({"cfg": _plain(cfg), "inputs": {s.name: s.key for s in inputs}}))
+        steps, best, best_steps = at(want["cfg"]), None, -1
+        for f in sorted((self.root / stage).glob("*/config.json")):
+            c = json.loads(f.read_text())
+            other = at(c["cfg"])
+            if not isinstance(other, int) or not other < steps or other <= best_steps:
+                continue
+            *parents, leaf = budget.split(".")
+            node = c["cfg"]
+            for part in parents:
+                node = node[part]
+            node[leaf] = steps
+            if {"cfg": c["cfg"], "inputs": c["inputs"]} == want and (f.parent / CHECKPOINT).exists():
+                best, best_steps = f.parent, other
+        return best
+
+    def run(self, stage: str, cfg: Any, inputs: tuple["Stage", ...], compute: Callable[[Path], dict],
+            budget: str | None = None) -> Stage:
+        """Return the stage output, computing it with ``compute(folder) -> meta`` if absent (with
+        ``budget``, starting from a shorter run's checkpoint when there is one: see the module doc)."""
         key = stage_key(stage, cfg, tuple(s.key for s in inputs))
         out = self.root / stage / key
         done = out / DONE
@@ -93,9 +126,18 @@ class Cache:
             out.mkdir(parents=True, exist_ok=True)
             (out / "config.json").write_text(json.dumps(
                 {"stage": stage, "cfg": _plain(cfg), "inputs": {s.name: s.key for s in inputs}}, indent=2))
+            continued = {}
+            if budget and not (out / CHECKPOINT).exists():
+                shorter = self.shorter_budget(stage, cfg, inputs, budget)
+                if shorter is not None:
+                    (out / CHECKPOINT).parent.mkdir(parents=True, exist_ok=True)
+                    shutil.copy2(shorter / CHECKPOINT, out / CHECKPOINT)
+                    if (shorter / "logs").is_dir():        # its learning curve, continued by this run
+                        shutil.copytree(shorter / "logs", out / "logs", dirs_exist_ok=True)
+                    continued = {"continued_from": shorter.name}
             t0 = time.time()
             meta = compute(out) or {}
-            meta = {"stage": stage, "key": key, "seconds": round(time.time() - t0, 2), **meta}
+            meta = {"stage": stage, "key": key, "seconds": round(time.time() - t0, 2), **continued, **meta}
             tmp = out / (DONE + ".tmp")
             tmp.write_text(json.dumps(meta, indent=2))
             tmp.replace(done)

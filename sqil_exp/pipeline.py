@@ -65,7 +65,8 @@ def fp_policy(cache: Cache, cfg: Config, demo_stage: Stage) -> Stage:
     def compute(out: Path) -> dict:
         return train_fp(cfg, demo_source(demo_stage), out)
 
-    return cache.run("fp", {"policy": cfg.policy, "train": cfg.trainer.fp, "seed": cfg.seed}, (demo_stage,), compute)
+    return cache.run("fp", {"policy": cfg.policy, "train": cfg.trainer.fp, "seed": cfg.seed}, (demo_stage,), compute,
+                     budget="train.steps")
 
 
 def saliency(cache: Cache, cfg: Config, demo_stage: Stage, fp_stage: Stage) -> Stage:
@@ -102,7 +103,8 @@ def finetune(cache: Cache, cfg: Config, demo_stage: Stage, fp_stage: Stage, ptq_
                                sis_stage.path if sis_stage else None, out)
 
     return cache.run("finetune", {"objective": objective, "quantizer": cfg.quantizer,
-                                  "train": cfg.trainer.finetune, "seed": cfg.seed}, inputs, compute)
+                                  "train": cfg.trainer.finetune, "seed": cfg.seed}, inputs, compute,
+                     budget="train.steps")
 
 
 def evaluate(cache: Cache, cfg: Config, policy_stage: Stage) -> Stage:

@@ -18,8 +18,9 @@ import lightning as L
 import numpy as np
 import torch
 from torch import nn
-from torch.utils.data import DataLoader, Dataset, RandomSampler
+from torch.utils.data import DataLoader, Dataset, Sampler
 
+from .cache import CHECKPOINT
 from .demos import load_demos
 from .obs import batched_act, length, take, to_tensor
 
@@ -94,11 +95,36 @@ class DemoSteps(Dataset):
         return to_tensor(take(self.obs, idx)), torch.as_tensor(self.actions[idx]), torch.as_tensor(self.weights[idx])
 
 
-def _loader(obs, actions, weights, train_cfg, seed: int) -> DataLoader:
+class Draws(Sampler):
+    """``total`` indices drawn with replacement from a seeded generator, from draw ``start`` on.
+
+    The draws come in fixed chunks, so the first k of them are the same whatever ``total`` is: a run
+    resumed at step s (``start = s * batch``) sees the batches an uninterrupted run sees from step s,
+    and a longer budget sees the shorter one's batches first.
+    """
+
+    CHUNK = 4096
+
+    def __init__(self, n: int, total: int, seed: int, start: int = 0):
+        self.n, self.total, self.seed, self.start = n, total, seed, min(start, total)
+
+    def __iter__(self):
+        g = torch.Generator().manual_seed(self.seed)
+        chunks = [torch.randint(self.n, (self.CHUNK,), generator=g) for _ in range(-(-self.total // self.CHUNK))]
+        return iter(torch.cat(chunks)[self.start:self.total].tolist()) if chunks else iter([])
+
+    def __len__(self) -> int:
+        return self.total - self.start
+
+
+def _loader(obs, actions, weights, train_cfg, seed: int, out: Path) -> DataLoader:
+    """Batches for ``train_cfg.steps`` steps; when ``out`` holds a checkpoint at step s, from step s on."""
     ds = DemoSteps(obs, actions, weights)
-    sampler = RandomSampler(ds, replacement=True, num_samples=train_cfg.steps * train_cfg.batch_size,
-                            generator=torch.Generator().manual_seed(seed))
-    return DataLoader(ds, batch_size=train_cfg.batch_size, sampler=sampler, drop_last=True, collate_fn=lambda b: b)
+    last = out / CHECKPOINT
+    done = torch.load(last, map_location="cpu", weights_only=False)["global_step"] if last.exists() else 0
+    b = train_cfg.batch_size
+    return DataLoader(ds, batch_size=b, sampler=Draws(len(ds), train_cfg.steps * b, seed, done * b), drop_last=True,
+                      collate_fn=lambda x: x)
 
 
 def fit(module: ImitationModule, loader: DataLoader, cfg: Any, train_cfg: Any, out: Path, name: str) -> dict:
@@ -109,7 +135,8 @@ def fit(module: ImitationModule, loader: DataLoader, cfg: Any, train_cfg: Any, o
     from lightning.pytorch.loggers import CSVLogger
 
     t = cfg.trainer
-    ckpt_dir = out / "ckpt"
+    last = out / CHECKPOINT
+    ckpt_dir = last.parent
     ckpt = ModelCheckpoint(dirpath=ckpt_dir, every_n_train_steps=t.checkpoint_every, save_last=True,
                            save_top_k=0)
     callbacks = [ckpt]
@@ -119,13 +146,34 @@ def fit(module: ImitationModule, loader: DataLoader, cfg: Any, train_cfg: Any, o
                         strategy=t.strategy, precision=t.precision, callbacks=callbacks,
                         logger=CSVLogger(out, name="logs", version=name), log_every_n_steps=t.log_every,
                         enable_progress_bar=t.progress_bar, enable_model_summary=False, deterministic=True)
-    last = ckpt_dir / "last.ckpt"
+    log = out / "logs" / name / "metrics.csv"       # a resumed run's earlier rows, which CSVLogger would drop
+    earlier = log.read_text() if log.exists() and last.exists() else None
+    log.unlink(missing_ok=True)
     module.student.train()
     with warnings.catch_warnings():   # the frozen FP teacher is in eval mode on purpose
         warnings.filterwarnings("ignore", message=".*module\\(s\\) in eval mode.*")
+        # the sampler itself starts at the checkpoint's step (Draws), and a budget raised past a shorter
+        # run's copies that run's checkpoint from its folder: both are intended
+        warnings.filterwarnings("ignore", message=".*your dataloader is not resumable.*")
+        warnings.filterwarnings("ignore", message=".*The dirpath has changed from.*")
         trainer.fit(module, loader, ckpt_path=str(last) if last.exists() else None)
+    if earlier:
+        _prepend_rows(log, earlier)
     final = {k: float(v) for k, v in trainer.callback_metrics.items()}
     return {"steps": int(trainer.global_step), **{k.replace("train/", "final_"): v for k, v in final.items()}}
+
+
+def _prepend_rows(log: Path, earlier: str) -> None:
+    """metrics.csv = the earlier rows (before the resumed step) + the new ones, columns united."""
+    import io
+
+    import pandas as pd
+
+    new = pd.read_csv(log) if log.exists() else pd.DataFrame()
+    old = pd.read_csv(io.StringIO(earlier))
+    if len(new) and "step" in old and "step" in new:
+        old = old[old["step"] < new["step"].min()]
+    pd.concat([old, new], ignore_index=True).to_csv(log, index=False)
 
 
 def train_fp(cfg: Any, demo_file: Path, out: Path) -> dict:
@@ -142,7 +190,7 @@ def train_fp(cfg: Any, demo_file: Path, out: Path) -> dict:
         rows = np.unique(np.asarray(d.obs["instruction"]), axis=0)
         policy.set_tokenizers(d.actions, [decode_instruction(r) for r in rows], d.obs)
     module = ImitationModule(policy, Objective(bc_weight=1.0), cfg.trainer.fp.lr, cfg.trainer.fp.weight_decay)
-    meta = fit(module, _loader(d.obs, d.actions, np.ones(len(d), np.float32), cfg.trainer.fp, cfg.seed),
+    meta = fit(module, _loader(d.obs, d.actions, np.ones(len(d), np.float32), cfg.trainer.fp, cfg.seed, out),
                cfg, cfg.trainer.fp, out, "fp")
     policy.eval()
     torch.save(policy, out / "policy.pt")
@@ -209,7 +257,7 @@ def train_quantized(cfg: Any, demo_file: Path, fp_dir: Path, ptq_dir: Path, sis_
     module = ImitationModule(student, Objective(m.bc_weight, m.distill_weight, m.distance),
                              cfg.trainer.finetune.lr, cfg.trainer.finetune.weight_decay,
                              teacher=teacher if m.distill_weight > 0 else None)
-    meta = fit(module, _loader(d.obs, d.actions, weights, cfg.trainer.finetune, cfg.seed),
+    meta = fit(module, _loader(d.obs, d.actions, weights, cfg.trainer.finetune, cfg.seed, out),
                cfg, cfg.trainer.finetune, out, "finetune")
     student.eval()
     torch.save(student, out / "policy.pt")

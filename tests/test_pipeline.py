@@ -72,7 +72,8 @@ def test_an_interrupted_finetune_resumes_from_its_checkpoint(tiny, tmp_path, mon
     m = pipeline.run(cfg, tmp_path / "run")
     assert m["computed"] == ["finetune"] and m["finetune.steps"] == 60
     log = (ft / "logs" / "finetune" / "metrics.csv").read_text().splitlines()
-    assert int(log[-1].split(",")[log[0].split(",").index("step")]) >= 40
+    steps = [int(row.split(",")[log[0].split(",").index("step")]) for row in log[1:]]
+    assert steps == sorted(set(steps)) and steps[0] < 40 <= steps[-1]    # the rows before the crash are kept
 
 
 def test_an_interrupted_evaluation_resumes_at_the_next_episode(tiny, tmp_path):
@@ -167,3 +168,32 @@ def test_an_evaluation_worker_holds_one_env_at_a_time(monkeypatch):
     for c in ["0", "0", "1", "1", "2"]:
         assert evaluate._env(c).condition == c
     assert made == ["0", "1", "2"] and closed == ["0", "1"] and list(evaluate._WORKER["envs"]) == ["2"]
+
+
+def test_raising_a_step_budget_continues_the_shorter_run(tiny, tmp_path):
+    """trainer.finetune.steps=60 after a 40-step run: the 60-step stage starts from the 40-step
+    checkpoint (a new stage, since the budget is in its key) and trains steps 40-59 only."""
+    pipeline.run(tiny("method=qat", "seed=4", "stop_after=quantize"), tmp_path / "run")
+    short = pipeline.run(tiny("method=qat", "seed=4", "stop_after=finetune", "trainer.finetune.steps=40"),
+                         tmp_path / "short")
+    assert short["computed"] == ["finetune"] and short["finetune.steps"] == 40
+    long = pipeline.run(tiny("method=qat", "seed=4", "stop_after=finetune"), tmp_path / "long")
+    assert long["computed"] == ["finetune"] and long["finetune.steps"] == 60
+    stage = (tmp_path / "long" / "stages" / "finetune").resolve()
+    meta = json.loads((stage / "_done.json").read_text())
+    assert meta["continued_from"] == (tmp_path / "short" / "stages" / "finetune").resolve().name
+    log = (stage / "logs" / "finetune" / "metrics.csv").read_text().splitlines()
+    steps = [int(row.split(",")[log[0].split(",").index("step")]) for row in log[1:]]
+    assert steps == sorted(steps) and steps[0] < 40 <= steps[-1]   # the shorter run's curve, then this one's
+    short_log = (tmp_path / "short" / "stages" / "finetune" / "logs" / "finetune" / "metrics.csv").read_text()
+    assert log[:len(short_log.splitlines())] == short_log.splitlines()
+    fresh = tmp_path / "fresh_cache"             # the same 60 steps in one go: the same policy
+    cfg = tiny("method=qat", "seed=4", "stop_after=finetune")
+    for s in ("expert", "demos", "fp", "quantize"):
+        shutil.copytree(Path(cfg.cache_dir) / s, fresh / s)
+    cfg.cache_dir = str(fresh)
+    once = pipeline.run(cfg, tmp_path / "once")
+    assert once["computed"] == ["finetune"] and once["finetune.action_mse"] == long["finetune.action_mse"]
+    other_seed = pipeline.run(tiny("method=qat", "seed=5", "stop_after=finetune"), tmp_path / "other")
+    assert "continued_from" not in json.loads(
+        ((tmp_path / "other" / "stages" / "finetune").resolve() / "_done.json").read_text())
