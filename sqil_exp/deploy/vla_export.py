@@ -837,9 +837,13 @@ def compare_tokens(got: np.ndarray, ref: np.ndarray, tokenizer) -> dict:
 def check_vla(policy, runner: OrtVla, obs: dict, batch: int = 16, ref_tokens: np.ndarray | None = None) -> dict:
     """ORT's greedy tokens vs the torch policy's on ``obs`` (a dict of arrays), plus the first token's
     logits (no earlier token can differ there: the numeric difference itself)."""
+    from tqdm.auto import tqdm
+
     ref = torch_tokens(policy, obs, batch) if ref_tokens is None else ref_tokens
     got, dlog = [], 0.0
-    for _, b in batches_of(policy, obs, batch):
+    n = len(obs[policy.obs_keys[0]])
+    for _, b in tqdm(batches_of(policy, obs, batch), total=-(-n // batch), desc="VLA check", unit="batch",
+                     leave=False):
         got.append(runner.act_tokens(b))
         lo, _, _, _ = runner.prefill(runner.encode_obs(b), runner.instruction_ids(b))
         dlog = max(dlog, float(np.abs(lo - first_logits_torch(policy, b)).max()))
