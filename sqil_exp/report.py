@@ -59,11 +59,9 @@ def _commit() -> str:
 
 
 def _scale(runs: pd.DataFrame) -> str:
-    def vals(col: str) -> str:
-        if col not in runs:
-            return "?"
-        v = sorted(set(runs[col].dropna().astype(int)))
-        return "/".join(map(str, v)) if v else "?"
+    def vals(col: str) -> str:        # "-": no run of the table has that stage (e.g. no fine-tuning yet)
+        v = sorted(set(runs[col].dropna().astype(int))) if col in runs else []
+        return "/".join(map(str, v)) if v else "-"
 
     return (f"demo episodes {vals('demo_episodes')}, FP steps {vals('fp.steps')}, fine-tune steps "
             f"{vals('finetune.steps')}, evaluation episodes per run {vals('evaluate.episodes')}, "
