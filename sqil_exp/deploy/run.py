@@ -342,10 +342,12 @@ def lockstep(ref, cand, run_cfg, jobs: list[dict], tol: float) -> dict:
     from ..domains import reset_options
     from ..obs import batch_of_one
 
+    from tqdm import tqdm
+
     envs = _Envs(run_cfg.env, run_cfg.eval)
     per = []
     try:
-        for job in jobs:
+        for job in tqdm(jobs, desc="deploy lockstep", unit="ep", leave=False):
             env = envs(job.get("condition"))
             obs, _ = env.reset(seed=job["env_seed"], options=reset_options(run_cfg.env, job))
             done, t, worst, over, first = False, 0, 0.0, 0, None
