@@ -73,6 +73,17 @@ def main(argv: list[str]) -> None:
               "- Each check also runs the graph op by op (ORT optimizations off) and counts the activation codes "
               "that differ from the fake-quant ones (`code_flips` in check.json): a difference the unoptimized "
               "graph shows too is in the export's rounding path, not in ORT's kernels."]
+    for r in runs:
+        c = json.loads((r / "deploy" / "check.json").read_text()).get("learned", {})
+        levels = c.get("action_check", {}).get("int_ort_by_accuracy_level", {})
+        if c.get("policy_kind") == "CompactVLA" and len(levels) > 1:
+            lv = c["config"]["accuracy_level"]
+            parts = ", ".join(f"level {k.rsplit('_', 1)[1]}: {100 * v['states_all_tokens_equal']:.1f} %"
+                              for k, v in sorted(levels.items()))
+            lines.append(f"- {r}: states whose 7 tokens all equal the torch policy's, by MatMulNBits accuracy_level "
+                         f"({parts}); the deployed graphs use level {lv}, which quantizes each activation block "
+                         "to int8 inside the kernel (the torch weight-only policy keeps activations float), "
+                         "level 0 computes in fp32.")
     out = Path("reports/deploy_checks.md")
     out.write_text("\n".join(lines) + "\n")
     print(out.read_text())
