@@ -137,8 +137,10 @@ def fit(module: ImitationModule, loader: DataLoader, cfg: Any, train_cfg: Any, o
     t = cfg.trainer
     last = out / CHECKPOINT
     ckpt_dir = last.parent
+    # no version counter: a continued run (its last.ckpt copied from a shorter run's folder) overwrites
+    # last.ckpt rather than writing last-v1.ckpt, so a resume and a further continuation find its state
     ckpt = ModelCheckpoint(dirpath=ckpt_dir, every_n_train_steps=t.checkpoint_every, save_last=True,
-                           save_top_k=0)
+                           save_top_k=0, enable_version_counter=False)
     callbacks = [ckpt]
     if t.progress_bar:  # redraw every step on a terminal, ~20 times a run in a log file
         callbacks.append(TQDMProgressBar(refresh_rate=1 if sys.stderr.isatty() else max(train_cfg.steps // 20, 1)))

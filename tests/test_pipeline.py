@@ -180,6 +180,8 @@ def test_raising_a_step_budget_continues_the_shorter_run(tiny, tmp_path):
     long = pipeline.run(tiny("method=qat", "seed=4", "stop_after=finetune"), tmp_path / "long")
     assert long["computed"] == ["finetune"] and long["finetune.steps"] == 60
     stage = (tmp_path / "long" / "stages" / "finetune").resolve()
+    assert sorted(p.name for p in (stage / "ckpt").iterdir()) == ["last.ckpt"]     # the run's own, overwritten
+    assert torch.load(stage / "ckpt" / "last.ckpt", weights_only=False)["global_step"] == 60
     meta = json.loads((stage / "_done.json").read_text())
     assert meta["continued_from"] == (tmp_path / "short" / "stages" / "finetune").resolve().name
     log = (stage / "logs" / "finetune" / "metrics.csv").read_text().splitlines()
