@@ -12,6 +12,7 @@ the shorter one trained on.
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import fcntl
 import hashlib
@@ -88,24 +89,22 @@ class Cache:
     def shorter_budget(self, stage: str, cfg: Any, inputs: tuple["Stage", ...], budget: str) -> Path | None:
         """The folder of ``stage`` whose config and inputs equal these except a smaller value at the
         dotted path ``budget`` (the largest such), and that holds a checkpoint; None if there is none."""
-        def at(c: dict):
-            for part in budget.split("."):
-                c = c.get(part) if isinstance(c, dict) else None
-            return c
+        *parents, leaf = budget.split(".")
 
-        want = json.loads(json.dumps({"cfg": _plain(cfg), "inputs": {s.name: s.key for s in inputs}}))
-        steps, best, best_steps = at(want["cfg"]), None, -1
-        for f in sorted((self.root / stage).glob("*/config.json")):
-            c = json.loads(f.read_text())
-            other = at(c["cfg"])
-            if not isinstance(other, int) or not other < steps or other <= best_steps:
-                continue
-            *parents, leaf = budget.split(".")
+        def split(c: dict) -> tuple[dict, Any]:     # (c without the budget, the budget)
+            c = copy.deepcopy(c)
             node = c["cfg"]
             for part in parents:
-                node = node[part]
-            node[leaf] = steps
-            if {"cfg": c["cfg"], "inputs": c["inputs"]} == want and (f.parent / CHECKPOINT).exists():
+                node = node.get(part, {}) if isinstance(node, dict) else {}
+            return c, node.pop(leaf, None) if isinstance(node, dict) else None
+
+        rest, steps = split(json.loads(json.dumps({"cfg": _plain(cfg), "inputs": {s.name: s.key for s in inputs}})))
+        best, best_steps = None, -1
+        for f in sorted((self.root / stage).glob("*/config.json")):
+            c = json.loads(f.read_text())
+            other_rest, other = split({"cfg": c["cfg"], "inputs": c["inputs"]})
+            if (isinstance(other, int) and best_steps < other < steps and other_rest == rest
+                    and (f.parent / CHECKPOINT).exists()):
                 best, best_steps = f.parent, other
         return best
 

@@ -277,10 +277,10 @@ class Jitter:
 def rollout_jobs(run_cfg, n: int) -> list[dict]:
     """``n`` episodes as the run's evaluation lays them out (its conditions, env seeds and LIBERO
     initial states: evaluation seed 0), taken condition by condition in turn to cover them all."""
+    from types import SimpleNamespace
+
     from ..domains import conditions
     from ..evaluate import episode_jobs
-
-    from types import SimpleNamespace
 
     conds = conditions(run_cfg.env)
     per_cond = SimpleNamespace(seed=int(run_cfg.eval.seed), seeds=1, episodes=-(-n // len(conds)), videos=0)
@@ -338,11 +338,10 @@ def lockstep(ref, cand, run_cfg, jobs: list[dict], tol: float) -> dict:
     """Drive the env with ``ref`` and evaluate ``cand`` on every state ref visits: the action check
     on the reference's own closed-loop states (off the demo distribution)."""
     import torch
+    from tqdm import tqdm
 
     from ..domains import reset_options
     from ..obs import batch_of_one
-
-    from tqdm import tqdm
 
     envs = _Envs(run_cfg.env, run_cfg.eval)
     per = []
