@@ -55,6 +55,14 @@ class WeatherConfig:
 
 
 @dataclass
+class NavigatorConfig:
+    """Time constants of the IDM twin's lateral controller (highway-env's ControlledVehicle:
+    heading 0.2 s, lateral 0.6 s, tuned for its 15 Hz simulation; at a 5 Hz policy they overshoot)."""
+    tau_heading: float = 0.4      # s
+    tau_lateral: float = 1.0      # s
+
+
+@dataclass
 class HighwayEnvConfig:
     domain: str = "highway"
     name: str = "highway"
@@ -70,8 +78,9 @@ class HighwayEnvConfig:
     scaling: float = 1.75         # pixels per metre
     train_town: TownConfig = field(default_factory=TownConfig)
     new_town: TownConfig = field(default_factory=lambda: TownConfig(lanes=3, amplitude=4.0))
-    train_weather: WeatherConfig = field(default_factory=WeatherConfig)
-    new_weather: WeatherConfig = field(default_factory=WeatherConfig)
+    train_weathers: List[WeatherConfig] = field(default_factory=lambda: [WeatherConfig()])
+    new_weathers: List[WeatherConfig] = field(default_factory=lambda: [WeatherConfig(contrast=0.6)])
+    navigator: NavigatorConfig = field(default_factory=NavigatorConfig)
     conditions: List[str] = field(default_factory=lambda: ["tt", "tn", "nt", "nn"])
     demo_condition: str = "tt"
 
@@ -83,6 +92,10 @@ class HighwayEnvConfig:
         _require(self.route_length > 0 and self.max_steps >= 1, key, "route_length > 0 and max_steps >= 1")
         for t in ("train_town", "new_town"):
             _require(getattr(self, t).lanes >= 2, f"{key}.{t}.lanes", "a town needs >= 2 lanes")
+        for w in ("train_weathers", "new_weathers"):
+            _require(len(getattr(self, w)) >= 1, f"{key}.{w}", "needs at least one weather")
+        _require(min(self.navigator.tau_heading, self.navigator.tau_lateral) > 0, f"{key}.navigator",
+                 "time constants must be > 0 s")
 
 
 LIBERO_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")

@@ -69,6 +69,38 @@ def test_new_town_is_another_road_and_new_weather_another_look():
     assert abs(float(a["image"].std()) - float(b["image"].std())) > 3
 
 
+def test_episodes_cycle_through_the_weathers_of_their_side():
+    cfg = _cfg().env
+    tt, tn = make_env(cfg, condition="tt"), make_env(cfg, condition="tn")
+    assert len(tt.weathers) == 4 and len(tn.weathers) == 2       # NoCrash: four training weathers, two new
+    looks = []
+    for seed in (8, 9, 10, 11):                                  # seed mod 4: weathers 0, 1, 2, 3
+        obs, info = tt.reset(seed=seed)
+        assert info["weather"] == seed % 4
+        looks.append(obs["image"][-1].astype(float))
+    means = [round(x.mean(), 1) for x in looks]
+    assert len(set(means)) == 4                                  # every training weather looks different
+    assert tn.reset(seed=9)[1]["weather"] == 1
+    _, info, _ = _drive(tt, seed=9)
+    assert info["episode_metrics"]["weather"] == 1               # the per-episode results name the weather
+
+
+def test_the_navigator_steers_with_the_configured_time_constants():
+    """Slower lateral time constants give the 5 Hz expert a gentler correction of the same offset."""
+    def correction(*overrides):
+        env = make_env(_cfg(*overrides).env, condition="tt")
+        env.reset(seed=4)
+        env._env.vehicle.position[1] += 1.5                      # 1.5 m right of the lane centre
+        command, action = env._navigator.decide()
+        assert command == 0                                      # still the same lane: keep it
+        return action[1]
+
+    sharp = correction("env.navigator.tau_heading=0.2", "env.navigator.tau_lateral=0.6")
+    gentle = correction("env.navigator.tau_heading=0.6", "env.navigator.tau_lateral=1.5")
+    assert sharp < gentle < 0                                    # both steer back left, the gentle one less
+    assert abs(gentle) < 0.3 * abs(sharp)                       # (1/0.6 s vs 1/1.5 s lateral, 1/0.2 s vs 1/0.6 s heading)
+
+
 def test_a_condition_outside_town_x_weather_is_refused_at_compose_time():
     with pytest.raises(ConfigError, match="env.conditions"):
         _cfg("env.conditions=[tt,xx]")

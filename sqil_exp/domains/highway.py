@@ -3,7 +3,9 @@
 A condition is two letters, town then weather, each ``t`` (train) or ``n`` (new): ``tt``, ``tn``,
 ``nt``, ``nn``. The town is the road (lane count and geometry: the train town is a straight
 highway, the new town a winding one with another lane count); the weather is the look of the
-image (the grey conversion's colour weights, contrast, brightness and sensor noise).
+image (the grey conversion's colour weights, contrast, brightness and sensor noise). As NoCrash
+trains on four weathers and tests on two others, each side is a list of weathers and an episode
+plays weather ``seed mod len(list)``, so demonstrations and evaluations cycle through them.
 
 The ego is steered by continuous (acceleration, steering) in [-1, 1]. A *navigator*, an IDM + MOBIL
 twin of the ego placed at the ego's state every step, gives the high-level command (keep lane /
@@ -57,13 +59,16 @@ def _road_env_class():
 class Navigator:
     """An IDM + MOBIL twin of the ego: the command it would take and the action it would apply."""
 
-    def __init__(self, env, target_speed: float, dt: float):
+    def __init__(self, env, target_speed: float, dt: float, tau_heading: float = 0.2, tau_lateral: float = 0.6):
         from highway_env.vehicle.behavior import IDMVehicle
 
         ego = env.vehicle
         self.env, self.dt = env, dt
-        self.twin = IDMVehicle(env.road, ego.position.copy(), ego.heading, ego.speed,
-                               target_lane_index=ego.lane_index, target_speed=target_speed)
+        self.twin = twin = IDMVehicle(env.road, ego.position.copy(), ego.heading, ego.speed,
+                                      target_lane_index=ego.lane_index, target_speed=target_speed)
+        # the lateral controller's gains, as highway-env's ControlledVehicle derives them from its time constants
+        twin.TAU_HEADING, twin.TAU_LATERAL = tau_heading, tau_lateral
+        twin.KP_HEADING, twin.KP_LATERAL, twin.TAU_PURSUIT = 1 / tau_heading, 1 / tau_lateral, 0.5 * tau_heading
 
     def decide(self) -> tuple[int, np.ndarray]:
         ego, twin, road = self.env.vehicle, self.twin, self.env.road
@@ -95,7 +100,8 @@ class HighwayDriving(gym.Env):
                              "(tt, tn, nt, nn)")
         self.cfg, self.condition = cfg, condition
         town = cfg.train_town if condition[0] == "t" else cfg.new_town
-        self.weather = cfg.train_weather if condition[1] == "t" else cfg.new_weather
+        self.weathers = list(cfg.train_weathers if condition[1] == "t" else cfg.new_weathers)
+        self.weather_index = 0
         config = {
             "observation": {"type": "GrayscaleObservation", "observation_shape": tuple(cfg.image),
                             "stack_size": cfg.stack, "weights": list(self.weather.grey_weights),
@@ -115,6 +121,10 @@ class HighwayDriving(gym.Env):
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
         self._noise = np.random.default_rng(seed)
         self.expert_action: np.ndarray | None = None
+
+    @property
+    def weather(self):
+        return self.weathers[self.weather_index]
 
     # ---------------------------------------------------------------- observation
     def _look(self, frames: np.ndarray) -> np.ndarray:
@@ -139,13 +149,17 @@ class HighwayDriving(gym.Env):
         super().reset(seed=seed)
         if seed is not None:
             self._noise = np.random.default_rng(seed + 7_919)
+            self.weather_index = seed % len(self.weathers)
+            self._env.config["observation"]["weights"] = list(self.weather.grey_weights)  # read by reset
         frames, _ = self._env.reset(seed=seed)
         ego = self._env.vehicle
         self._s0 = float(ego.lane.local_coordinates(ego.position)[0])
-        self._navigator = Navigator(self._env, self.cfg.target_speed, 1.0 / self.cfg.policy_frequency)
+        nav = self.cfg.navigator
+        self._navigator = Navigator(self._env, self.cfg.target_speed, 1.0 / self.cfg.policy_frequency,
+                                    nav.tau_heading, nav.tau_lateral)
         self._t = 0
         self._commands = np.zeros(3, int)
-        return self._obs(frames), {"condition": self.condition}
+        return self._obs(frames), {"condition": self.condition, "weather": self.weather_index}
 
     def step(self, action):
         frames, reward, term, trunc, info = self._env.step(np.clip(np.asarray(action, np.float32), -1, 1))
@@ -171,7 +185,8 @@ class HighwayDriving(gym.Env):
                 "collisions": int(collided), "offroad": int(offroad),
                 "infractions_per_km": (int(collided) + int(offroad)) / km, "km": progress / 1000.0,
                 "mean_speed": progress / max(self._t / self.cfg.policy_frequency, 1e-9),
-                "lane_changes_commanded": int(self._commands[LEFT] + self._commands[RIGHT])}
+                "lane_changes_commanded": int(self._commands[LEFT] + self._commands[RIGHT]),
+                "weather": self.weather_index}
 
     def render(self):
         return self._env.render()

@@ -1,6 +1,7 @@
 # NoCrash-dense on highway-env: train town = a straight 4-lane highway, new town = a winding 3-lane
-# one; train weather = highway-env's default rendering, new weather = other colour weights, lower
-# contrast, brighter, sensor noise. Traffic: 30 vehicles at 1.5x highway-env's default density.
+# one. Weathers, as NoCrash's four training and two new ones: looks of the rendered frame (RGB-to-grey
+# weights, contrast, brightness, sensor noise); an episode plays weather (seed mod count), so the
+# demos and every evaluation cycle through them. Traffic: 30 vehicles at 1.5x highway-env's density.
 defaults:
   - /env/highway_schema@_here_
   - _self_
@@ -17,7 +18,14 @@ stack: 4
 scaling: 1.75
 train_town: {lanes: 4, amplitude: 0.0, wavelength: 400.0}
 new_town: {lanes: 3, amplitude: 4.0, wavelength: 400.0}
-train_weather: {grey_weights: [0.2989, 0.5870, 0.1140], contrast: 1.0, brightness: 0.0, noise_std: 0.0}
-new_weather: {grey_weights: [0.1, 0.2, 0.7], contrast: 0.6, brightness: 10.0, noise_std: 6.0}
+train_weathers:
+  - {grey_weights: [0.2989, 0.5870, 0.1140], contrast: 1.0, brightness: 0.0, noise_std: 0.0}     # highway-env's default
+  - {grey_weights: [0.40, 0.45, 0.15], contrast: 0.85, brightness: -20.0, noise_std: 2.0}        # dusk
+  - {grey_weights: [0.25, 0.50, 0.25], contrast: 0.80, brightness: 15.0, noise_std: 3.0}         # overcast
+  - {grey_weights: [0.20, 0.60, 0.20], contrast: 1.15, brightness: -5.0, noise_std: 5.0}         # rain
+new_weathers:
+  - {grey_weights: [0.10, 0.20, 0.70], contrast: 0.60, brightness: 10.0, noise_std: 6.0}
+  - {grey_weights: [0.60, 0.30, 0.10], contrast: 0.70, brightness: -25.0, noise_std: 4.0}
+navigator: {tau_heading: 0.4, tau_lateral: 1.0}   # the expert's lateral controller, gentle enough for 5 Hz
 conditions: [tt, tn, nt, nn]
 demo_condition: tt
