@@ -47,25 +47,34 @@ def rollout(policy, env, seed: int, options: dict | None = None, frames: list | 
     return out
 
 
+class EnvCache:
+    """The env for the condition asked, one at a time: a LIBERO scene holds ~0.3 GB and jobs come
+    condition after condition, so the previous condition's env is closed first."""
+
+    def __init__(self, env_cfg: Any, eval_cfg: Any):
+        self.env_cfg, self.eval_cfg, self.condition, self.env = env_cfg, eval_cfg, None, None
+
+    def __call__(self, condition):
+        from .domains import make_env
+
+        if self.env is None or condition != self.condition:
+            self.close()
+            self.env = make_env(self.env_cfg, condition=condition, eval_cfg=self.eval_cfg)
+            self.condition = condition
+        return self.env
+
+    def close(self) -> None:
+        if self.env is not None and hasattr(self.env, "close"):
+            self.env.close()
+        self.env = None
+
+
 def _init_worker(policy_file: str, env_cfg: Any, eval_cfg: Any) -> None:
     import torch
 
     torch.set_num_threads(1)
     _WORKER["policy"] = torch.load(policy_file, weights_only=False).eval()
-    _WORKER["env_cfg"], _WORKER["eval_cfg"], _WORKER["envs"] = env_cfg, eval_cfg, {}
-
-
-def _env(condition):
-    """The worker's env for ``condition``; one at a time (a LIBERO scene holds ~0.3 GB, and the jobs come
-    condition after condition), so the previous condition's env is closed first."""
-    from .domains import make_env
-
-    envs = _WORKER["envs"]
-    if condition not in envs:
-        for old in list(envs):
-            envs.pop(old).close()
-        envs[condition] = make_env(_WORKER["env_cfg"], condition=condition, eval_cfg=_WORKER["eval_cfg"])
-    return envs[condition]
+    _WORKER["env_cfg"], _WORKER["envs"] = env_cfg, EnvCache(env_cfg, eval_cfg)
 
 
 def _save_video(frames: list, path: str, fps: int = 10) -> None:
@@ -81,7 +90,7 @@ def _run_episode(job: dict) -> dict:
     t0 = time.time()
     frames = [] if job.get("video") else None
     try:
-        res = rollout(_WORKER["policy"], _env(job.get("condition")), job["env_seed"],
+        res = rollout(_WORKER["policy"], _WORKER["envs"](job.get("condition")), job["env_seed"],
                       reset_options(_WORKER["env_cfg"], job), frames)
         if frames:
             _save_video(frames, job["video"])

@@ -162,12 +162,12 @@ def test_an_evaluation_worker_holds_one_env_at_a_time(monkeypatch):
             closed.append(self.condition)
 
     monkeypatch.setattr(domains, "make_env", lambda cfg, condition=None, eval_cfg=None: Env(condition))
-    monkeypatch.setitem(evaluate._WORKER, "envs", {})
-    monkeypatch.setitem(evaluate._WORKER, "env_cfg", None)
-    monkeypatch.setitem(evaluate._WORKER, "eval_cfg", None)
+    envs = evaluate.EnvCache(None, None)
     for c in ["0", "0", "1", "1", "2"]:
-        assert evaluate._env(c).condition == c
-    assert made == ["0", "1", "2"] and closed == ["0", "1"] and list(evaluate._WORKER["envs"]) == ["2"]
+        assert envs(c).condition == c
+    assert made == ["0", "1", "2"] and closed == ["0", "1"] and envs.condition == "2"
+    envs.close()
+    assert closed == ["0", "1", "2"]
 
 
 def test_raising_a_step_budget_continues_the_shorter_run(tiny, tmp_path):

@@ -289,34 +289,14 @@ def rollout_jobs(run_cfg, n: int) -> list[dict]:
     return jobs[:n]
 
 
-class _Envs:
-    """One env at a time, for the condition asked (a LIBERO scene holds ~0.3 GB)."""
-
-    def __init__(self, env_cfg, eval_cfg):
-        self.env_cfg, self.eval_cfg, self.cond, self.env = env_cfg, eval_cfg, None, None
-
-    def __call__(self, condition):
-        from ..domains import make_env
-
-        if self.env is None or condition != self.cond:
-            self.close()
-            self.env, self.cond = make_env(self.env_cfg, condition=condition, eval_cfg=self.eval_cfg), condition
-        return self.env
-
-    def close(self):
-        if self.env is not None and hasattr(self.env, "close"):
-            self.env.close()
-        self.env = None
-
-
 def play(policies: dict[str, Any], run_cfg, jobs: list[dict]) -> dict[str, list[dict]]:
     """Each job's episode once per policy (same condition, env seed and initial state)."""
     from tqdm import tqdm
 
     from ..domains import reset_options
-    from ..evaluate import rollout
+    from ..evaluate import EnvCache, rollout
 
-    envs = _Envs(run_cfg.env, run_cfg.eval)
+    envs = EnvCache(run_cfg.env, run_cfg.eval)
     out: dict[str, list[dict]] = {name: [] for name in policies}
     bar = tqdm(total=len(policies) * len(jobs), desc="deploy rollouts", unit="ep", leave=False)
     try:
@@ -341,9 +321,10 @@ def lockstep(ref, cand, run_cfg, jobs: list[dict], tol: float) -> dict:
     from tqdm import tqdm
 
     from ..domains import reset_options
+    from ..evaluate import EnvCache
     from ..obs import batch_of_one
 
-    envs = _Envs(run_cfg.env, run_cfg.eval)
+    envs = EnvCache(run_cfg.env, run_cfg.eval)
     per = []
     try:
         for job in tqdm(jobs, desc="deploy lockstep", unit="ep", leave=False):
