@@ -63,7 +63,8 @@ def _scale(runs: pd.DataFrame) -> str:
         v = sorted(set(runs[col].dropna().astype(int))) if col in runs else []
         return "/".join(map(str, v)) if v else "-"
 
-    return (f"demo episodes {vals('demo_episodes')}, FP steps {vals('fp.steps')}, fine-tune steps "
+    demos = "demos.episodes" if "demos.episodes" in runs else "demo_episodes"   # the count stored, not asked
+    return (f"demo episodes {vals(demos)}, FP steps {vals('fp.steps')}, fine-tune steps "
             f"{vals('finetune.steps')}, evaluation episodes per run {vals('evaluate.episodes')}, "
             f"seeds {vals('seed')}")
 

@@ -65,6 +65,7 @@ def _libero_run(root: Path, suite: str, method: str, per_task: list[int], episod
     m = {"task": suite, "method": method, "seed": 0, "quantizer": "awq" if q else "none",
          "weight_bits": 4 if q else 32, "act_bits": 32, "beta": 2.0, "p": 0.2, "distance": "l2",
          "weighting": "sis", "every_k": 16, "perturbation": "blur", "demo_episodes": 10,
+         "demos.episodes": 10 * len(per_task),           # demos.episodes asks 10 a task; the stage stored 30
          "evaluate.success_rate": sum(per_task) / n, "evaluate.episodes": n}
     m.update({f"evaluate.{i}.success_rate": s / episodes for i, s in enumerate(per_task)})
     (d / "metrics.json").write_text(json.dumps(m))
@@ -88,6 +89,7 @@ def test_a_libero_table_has_methods_as_rows_suites_as_columns_and_each_tasks_rat
     assert df.loc["fp", "error"] == "binomial s.e." and df.loc["ptq", "paper"] == 81.3
     text = md.read_text()
     assert "| fp       |         15 | 80.0 ± 10.3 (83.9) |" in text      # episodes, then the suite's cell
+    assert "Scale: demo episodes 30," in text                           # the demos stored, over all tasks
     assert "| ptq      |  40 |  20 |   0 |" in text                      # each task's success rate (%)
     assert "Not run yet (rerun the sweep command to resume them): qat/seed 0, sqil/seed 0." in text
     # the shared FP policy's 20 minutes count once, beside each method's own 5-minute evaluation
