@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import h5py
+import numpy as np
 import torch
 
 from sqil_exp import pipeline
@@ -40,3 +41,33 @@ def test_tiny_libero_chain_runs_every_stage(tmp_path):
     assert m["evaluate.0.episodes"] == 1 and 0.0 <= m["evaluate.success_rate"] <= 1.0
     (row,) = [json.loads(x) for x in (stages / "evaluate" / "episodes.jsonl").read_text().splitlines()]
     assert row["ok"] and row["condition"] == "0" and row["length"] <= 280
+
+
+def test_noisy_libero_demos_execute_the_noise_and_record_the_experts_action(tmp_path, monkeypatch):
+    """DART on LIBERO: the env steps the expert's action plus OU noise, the demo stores the expert's."""
+    from sqil_exp.domains import libero_suite
+
+    executed = []
+    step = libero_suite.LiberoTask.step
+    monkeypatch.setattr(libero_suite.LiberoTask, "step", lambda self, a: (executed.append(a.copy()), step(self, a))[1])
+    sigma = [0.2, 0.2, 0.2, 0.02, 0.02, 0.02, 0.0]
+    cfg = to_typed(compose_cfg(TINY_LIBERO + [f"demos.action_noise={sigma}"]))
+    (job,) = libero_suite.task_jobs(cfg, tmp_path)
+    libero_suite._record_task(job)                                            # in this process: steps seen
+    (task_file,) = tmp_path.glob("*.hdf5")
+    with h5py.File(task_file) as f:
+        recorded, rewards = f["data/demo_0/actions"][:], f["data/demo_0/rewards"][:]
+    assert rewards[-1] == 1.0 and len(executed) >= len(recorded)              # the noisy demo still succeeded
+    diff = np.stack(executed[-len(recorded):]) - recorded
+    assert 0.1 < float(diff[:, 0].std()) < 0.3                                # the noise moved the arm...
+    assert float(diff[:, 6].abs().max()) == 0.0                               # ...but never the gripper
+
+
+def test_libero_demo_noise_needs_one_std_per_action_dimension(tmp_path):
+    import pytest
+
+    from sqil_exp.domains import libero_suite
+
+    cfg = to_typed(compose_cfg(TINY_LIBERO + ["demos.action_noise=[0.1,0.1]"]))
+    with pytest.raises(ValueError, match="demos.action_noise: LIBERO actions have 7 dimensions"):
+        libero_suite.task_jobs(cfg, tmp_path)

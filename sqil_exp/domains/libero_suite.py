@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from ..demos import Episode, encode_instruction, write_hdf5
+from ..demos import Episode, OuNoise, encode_instruction, write_hdf5
 
 STATE_KEYS = ("ee_pos", "ee_ori", "gripper_states", "joint_states")
 
@@ -73,7 +73,12 @@ def task_file_name(env_cfg: Any, task_id: int) -> str:
 
 
 def _record_task(job: dict) -> dict:
-    """The successful demos of one task, written to ``job['file']`` (skipped if already there)."""
+    """The successful demos of one task, written to ``job['file']`` (skipped if already there).
+
+    With ``job['noise']`` (one OU std per action dimension, as ``demos.action_noise``), the env executes
+    the expert's action plus the noise and the demo records the expert's own: the scripted expert
+    re-plans from the simulator's state every step, so its labels show how to recover from the drift.
+    """
     import torch
 
     from .libero_expert import ScriptedExpert
@@ -88,6 +93,7 @@ def _record_task(job: dict) -> dict:
     keys = [task.env.image_key(c) for c in job["env_cfg"].cameras] + list(STATE_KEYS)
     while len(eps) < job["episodes"] and tried < job["episodes"] * job["max_attempts"]:
         obs, _ = task.reset(seed=job["seed"] + tried)
+        ou = OuNoise(job["noise"], job["noise_correlation"], job["seed"] + tried) if job.get("noise") else None
         tried += 1
         expert.reset()
         o, a, done, info = [], [], False, {}
@@ -95,7 +101,8 @@ def _record_task(job: dict) -> dict:
             action = np.asarray(expert.act(obs), np.float32)
             o.append({k: obs[k] for k in keys})
             a.append(action)
-            obs, _, term, trunc, info = task.step(action)
+            executed = action if ou is None else np.clip(action + ou(), -1.0, 1.0)
+            obs, _, term, trunc, info = task.step(executed)
             done = term or trunc
         if info.get("success"):
             rewards = np.zeros(len(a), np.float32)
@@ -115,16 +122,25 @@ def _record_task(job: dict) -> dict:
     return meta
 
 
+def task_jobs(cfg: Any, out_dir: Path) -> list[dict]:
+    """One recording job per task of ``env.tasks``, each writing its own task file into ``out_dir``."""
+    noise = list(cfg.demos.action_noise)
+    if noise and len(noise) != 7:
+        raise ValueError(f"demos.action_noise: LIBERO actions have 7 dimensions (6 pose deltas, gripper); got "
+                         f"{len(noise)} stds")
+    return [{"env_cfg": cfg.env, "task": t, "episodes": cfg.demos.episodes, "max_attempts": cfg.demos.max_attempts,
+             "seed": cfg.demos.seed + 10_000 * t, "file": str(out_dir / task_file_name(cfg.env, t)),
+             "noise": noise, "noise_correlation": cfg.demos.noise_correlation} for t in cfg.env.tasks]
+
+
 def record_suite(cfg: Any, out_dir: Path) -> dict:
     """``demos.episodes`` successful demos per task into ``out_dir`` (a folder of task files), in parallel."""
     import multiprocessing as mp
 
     from tqdm.auto import tqdm
 
+    jobs = task_jobs(cfg, out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    jobs = [{"env_cfg": cfg.env, "task": t, "episodes": cfg.demos.episodes, "max_attempts": cfg.demos.max_attempts,
-             "seed": cfg.demos.seed + 10_000 * t, "file": str(out_dir / task_file_name(cfg.env, t))}
-            for t in cfg.env.tasks]
     metas = []
     with ProcessPoolExecutor(min(cfg.demos.workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
         for meta in tqdm(pool.map(_record_task, jobs), total=len(jobs), desc="demos (tasks)", unit="task"):

@@ -1,0 +1,74 @@
+"""The driving expert at several lateral time constants: how hard its lane changes swing the heading.
+
+    python scripts/highway_navigator.py --episodes 8 --gains 0.2:0.6,0.4:1.0,0.6:1.5
+
+Each gain pair is (tau_heading, tau_lateral) in seconds for the navigator's lateral controller
+(highway-env's defaults: 0.2:0.6). The expert drives ``--episodes`` routes per condition (seeds 20000+,
+disjoint from the demos' and the evaluations'); the table gives its success rate, the largest and the
+99th-percentile heading error to the lane, and the mean step-to-step change of its steering action.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+from pathlib import Path
+
+import numpy as np
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+
+
+def compose(overrides: list[str]):
+    from hydra import compose as hydra_compose, initialize_config_dir
+
+    from sqil_exp.config import register, to_typed
+
+    register()
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        return to_typed(hydra_compose("config", overrides=overrides))
+
+
+def measure(env_cfg, condition: str, episodes: int) -> dict:
+    from sqil_exp.domains.highway import HighwayDriving
+
+    env = HighwayDriving(env_cfg, condition)
+    succ, heading, jerk = [], [], []
+    t0 = time.time()
+    for i in range(episodes):
+        env.reset(seed=20_000 + i)
+        done, prev = False, 0.0
+        while not done:
+            a, ego = env.expert_action, env._env.vehicle
+            s = ego.lane.local_coordinates(ego.position)[0]
+            heading.append(abs(ego.heading - ego.lane.heading_at(s)))
+            jerk.append(abs(a[1] - prev))
+            prev = a[1]
+            _, _, term, trunc, info = env.step(a)
+            done = term or trunc
+        succ.append(float(info["success"]))
+    return {"success": np.mean(succ), "max_heading": max(heading), "p99_heading": np.percentile(heading, 99),
+            "mean_dsteer": np.mean(jerk), "seconds": time.time() - t0}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--episodes", type=int, default=8)
+    ap.add_argument("--gains", default="0.2:0.6,0.4:1.0,0.6:1.5", help="tau_heading:tau_lateral pairs")
+    ap.add_argument("--conditions", default="tt,nt")
+    args = ap.parse_args()
+
+    print(f"{'tau_h':>6} {'tau_l':>6} {'cond':>5} {'success':>8} {'max|hd|':>8} {'p99|hd|':>8} {'|dsteer|':>9}"
+          f"   ({args.episodes} episodes each)")
+    for pair in args.gains.split(","):
+        th, tl = (float(x) for x in pair.split(":"))
+        cfg = compose(["+experiment=highway_w4a4", f"env.navigator.tau_heading={th}",
+                       f"env.navigator.tau_lateral={tl}"])
+        for cond in args.conditions.split(","):
+            m = measure(cfg.env, cond, args.episodes)
+            print(f"{th:6.2f} {tl:6.2f} {cond:>5} {m['success']:8.2f} {m['max_heading']:8.2f} "
+                  f"{m['p99_heading']:8.2f} {m['mean_dsteer']:9.3f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
