@@ -60,7 +60,7 @@ def test_noisy_libero_demos_execute_the_noise_and_record_the_experts_action(tmp_
     assert rewards[-1] == 1.0 and len(executed) >= len(recorded)              # the noisy demo still succeeded
     diff = np.stack(executed[-len(recorded):]) - recorded
     assert 0.1 < float(diff[:, 0].std()) < 0.3                                # the noise moved the arm...
-    assert float(diff[:, 6].abs().max()) == 0.0                               # ...but never the gripper
+    assert float(np.abs(diff[:, 6]).max()) == 0.0                              # ...but never the gripper
 
 
 def test_libero_demo_noise_needs_one_std_per_action_dimension(tmp_path):
