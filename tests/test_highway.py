@@ -61,8 +61,11 @@ def test_new_town_is_another_road_and_new_weather_another_look():
     cfg = _cfg().env
     tt, nt, tn = (make_env(cfg, condition=c) for c in ("tt", "nt", "tn"))
     assert len(tt._env.road.network.graph["0"]["1"]) == 4 and len(nt._env.road.network.graph["0"]["1"]) == 3
-    lane = nt._env.road.network.graph["0"]["1"][0]
-    assert np.ptp([lane.heading_at(s) for s in range(0, 400, 20)]) > 0.05      # the new road winds
+    def bend(env):     # the spread of the lane's heading over one 400 m stretch
+        lane = env._env.road.network.graph["0"]["1"][0]
+        return np.ptp([lane.heading_at(s) for s in range(0, 400, 10)])
+
+    assert 0.05 < bend(tt) < bend(nt)                                          # both roads wind, the new one more
     a, _ = tt.reset(seed=5)
     b, _ = tn.reset(seed=5)                    # same traffic, other weather: the image alone changes
     assert a["speed"] == pytest.approx(b["speed"]) and not np.array_equal(a["image"], b["image"])

@@ -1,9 +1,9 @@
 """Driving on highway-env, in the shape of CARLA's NoCrash benchmark.
 
 A condition is two letters, town then weather, each ``t`` (train) or ``n`` (new): ``tt``, ``tn``,
-``nt``, ``nn``. The town is the road (lane count and geometry: the train town is a straight
-highway, the new town a winding one with another lane count); the weather is the look of the
-image (the grey conversion's colour weights, contrast, brightness and sensor noise). As NoCrash
+``nt``, ``nn``. The town is the road (lane count and geometry: the train town a gently winding
+highway, the new town one with another lane count that winds more tightly); the weather is the look
+of the image (the grey conversion's colour weights, contrast, brightness and sensor noise). As NoCrash
 trains on four weathers and tests on two others, each side is a list of weathers and an episode
 plays weather ``seed mod len(list)``, so demonstrations and evaluations cycle through them.
 

@@ -1,7 +1,8 @@
-# NoCrash-dense on highway-env: train town = a straight 4-lane highway, new town = a winding 3-lane
-# one. Weathers, as NoCrash's four training and two new ones: looks of the rendered frame (RGB-to-grey
-# weights, contrast, brightness, sensor noise); an episode plays weather (seed mod count), so the
-# demos and every evaluation cycle through them. Traffic: 30 vehicles at 1.5x highway-env's density.
+# NoCrash-dense on highway-env: train town = a gently winding 4-lane highway, new town = a 3-lane one
+# winding more tightly (as NoCrash's two towns differ in layout, not in the kind of road: a policy trained
+# on a straight road alone left even these ~2-4 degree bends). Weathers, as NoCrash's four training
+# and two new ones: looks of the rendered frame (RGB-to-grey weights, contrast, brightness, sensor
+# noise); an episode plays weather (seed mod count), so the demos and every evaluation cycle through them. Traffic: 30 vehicles at 1.5x highway-env's density.
 defaults:
   - /env/highway_schema@_here_
   - _self_
@@ -16,8 +17,8 @@ target_speed: 30.0
 image: [128, 64]
 stack: 4
 scaling: 1.75
-train_town: {lanes: 4, amplitude: 0.0, wavelength: 400.0}
-new_town: {lanes: 3, amplitude: 4.0, wavelength: 400.0}
+train_town: {lanes: 4, amplitude: 3.0, wavelength: 500.0}   # sine lanes: heading within +-2.2 degrees
+new_town: {lanes: 3, amplitude: 4.0, wavelength: 400.0}     # +-3.6 degrees
 train_weathers:
   - {grey_weights: [0.2989, 0.5870, 0.1140], contrast: 1.0, brightness: 0.0, noise_std: 0.0}     # highway-env's default
   - {grey_weights: [0.40, 0.45, 0.15], contrast: 0.85, brightness: -20.0, noise_std: 2.0}        # dusk
