@@ -12,22 +12,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from pathlib import Path
-
 import numpy as np
-
-CONF = Path(__file__).resolve().parents[1] / "conf"
-
-
-def compose(overrides: list[str]):
-    from hydra import compose as hydra_compose, initialize_config_dir
-
-    from sqil_exp.config import register, to_typed
-
-    register()
-    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        return to_typed(hydra_compose("config", overrides=overrides))
-
 
 def measure(env_cfg, condition: str, episodes: int) -> dict:
     from sqil_exp.domains.highway import HighwayDriving
@@ -58,12 +43,14 @@ def main() -> None:
     ap.add_argument("--conditions", default="tt,nt")
     args = ap.parse_args()
 
+    from sqil_exp.config import compose, to_typed
+
     print(f"{'tau_h':>6} {'tau_l':>6} {'cond':>5} {'success':>8} {'max|hd|':>8} {'p99|hd|':>8} {'|dsteer|':>9}"
           f"   ({args.episodes} episodes each)")
     for pair in args.gains.split(","):
         th, tl = (float(x) for x in pair.split(":"))
-        cfg = compose(["+experiment=highway_w4a4", f"env.navigator.tau_heading={th}",
-                       f"env.navigator.tau_lateral={tl}"])
+        cfg = to_typed(compose(["+experiment=highway_w4a4", f"env.navigator.tau_heading={th}",
+                               f"env.navigator.tau_lateral={tl}"]))
         for cond in args.conditions.split(","):
             m = measure(cfg.env, cond, args.episodes)
             print(f"{th:6.2f} {tl:6.2f} {cond:>5} {m['success']:8.2f} {m['max_heading']:8.2f} "

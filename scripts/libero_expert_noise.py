@@ -13,12 +13,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import argparse
-from pathlib import Path
-
 import numpy as np
-
-CONF = Path(__file__).resolve().parents[1] / "conf"
-
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -27,16 +22,12 @@ def main() -> None:
     ap.add_argument("--suite", default="object", help="env=libero/<suite>")
     args = ap.parse_args()
 
-    from hydra import compose, initialize_config_dir
-
-    from sqil_exp.config import register, to_typed
+    from sqil_exp.config import compose, to_typed
     from sqil_exp.demos import OuNoise
     from sqil_exp.domains.libero_expert import ScriptedExpert
     from sqil_exp.domains.libero_suite import LiberoTask
 
-    register()
-    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        cfg = to_typed(compose("config", overrides=["+experiment=libero_awq", f"env=libero/{args.suite}"]))
+    cfg = to_typed(compose(["+experiment=libero_awq", f"env=libero/{args.suite}"]))
     sigma = [float(x) for x in args.noise.split(",")]
     total = 0
     print(f"noise stds {sigma}, {args.episodes} episodes per task")

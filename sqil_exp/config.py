@@ -8,6 +8,7 @@ and raises :class:`ConfigError` naming the offending key.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields, is_dataclass
+from pathlib import Path
 from typing import Any, List, Optional
 
 from hydra.core.config_store import ConfigStore
@@ -416,6 +417,19 @@ def register() -> None:
     cs.store(name="base_config", node=Config)
     for (group, name), node in _SCHEMAS.items():
         cs.store(group=group, name=name, node=node)
+
+
+CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
+
+
+def compose(overrides: list[str] | None = None, hydra_node: bool = False) -> DictConfig:
+    """``conf/config.yaml`` with ``overrides``, outside a Hydra app (scripts, tests); ``hydra_node``
+    keeps the ``hydra`` node (mode, sweeper, callbacks)."""
+    from hydra import compose as hydra_compose, initialize_config_dir
+
+    register()
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        return hydra_compose("config", overrides=list(overrides or []), return_hydra_config=hydra_node)
 
 
 def to_typed(cfg: DictConfig) -> Config:

@@ -1,14 +1,9 @@
 """Shared fixtures: Hydra compose on the project's conf/, and tiny budgets for end-to-end runs."""
 from __future__ import annotations
 
-from pathlib import Path
 
 import pytest
-from hydra import compose, initialize_config_dir
-
-from sqil_exp.config import register
-
-CONF = Path(__file__).resolve().parents[1] / "conf"
+from sqil_exp.config import CONF_DIR as CONF, compose  # noqa: F401 (CONF: read by test_config)
 
 # Everything small: a 100-step cartpole episode, a 1.5k-step SAC expert, a few hundred gradient steps.
 TINY = [
@@ -21,16 +16,12 @@ TINY = [
 
 
 def compose_cfg(overrides: list[str] | None = None):
-    register()
-    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        return compose("config", overrides=list(overrides or []))
+    return compose(overrides)
 
 
 def compose_cfg_with_hydra(overrides: list[str] | None = None):
     """The composed config with its ``hydra`` node (mode, sweeper, callbacks)."""
-    register()
-    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        return compose("config", overrides=list(overrides or []), return_hydra_config=True)
+    return compose(overrides, hydra_node=True)
 
 
 @pytest.fixture(autouse=True)
