@@ -1,8 +1,8 @@
 """Shared fixtures: Hydra compose on the project's conf/, and tiny budgets for end-to-end runs."""
 from __future__ import annotations
 
-
 import pytest
+
 from sqil_exp.config import CONF_DIR as CONF, compose  # noqa: F401 (CONF: read by test_config)
 
 # Everything small: a 100-step cartpole episode, a 1.5k-step SAC expert, a few hundred gradient steps.

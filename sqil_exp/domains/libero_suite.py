@@ -10,6 +10,7 @@ episodes are kept, as in OpenVLA's LIBERO data.
 from __future__ import annotations
 
 import json
+import queue as queue_module
 import re
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -72,8 +73,10 @@ def task_file_name(env_cfg: Any, task_id: int) -> str:
     return f"{task_names(env_cfg.suite)[task_id]}_demo.hdf5"
 
 
-def _record_task(job: dict) -> dict:
+def _record_task(job: dict, progress: Any = None) -> dict:
     """The successful demos of one task, written to ``job['file']`` (skipped if already there).
+
+    ``progress``: a queue that gets a 1 for every demo kept (the parent's progress bar).
 
     With ``job['noise']`` (one OU std per action dimension, as ``demos.action_noise``), the env executes
     the expert's action plus the noise and the demo records the expert's own: the scripted expert
@@ -108,6 +111,8 @@ def _record_task(job: dict) -> dict:
             rewards = np.zeros(len(a), np.float32)
             rewards[-1] = 1.0
             eps.append(Episode({k: np.stack([x[k] for x in o]) for k in keys}, np.stack(a), rewards))
+            if progress is not None:
+                progress.put(1)
     if not eps:
         raise RuntimeError(f"{job['env_cfg'].suite} task {job['task']} ({task.instruction!r}): the scripted "
                            f"expert succeeded in none of {tried} attempts; drop the task from env.tasks")
@@ -141,10 +146,18 @@ def record_suite(cfg: Any, out_dir: Path) -> dict:
 
     jobs = task_jobs(cfg, out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    metas = []
-    with ProcessPoolExecutor(min(cfg.demos.workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
-        for meta in tqdm(pool.map(_record_task, jobs), total=len(jobs), desc="demos (tasks)", unit="task"):
-            metas.append(meta)
+    ctx = mp.get_context("spawn")
+    with ctx.Manager() as manager, ProcessPoolExecutor(min(cfg.demos.workers, len(jobs)), mp_context=ctx) as pool:
+        queue = manager.Queue()
+        futures = [pool.submit(_record_task, job, queue) for job in jobs]
+        with tqdm(total=len(jobs) * cfg.demos.episodes, desc="demos", unit="demo") as bar:
+            bar.update(sum(job["episodes"] for job in jobs if Path(job["file"]).exists()))  # kept from a killed run
+            while not all(f.done() for f in futures):
+                try:
+                    bar.update(queue.get(timeout=1.0))
+                except queue_module.Empty:
+                    pass
+        metas = [f.result() for f in futures]   # a task's error surfaces here, naming the task
     return {"tasks": len(metas), "episodes": sum(m["demos"] for m in metas),
             "steps": sum(m["steps"] for m in metas), "attempts": sum(m["attempts"] for m in metas),
             "per_task": {str(m["task"]): m["demos"] for m in metas}}
