@@ -322,9 +322,11 @@ class StageTrainConfig:
     lr: float = 3e-4
     batch_size: int = 256
     weight_decay: float = 0.0
+    augment_shift: int = field(default=0, metadata=KEYED_IF_SET)   # DrQ random shift of images, pixels (0: none)
 
     def check(self, key: str) -> None:
         _require(self.steps >= 1, f"{key}.steps", "must be >= 1")
+        _require(self.augment_shift >= 0, f"{key}.augment_shift", "must be >= 0 (pixels; 0 turns it off)")
         _require(self.lr > 0, f"{key}.lr", "must be > 0")
         _require(self.batch_size >= 1, f"{key}.batch_size", "must be >= 1")
 

@@ -33,6 +33,23 @@ def to_tensor(obs: Obs) -> Obs:
     return apply(obs, conv)
 
 
+def random_shift(obs: Obs, pad: int, rng: np.random.Generator) -> Obs:
+    """DrQ's image augmentation: each uint8 image of a batch ((B, H, W, C) with C <= 4, else (B, C, H, W))
+    padded by ``pad`` edge pixels and cropped back at a random offset of its own; other arrays as they are."""
+    def shift(v):
+        v = np.asarray(v)
+        if pad == 0 or v.dtype != np.uint8 or v.ndim != 4:
+            return v
+        hw = (1, 2) if v.shape[-1] <= 4 else (2, 3)
+        width = [(pad, pad) if a in hw else (0, 0) for a in range(4)]
+        padded, out = np.pad(v, width, mode="edge"), np.empty_like(v)
+        h, w = v.shape[hw[0]], v.shape[hw[1]]
+        for i, (dy, dx) in enumerate(rng.integers(0, 2 * pad + 1, size=(len(v), 2))):
+            out[i] = padded[i, dy:dy + h, dx:dx + w] if hw == (1, 2) else padded[i, :, dy:dy + h, dx:dx + w]
+        return out
+    return apply(obs, shift)
+
+
 def batch_of_one(obs: Obs) -> Obs:
     """One env observation as a batch of one tensor."""
     return apply(to_tensor(obs), lambda v: v[None])

@@ -22,7 +22,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 
 from .cache import CHECKPOINT
 from .demos import load_demos
-from .obs import batched_act, length, take, to_tensor
+from .obs import batched_act, length, random_shift, take, to_tensor
 
 
 def forward(policy: nn.Module, obs, action: torch.Tensor) -> torch.Tensor:
@@ -82,17 +82,24 @@ class ImitationModule(L.LightningModule):
 
 
 class DemoSteps(Dataset):
-    """(observation, action, distillation weight) of every demo step; fetched a whole batch at a time."""
+    """(observation, action, distillation weight) of every demo step; fetched a whole batch at a time.
 
-    def __init__(self, obs, actions: np.ndarray, weights: np.ndarray):
-        self.obs, self.actions, self.weights = obs, actions, weights
+    ``shift`` > 0 shifts every image by up to that many pixels (DrQ), with offsets seeded by the batch's
+    indices: a resumed run sees the very batches an uninterrupted one sees.
+    """
+
+    def __init__(self, obs, actions: np.ndarray, weights: np.ndarray, shift: int = 0, seed: int = 0):
+        self.obs, self.actions, self.weights, self.shift, self.seed = obs, actions, weights, shift, seed
 
     def __len__(self) -> int:
         return length(self.obs)
 
     def __getitems__(self, idx: list[int]):
         idx = np.asarray(idx)
-        return to_tensor(take(self.obs, idx)), torch.as_tensor(self.actions[idx]), torch.as_tensor(self.weights[idx])
+        obs = take(self.obs, idx)
+        if self.shift:
+            obs = random_shift(obs, self.shift, np.random.default_rng([self.seed, *idx.tolist()]))
+        return to_tensor(obs), torch.as_tensor(self.actions[idx]), torch.as_tensor(self.weights[idx])
 
 
 class Draws(Sampler):
@@ -119,7 +126,7 @@ class Draws(Sampler):
 
 def _loader(obs, actions, weights, train_cfg, seed: int, out: Path) -> DataLoader:
     """Batches for ``train_cfg.steps`` steps; when ``out`` holds a checkpoint at step s, from step s on."""
-    ds = DemoSteps(obs, actions, weights)
+    ds = DemoSteps(obs, actions, weights, train_cfg.augment_shift, seed)
     last = out / CHECKPOINT
     done = torch.load(last, map_location="cpu", weights_only=False)["global_step"] if last.exists() else 0
     b = train_cfg.batch_size

@@ -113,3 +113,36 @@ def test_noise_injection_executes_a_perturbed_action_but_records_the_experts():
     steps = np.diff(noisy.obs["state"][:, 0])
     assert np.all(clean.obs["state"] == 0) and 0.03 < steps.std() < 0.3        # states: perturbed
     assert np.corrcoef(steps[:-1], steps[1:])[0, 1] > 0.3                      # correlated in time (OU)
+
+
+def test_random_shift_translates_each_image_and_leaves_other_arrays():
+    """DrQ augmentation: a frame moves by at most ``pad`` pixels (edges replicated); states do not."""
+    from sqil_exp.obs import random_shift
+
+    ramp = (np.arange(16)[None, :] * 16 + np.arange(16)[:, None]).astype(np.uint8)  # pixel (y, x) = 16x + y
+    hwc = np.repeat(np.repeat(ramp[None, :, :, None], 3, -1), 8, 0)                   # (8, 16, 16, 3)
+    chw = hwc.transpose(0, 3, 1, 2).copy()                                          # (8, 3, 16, 16)
+    state = np.ones((8, 5), np.float32)
+    out = random_shift({"rgb": hwc, "stack": chw, "state": state}, 2, np.random.default_rng(0))
+    assert out["state"] is state and out["rgb"].shape == hwc.shape and out["stack"].shape == chw.shape
+    moved = 0
+    for img in out["rgb"][..., 0]:
+        dy, dx = int(img[8, 8] % 16) - 8, int(img[8, 8] // 16) - 8    # where the centre pixel came from
+        assert abs(dy) <= 2 and abs(dx) <= 2
+        assert np.array_equal(img[4:12, 4:12], ramp[4 + dy:12 + dy, 4 + dx:12 + dx])   # a translated copy
+        moved += (dy, dx) != (0, 0)
+    assert moved >= 4                                                  # offsets differ across the batch
+    assert not np.array_equal(out["stack"][:, 0], chw[:, 0])            # channel-first frames move too
+    assert random_shift({"rgb": hwc}, 0, np.random.default_rng(0))["rgb"] is hwc
+
+
+def test_shifted_batches_depend_only_on_the_drawn_indices():
+    """So a resumed training run sees exactly the batches of an uninterrupted one."""
+    from sqil_exp.training import DemoSteps
+
+    rng = np.random.default_rng(0)
+    obs = {"rgb": rng.integers(0, 255, (20, 16, 16, 3), dtype=np.uint8)}
+    ds = DemoSteps(obs, np.zeros((20, 2), np.float32), np.ones(20, np.float32), shift=3, seed=7)
+    a, b = ds.__getitems__([3, 5, 9]), ds.__getitems__([3, 5, 9])
+    assert np.array_equal(a[0]["rgb"].numpy(), b[0]["rgb"].numpy())
+    assert not np.array_equal(a[0]["rgb"].numpy(), obs["rgb"][[3, 5, 9]])
