@@ -68,6 +68,11 @@ def flatten_positions(obs: Obs) -> Obs:
 
 
 @torch.no_grad()
-def batched_act(policy, obs: Obs, size: int = 512) -> torch.Tensor:
-    """The policy's actions on many states, in batches (image policies cannot take them all at once)."""
-    return torch.cat([policy.act(b) for _, b in batches(obs, size)])
+def batched_act(policy, obs: Obs, size: int = 512, desc: str | None = None) -> torch.Tensor:
+    """The policy's actions on many states, in batches (image policies cannot take them all at once);
+    with ``desc``, a progress bar of that name."""
+    from tqdm.auto import tqdm
+
+    n = length(obs)
+    return torch.cat([policy.act(b) for _, b in tqdm(batches(obs, size), desc=desc, total=-(-n // size),
+                                                     unit="batch", disable=desc is None, leave=False)])

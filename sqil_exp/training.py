@@ -203,17 +203,20 @@ def train_fp(cfg: Any, demo_file: Path, out: Path) -> dict:
                cfg, cfg.trainer.fp, out, "fp")
     policy.eval()
     torch.save(policy, out / "policy.pt")
-    return {**meta, "action_mse": action_mse(policy, d)}
+    return {**meta, **action_errors(policy, d)}
 
 
 @torch.no_grad()
-def action_mse(policy: nn.Module, d, reference: nn.Module | None = None, max_states: int = 4096) -> float:
-    """Mean squared action error on (at most ``max_states`` evenly spaced) demo states, against the
-    demo actions or a reference policy."""
+def action_errors(policy: nn.Module, d, reference: nn.Module | None = None, max_states: int = 4096) -> dict:
+    """Mean squared action error on (at most ``max_states`` evenly spaced) demo states: ``action_mse``
+    against the demo actions and, given a reference policy (the FP teacher), ``action_mse_to_fp``."""
     idx = np.unique(np.linspace(0, len(d) - 1, min(len(d), max_states)).round().astype(int))
     obs = take(d.obs, idx)
-    target = torch.as_tensor(d.actions[idx]) if reference is None else batched_act(reference, obs, 64)
-    return float((batched_act(policy, obs, 64) - target).pow(2).mean())
+    actions = batched_act(policy, obs, 64, desc="action error")
+    out = {"action_mse": float((actions - torch.as_tensor(d.actions[idx])).pow(2).mean())}
+    if reference is not None:
+        out["action_mse_to_fp"] = float((actions - batched_act(reference, obs, 64, desc="FP actions")).pow(2).mean())
+    return out
 
 
 def ptq(cfg: Any, demo_file: Path, fp_dir: Path, out: Path) -> dict:
@@ -243,7 +246,7 @@ def ptq(cfg: Any, demo_file: Path, fp_dir: Path, out: Path) -> dict:
     torch.save(policy, out / "policy.pt")
     if extra:   # AWQ: the chosen alpha and block-output MSE of every scaled layer group
         (out / "awq_search.json").write_text(json.dumps(extra, indent=1, default=float))
-    return {"action_mse": action_mse(policy, d), "action_mse_to_fp": action_mse(policy, d, fp)}
+    return action_errors(policy, d, fp)
 
 
 def train_quantized(cfg: Any, demo_file: Path, fp_dir: Path, ptq_dir: Path, sis_dir: Path | None,
@@ -273,5 +276,4 @@ def train_quantized(cfg: Any, demo_file: Path, fp_dir: Path, ptq_dir: Path, sis_
     extra = {"weight_mean": float(weights.mean()), "weight_max": float(weights.max())}
     if sis is not None and m.weighting == "sis":
         extra["sis_threshold"] = top_p_mask(sis, m.p)[1]
-    return {**meta, **extra, "action_mse": action_mse(student, d),
-            "action_mse_to_fp": action_mse(student, d, teacher.eval())}
+    return {**meta, **extra, **action_errors(student, d, teacher.eval())}

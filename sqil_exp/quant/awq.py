@@ -341,13 +341,15 @@ def awq_scale_(model: nn.Module, calib: tuple, bits: int = 4, group_size: int = 
     ``calib``: the arguments of one forward, e.g. ``(obs, actions)`` for the VLA. ``report``
     (optional dict) receives the chosen alpha and the block-output MSE per scale group.
     """
+    from tqdm.auto import tqdm
+
     model.eval()
     targets = _targets(model, parts, names)
     tset = set(targets)
     blocks = _blocks_of(model, tset)
     calls = _capture_block_inputs(model, [b for _, b in blocks], calib)
     name_of = {id(m): n for n, m in model.named_modules()}
-    for bname, block in blocks:
+    for bname, block in tqdm(blocks, desc="AWQ search", unit="block", leave=False):
         bc = calls[id(block)]
         fp_out = _run_block(block, bc)
         groups = [g for g in _block_groups(block) if any(name_of[id(m)] in tset for m in g.layers)]
