@@ -24,11 +24,12 @@ TEXTS = ["pick up the red bowl", "put the mug on the plate"]
 GROUP = 32
 
 
-def tiny_vla(seed: int = 0) -> CompactVLA:
+def tiny_vla(seed: int = 0, proprio: dict[str, int] | None = None) -> CompactVLA:
     torch.manual_seed(seed)
     policy = CompactVLA(CAMERAS, image_size=32, patch=16, vit_dim=32, vit_depth=1, vit_heads=2, dim=64, depth=2,
-                        heads=2, mlp_ratio=2.0, max_instr_len=8, vocab=32)
-    policy.set_tokenizers(np.random.default_rng(seed).normal(size=(300, 7)), TEXTS)
+                        heads=2, mlp_ratio=2.0, max_instr_len=8, vocab=32, proprio=proprio)
+    rng = np.random.default_rng(seed)
+    policy.set_tokenizers(rng.normal(size=(300, 7)), TEXTS, {k: rng.normal(2.0, 0.5, (300, n)) for k, n in (proprio or {}).items()})
     return policy.eval()
 
 
@@ -36,6 +37,8 @@ def calib(policy: CompactVLA, b: int = 6) -> tuple[dict, torch.Tensor]:
     g = torch.Generator().manual_seed(1)
     obs = {c: torch.randint(0, 256, (b, 32, 32, 3), dtype=torch.uint8, generator=g) for c in CAMERAS}
     obs["instruction"] = policy.encode_instructions([TEXTS[i % 2] for i in range(b)])
+    for k in policy.proprio_keys:
+        obs[k] = torch.randn(b, 3, generator=g)
     return obs, torch.randn(b, 7, generator=g)
 
 
@@ -152,8 +155,10 @@ def test_orders_without_a_known_hadamard_fall_back_to_a_random_orthogonal_matrix
     assert torch.allclose(q @ q.T, torch.eye(52, dtype=q.dtype), atol=1e-12)
 
 
-def test_quarot_rotation_preserves_the_fp_function():
-    policy = with_activation_outliers(tiny_vla())
+@pytest.mark.parametrize("proprio", [None, {"ee_pos": 3}], ids=["images", "images+proprio"])
+def test_quarot_rotation_preserves_the_fp_function(proprio):
+    """Every writer into the residual stream is rotated: embeddings, the vision and proprio projectors."""
+    policy = with_activation_outliers(tiny_vla(proprio=proprio))
     batch = calib(policy)
     ref = policy(*batch).detach()
     tokens = policy.act_tokens(batch[0])

@@ -4,8 +4,8 @@
 1. fold every RMSNorm's weight into the linears that read it (q/k/v, gate/up; the final norm into
    ``lm_head``) and set it to 1, so the norms commute with a rotation of the residual stream;
 2. rotate the residual stream x -> x Q by one random orthogonal matrix Q (d x d): every writer's
-   output is multiplied by Q (instruction and action embeddings, the projector's fc2 weight and
-   bias, o_proj, down_proj: W <- Q^T W) and every reader's input un-rotated (q/k/v, gate/up,
+   output is multiplied by Q (instruction and action embeddings, the vision and the proprioception
+   projectors' fc2 weight and bias, o_proj, down_proj: W <- Q^T W) and every reader's input un-rotated (q/k/v, gate/up,
    lm_head: W <- W Q);
 3. per attention head, a Hadamard H (head_dim) fused into v_proj's output and o_proj's input
    (softmax(.) V H = (softmax(.) V) H, so nothing runs online);
@@ -136,10 +136,13 @@ def rotate_(policy: nn.Module, seed: int = 0) -> nn.Module:
     q = random_rotation(dim, g)
     for emb in (policy.embed_tokens, policy.action_embed):
         _apply(emb, lambda w: w @ q)
-    fc2 = policy.projector.fc2
-    _apply(fc2, lambda w: q.T @ w)
-    if fc2.bias is not None:
-        fc2.bias.data = (fc2.bias.data.double() @ q).to(fc2.bias.dtype)
+    for projector in (policy.projector, policy.proprio_projector):   # the prefix tokens' writers
+        if projector is None:
+            continue
+        fc2 = projector.fc2
+        _apply(fc2, lambda w: q.T @ w)
+        if fc2.bias is not None:
+            fc2.bias.data = (fc2.bias.data.double() @ q).to(fc2.bias.dtype)
     for blk in layers:
         at, mlp = blk.self_attn, blk.mlp
         for r in (at.q_proj, at.k_proj, at.v_proj, mlp.gate_proj, mlp.up_proj):
