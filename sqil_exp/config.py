@@ -61,6 +61,7 @@ class NavigatorConfig:
     heading 0.2 s, lateral 0.6 s, tuned for its 15 Hz simulation; at a 5 Hz policy they overshoot)."""
     tau_heading: float = 0.4      # s
     tau_lateral: float = 1.0      # s
+    max_heading: float = field(default=0.7853981633974483, metadata=KEYED_IF_SET)  # rad (pi / 4): cap on the heading reference's offset to the lane
 
 
 @dataclass

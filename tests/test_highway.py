@@ -104,6 +104,26 @@ def test_the_navigator_steers_with_the_configured_time_constants():
     assert abs(gentle) < 0.3 * abs(sharp)                       # (1/0.6 s vs 1/1.5 s lateral, 1/0.2 s vs 1/0.6 s heading)
 
 
+def test_the_navigator_is_highway_envs_lane_follower_and_caps_its_heading_offset():
+    """At the default cap (pi / 4) the navigator steers as highway-env's own controller; a cap of
+    0.05 rad turns a lane-change-sized offset into a gentler turn, and leaves a small offset's as it was."""
+    env = make_env(_cfg("env.navigator.tau_heading=0.2", "env.navigator.tau_lateral=0.6").env, condition="tt")
+    env.reset(seed=4)
+    nav, twin = env._navigator, env._navigator.twin
+    for offset in (0.2, 1.5, -1.8):                              # metres off the lane centre (4 m lanes)
+        env._env.vehicle.position[1] += offset
+        nav.decide()
+        lane = twin.lane_index
+        assert nav._steering(lane) == pytest.approx(twin.steering_control(lane), abs=1e-12)
+        uncapped = nav._steering(lane)
+        nav.max_heading = 0.05
+        capped = nav._steering(lane)
+        nav.max_heading = np.pi / 4
+        # KP_LATERAL * offset / speed: ~0.013 rad for 0.2 m (under the cap), ~0.1 and ~0.12 rad above it
+        assert capped == pytest.approx(uncapped) if abs(offset) < 0.5 else 0 < abs(capped) < 0.7 * abs(uncapped)
+        env._env.vehicle.position[1] -= offset
+
+
 def test_a_condition_outside_town_x_weather_is_refused_at_compose_time():
     with pytest.raises(ConfigError, match="env.conditions"):
         _cfg("env.conditions=[tt,xx]")

@@ -59,11 +59,12 @@ def _road_env_class():
 class Navigator:
     """An IDM + MOBIL twin of the ego: the command it would take and the action it would apply."""
 
-    def __init__(self, env, target_speed: float, dt: float, tau_heading: float = 0.2, tau_lateral: float = 0.6):
+    def __init__(self, env, target_speed: float, dt: float, tau_heading: float = 0.2, tau_lateral: float = 0.6,
+                 max_heading: float = np.pi / 4):
         from highway_env.vehicle.behavior import IDMVehicle
 
         ego = env.vehicle
-        self.env, self.dt = env, dt
+        self.env, self.dt, self.max_heading = env, dt, max_heading
         self.twin = twin = IDMVehicle(env.road, ego.position.copy(), ego.heading, ego.speed,
                                       target_lane_index=ego.lane_index, target_speed=target_speed)
         # the lateral controller's gains, as highway-env's ControlledVehicle derives them from its time constants
@@ -80,7 +81,7 @@ class Navigator:
         try:
             twin.follow_road()
             twin.change_lane_policy()
-            steering = twin.steering_control(twin.target_lane_index)
+            steering = self._steering(twin.target_lane_index)
             front, rear = road.neighbour_vehicles(twin, twin.lane_index)
             acc = twin.acceleration(ego_vehicle=twin, front_vehicle=front, rear_vehicle=rear)
         finally:
@@ -89,6 +90,23 @@ class Navigator:
         command = KEEP if d == 0 else (LEFT if d < 0 else RIGHT)
         action = np.clip([acc / ACC_RANGE, steering / STEER_RANGE], -1, 1).astype(np.float32)
         return command, action
+
+    def _steering(self, lane_index) -> float:
+        """highway-env's ``ControlledVehicle.steering_control`` (lateral offset -> heading reference ->
+        heading rate -> steering), with the heading reference's offset to the lane capped at
+        ``max_heading`` (highway-env: pi / 4): a lane change then turns no further than that, while
+        small offsets are still corrected at the full lateral gain."""
+        from highway_env import utils
+
+        t = self.twin
+        lane = t.road.network.get_lane(lane_index)
+        s, lateral = lane.local_coordinates(t.position)
+        lane_heading = lane.heading_at(s + t.speed * t.TAU_PURSUIT)
+        heading_command = np.arcsin(np.clip(-t.KP_LATERAL * lateral / utils.not_zero(t.speed), -1, 1))
+        heading_ref = lane_heading + np.clip(heading_command, -self.max_heading, self.max_heading)
+        heading_rate = t.KP_HEADING * utils.wrap_to_pi(heading_ref - t.heading)
+        slip = np.arcsin(np.clip(t.LENGTH / 2 / utils.not_zero(t.speed) * heading_rate, -1, 1))
+        return float(np.clip(np.arctan(2 * np.tan(slip)), -t.MAX_STEERING_ANGLE, t.MAX_STEERING_ANGLE))
 
 
 class HighwayDriving(gym.Env):
@@ -156,7 +174,7 @@ class HighwayDriving(gym.Env):
         self._s0 = float(ego.lane.local_coordinates(ego.position)[0])
         nav = self.cfg.navigator
         self._navigator = Navigator(self._env, self.cfg.target_speed, 1.0 / self.cfg.policy_frequency,
-                                    nav.tau_heading, nav.tau_lateral)
+                                    nav.tau_heading, nav.tau_lateral, nav.max_heading)
         self._t = 0
         self._commands = np.zeros(3, int)
         return self._obs(frames), {"condition": self.condition, "weather": self.weather_index}
