@@ -29,7 +29,7 @@ def measure(env_cfg, condition: str, episodes: int, noise: list[float] | None = 
     t0 = time.time()
     for i in range(episodes):
         env.reset(seed=20_000 + i)
-        ou = OuNoise(noise, correlation, 20_000 + i) if noise else None
+        ou = OuNoise(noise, correlation, 20_000 + i)
         done, prev = False, 0.0
         while not done:
             a, ego = env.expert_action, env._env.vehicle
@@ -37,7 +37,7 @@ def measure(env_cfg, condition: str, episodes: int, noise: list[float] | None = 
             heading.append(abs(ego.heading - ego.lane.heading_at(s)))
             jerk.append(abs(a[1] - prev))
             prev = a[1]
-            _, _, term, trunc, info = env.step(a if ou is None else np.clip(a + ou(), -1, 1))
+            _, _, term, trunc, info = env.step(ou.perturb(a, -1, 1))
             done = term or trunc
         succ.append(float(info["success"]))
     return {"success": np.mean(succ), "max_heading": max(heading), "p99_heading": np.percentile(heading, 99),

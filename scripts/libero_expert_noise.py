@@ -37,11 +37,11 @@ def main() -> None:
         for i in range(args.episodes):
             obs, _ = task.reset(seed=70_000 + 100 * t + i)
             expert.reset()
-            ou = OuNoise(sigma, 0.8, i) if max(sigma) > 0 else None
+            ou = OuNoise(sigma if max(sigma) > 0 else None, 0.8, i)
             done, n, info = False, 0, {}
             while not done:
                 a = np.asarray(expert.act(obs), np.float32)
-                obs, _, term, trunc, info = task.step(a if ou is None else np.clip(a + ou(), -1, 1))
+                obs, _, term, trunc, info = task.step(ou.perturb(a, -1, 1))
                 done, n = term or trunc, n + 1
             wins += bool(info.get("success"))
             lengths.append(n)

@@ -48,17 +48,26 @@ class Demos:
 
 
 class OuNoise:
-    """Ornstein-Uhlenbeck noise with stationary std ``sigma`` per dimension and step correlation ``c``."""
+    """Ornstein-Uhlenbeck noise with stationary std ``sigma`` per dimension and step correlation ``c``.
+
+    An empty or missing ``sigma`` is no noise: ``perturb`` then returns the action unchanged.
+    """
 
     def __init__(self, sigma, c: float, seed: int):
-        self.sigma, self.c = np.asarray(sigma, np.float32), c
-        self.rng = np.random.default_rng(seed)
-        self.x = self.rng.normal(size=self.sigma.shape).astype(np.float32) * self.sigma
+        self.c = c
+        self.sigma = np.asarray(sigma, np.float32) if sigma else None
+        if self.sigma is not None:
+            self.rng = np.random.default_rng(seed)
+            self.x = self.rng.normal(size=self.sigma.shape).astype(np.float32) * self.sigma
 
     def __call__(self) -> np.ndarray:
         e = self.rng.normal(size=self.sigma.shape).astype(np.float32)
         self.x = self.c * self.x + np.sqrt(1 - self.c ** 2) * self.sigma * e
         return self.x
+
+    def perturb(self, action: np.ndarray, low, high) -> np.ndarray:
+        """The action the env executes: ``action`` plus the next noise sample, clipped to [low, high]."""
+        return action if self.sigma is None else np.clip(action + self(), low, high)
 
 
 def record(env, act, episodes: int, seed: int, obs_key: str = "state", progress: bool = True,
@@ -73,15 +82,14 @@ def record(env, act, episodes: int, seed: int, obs_key: str = "state", progress:
     out = []
     for i in tqdm(range(episodes), desc="demos", unit="ep", disable=not progress):
         obs, _ = env.reset(seed=seed + i)
-        ou = OuNoise(noise, noise_correlation, seed + i) if noise else None
+        ou = OuNoise(noise, noise_correlation, seed + i)
         o, a, r = [], [], []
         done = False
         while not done:
             action = np.asarray(act(obs), np.float32)
             o.append(obs)
             a.append(action)
-            executed = action if ou is None else np.clip(action + ou(), env.action_space.low, env.action_space.high)
-            obs, rew, term, trunc, _ = env.step(executed)
+            obs, rew, term, trunc, _ = env.step(ou.perturb(action, env.action_space.low, env.action_space.high))
             r.append(rew)
             done = term or trunc
         stacked = {k: np.stack([x[k] for x in o]) for k in o[0]} if isinstance(o[0], dict) else {obs_key: np.stack(o)}

@@ -9,7 +9,7 @@ import h5py
 import numpy as np
 import pytest
 
-from sqil_exp.demos import DemoFileError, DiskColumn, Episode, decode_instruction, load_demos, record, write_hdf5
+from sqil_exp.demos import DemoFileError, DiskColumn, Episode, OuNoise, decode_instruction, load_demos, record, write_hdf5
 
 
 def _episodes(n=3, T=7):
@@ -113,6 +113,13 @@ def test_noise_injection_executes_a_perturbed_action_but_records_the_experts():
     steps = np.diff(noisy.obs["state"][:, 0])
     assert np.all(clean.obs["state"] == 0) and 0.03 < steps.std() < 0.3        # states: perturbed
     assert np.corrcoef(steps[:-1], steps[1:])[0, 1] > 0.3                      # correlated in time (OU)
+
+
+def test_ou_noise_perturbs_within_the_action_bounds_and_no_sigma_is_no_noise():
+    a, ou = np.zeros(2, np.float32), OuNoise([5.0, 5.0], 0.8, seed=0)
+    loud = [ou.perturb(a, -1, 1) for _ in range(20)]
+    assert all(np.all(np.abs(x) <= 1) for x in loud) and any(np.any(np.abs(x) == 1) for x in loud)
+    assert OuNoise(None, 0.8, seed=0).perturb(a, -1, 1) is a and OuNoise([], 0.8, seed=0).perturb(a, -1, 1) is a
 
 
 def test_random_shift_translates_each_image_and_leaves_other_arrays():

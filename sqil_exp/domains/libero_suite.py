@@ -96,7 +96,7 @@ def _record_task(job: dict, progress: Any = None) -> dict:
     keys = [task.env.image_key(c) for c in job["env_cfg"].cameras] + list(STATE_KEYS)
     while len(eps) < job["episodes"] and tried < job["episodes"] * job["max_attempts"]:
         obs, _ = task.reset(seed=job["seed"] + tried)
-        ou = OuNoise(job["noise"], job["noise_correlation"], job["seed"] + tried) if job.get("noise") else None
+        ou = OuNoise(job.get("noise"), job["noise_correlation"], job["seed"] + tried)
         tried += 1
         expert.reset()
         o, a, done, info = [], [], False, {}
@@ -104,8 +104,7 @@ def _record_task(job: dict, progress: Any = None) -> dict:
             action = np.asarray(expert.act(obs), np.float32)
             o.append({k: obs[k] for k in keys})
             a.append(action)
-            executed = action if ou is None else np.clip(action + ou(), -1.0, 1.0)
-            obs, _, term, trunc, info = task.step(executed)
+            obs, _, term, trunc, info = task.step(ou.perturb(action, -1.0, 1.0))
             done = term or trunc
         if info.get("success"):
             rewards = np.zeros(len(a), np.float32)

@@ -27,6 +27,8 @@ train_weathers:
 new_weathers:
   - {grey_weights: [0.10, 0.20, 0.70], contrast: 0.60, brightness: 10.0, noise_std: 6.0}
   - {grey_weights: [0.60, 0.30, 0.10], contrast: 0.70, brightness: -25.0, noise_std: 4.0}
-navigator: {tau_heading: 0.4, tau_lateral: 1.0}   # the expert's lateral controller, gentle enough for 5 Hz
+# The expert's lateral controller at 5 Hz: faster than 0.4 s / 1.0 s so it recovers from the demos' noise,
+# with the heading reference's offset capped so its lane changes stay gentle (scripts/highway_navigator.py).
+navigator: {tau_heading: 0.3, tau_lateral: 0.6, max_heading: 0.12}
 conditions: [tt, tn, nt, nn]
 demo_condition: tt
