@@ -146,3 +146,17 @@ def test_scripted_expert_solves_a_bowl_task_by_the_rim():
         assert any("Grasp(rim" in line for line in expert.log)
     finally:
         env.close()
+
+
+def test_a_task_the_expert_cannot_do_stops_the_run_before_any_recording():
+    """The expert stage measures the scripted expert first; a task it never solves (libero_10's microwave
+    has a hinged door, which it has no script for) is named with the override that leaves it out."""
+    from omegaconf import OmegaConf
+
+    from sqil_exp.config import LiberoEnvConfig
+    from sqil_exp.domains.libero_suite import measure_expert
+
+    env_cfg = OmegaConf.merge(OmegaConf.structured(LiberoEnvConfig),
+                              {"name": "libero_10", "suite": "libero_10", "tasks": [5, 9]})
+    with pytest.raises(RuntimeError, match=r"task 9 .*microwave.*hinged door.*env\.tasks=\[5\]"):
+        measure_expert(env_cfg, episodes=1)

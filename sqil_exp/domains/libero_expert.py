@@ -27,6 +27,7 @@ MAX_PINCH = 0.066          # widest cross-section grasped between the fingers (o
 PALM_ABOVE = 0.031         # palm bottom above the grip site
 TIP_BELOW = 0.009          # fingertips below the grip site
 PALM_HALF = (0.11, 0.04)   # palm half extents (along the closing axis, across it)
+PUSH_TILT = 0.5            # rad: a hand pushing a drawer shut leans its fingertips into the push
 
 
 # ------------------------------------------------------------------ geometry helpers
@@ -50,6 +51,13 @@ def down_mat(angle: float) -> np.ndarray:
     """Grip-site orientation pointing down with the closing axis at ``angle`` (rad) in the xy plane."""
     c, s = np.cos(angle), np.sin(angle)
     return np.column_stack([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
+
+
+def rotate(R: np.ndarray, axis: np.ndarray, angle: float) -> np.ndarray:
+    """R turned by ``angle`` (rad) about the world-frame ``axis`` (Rodrigues)."""
+    k = axis / np.linalg.norm(axis)
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return (np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * K @ K) @ R
 
 
 def nearest_down(R: np.ndarray) -> np.ndarray:
@@ -449,7 +457,8 @@ class ScriptedExpert:
 
     def _make_plan(self, priv: dict) -> list[tuple[str, tuple]]:
         """Skills from the BDDL goal: open / turn on first, then pick-and-place (or push), close last.
-        Not scripted: hinged doors (the microwave), putting things into closed-top containers from the side."""
+        Not scripted (``NotImplementedError`` naming the predicate): hinged doors (the microwave), and putting
+        things into closed-top containers from the side."""
         first, middle, last = [], [], []
         for pred in priv["goal"]:
             kind = pred[0].lower()
@@ -467,10 +476,11 @@ class ScriptedExpert:
                     middle.append(("push", (src, target)))
                 else:
                     middle.append(("pick_place", (src, target, kind)))
-            elif kind == "open":
-                first.append(("open", (pred[1],)))
-            elif kind == "close":
-                last.append(("close", (pred[1],)))
+            elif kind in ("open", "close"):
+                joint = self._drawer_joint(priv, pred[1])
+                if joint is not None and joint[1]["type"] == "hinge":
+                    raise NotImplementedError(f"goal predicate {pred} is not scripted: {pred[1]} has a hinged door")
+                (first if kind == "open" else last).append((kind, (pred[1],)))
             elif kind == "turnon":
                 first.append(("turn_on", (pred[1],)))
             else:
@@ -573,6 +583,18 @@ class ScriptedExpert:
 
     def _handle(self, priv: dict, region: str) -> tuple[np.ndarray, np.ndarray, str]:
         """(handle centre, opening direction (unit, horizontal), joint name) of a drawer."""
+        handle, d, jname = self._handle_points(priv, region)
+        return (handle.max(0) + handle.min(0)) / 2, d, jname
+
+    def _handle_reach(self, priv: dict, region: str, side: np.ndarray, finger: float = 0.012) -> float:
+        """How far from the handle's centre, along the horizontal unit vector ``side``, closed fingers still
+        push on the handle (its half-length less a finger's half-width; 0 for a knob)."""
+        handle, _, _ = self._handle_points(priv, region)
+        along = handle @ side
+        return max(0.0, (along.max() - along.min()) / 2 - finger)
+
+    def _handle_points(self, priv: dict, region: str) -> tuple[np.ndarray, np.ndarray, str]:
+        """(surface points of a drawer's handle -- the front 1.8 cm of the drawer --, opening direction, joint)."""
         jname, j = self._drawer_joint(priv, region)
         parent = priv["sites"][region]["parent"] if region in priv["sites"] else region
         obj = priv["objects"][parent]
@@ -584,8 +606,7 @@ class ScriptedExpert:
         d /= np.linalg.norm(d)
         pts = obj["points"][obj["point_body"] == j["body"]]
         proj = pts @ d
-        handle = pts[proj > proj.max() - 0.018]
-        return (handle.max(0) + handle.min(0)) / 2, d, jname
+        return pts[proj > proj.max() - 0.018], d, jname
 
     def _clear_of_drawer(self, priv: dict, region: str, src: str, travel: float = 0.15,
                          margin: float = 0.025) -> np.ndarray | None:
@@ -676,11 +697,18 @@ class ScriptedExpert:
         if self._is_closed(p, region):
             return
         h, d, jname = self._handle(p, region)
-        # push the handle / front with the closed fingers, hand pointing down
+        # push the handle with the closed fingers, the hand pointing down and leaning in
         angle = wrist_equivalent(float(np.arctan2(d[1], d[0])) + np.pi / 2, closing_angle(p["eef_mat"]),
                                  float(p["arm_qpos"][6]))
-        R = down_mat(angle)
-        contact = h + 0.03 * d                      # closed fingers ~1 cm in front of the handle bar
+        # the fingertips lead into the push (turning about side by +PUSH_TILT tips the hand's axis towards -d), so
+        # the wrist and forearm trail back from the cabinet front: pointing straight down, the forearm met a
+        # bottom drawer's cabinet top 3-4 cm before the drawer closed
+        side = np.array([-d[1], d[0], 0.0])
+        R = rotate(down_mat(angle), side, PUSH_TILT)
+        # closed fingers ~1 cm in front of the handle bar, at the robot's end of it: the forearm keeps clear of
+        # the cabinet's top
+        side *= np.sign(side @ (p["robot_base"] - h)) or 1.0
+        contact = h + 0.03 * d + self._handle_reach(p, region, side) * side
         self._say(f"close {region}: push at {np.round(contact, 3)} along {np.round(-d, 2)}")
         start = p["eef_pos"]
         high = max(start[2], h[2] + 0.10)

@@ -163,22 +163,37 @@ def record_suite(cfg: Any, out_dir: Path) -> dict:
 
 
 def measure_expert(env_cfg: Any, episodes: int, seed: int = 50_000) -> dict:
-    """The scripted expert's success per task, without cameras (seeds disjoint from demos and evaluation)."""
+    """The scripted expert's success per task, without cameras (seeds disjoint from demos and evaluation).
+
+    A task it solves in none of its episodes stops the run here, naming the task: recording would spend
+    ``demos.max_attempts`` x ``demos.episodes`` rendered episodes on it first, and then stop anyway.
+    """
     from .libero_expert import ScriptedExpert
 
-    per_task = {}
+    per_task, unsolved = {}, {}
     for t in env_cfg.tasks:
         task = LiberoTask(env_cfg, t, render=False)
-        expert, wins = ScriptedExpert(task.env), 0
-        for i in range(episodes):
-            obs, _ = task.reset(seed=seed + 1000 * t + i)
-            expert.reset()
-            done, info = False, {}
-            while not done:
-                obs, _, term, trunc, info = task.step(expert.act(obs))
-                done = term or trunc
-            wins += bool(info.get("success"))
+        expert, wins, why = ScriptedExpert(task.env), 0, ""
+        try:
+            for i in range(episodes):
+                obs, _ = task.reset(seed=seed + 1000 * t + i)
+                expert.reset()
+                done, info = False, {}
+                while not done:
+                    obs, _, term, trunc, info = task.step(expert.act(obs))
+                    done = term or trunc
+                wins += bool(info.get("success"))
+        except NotImplementedError as e:
+            why = f" ({e})"
         per_task[str(t)] = wins / episodes
+        if not wins:
+            unsolved[t] = f"{task.instruction!r}{why}"
         task.close()
+    if unsolved:
+        keep = [t for t in env_cfg.tasks if t not in unsolved]
+        names = "; ".join(f"task {t} {text}" for t, text in unsolved.items())
+        raise RuntimeError(f"{env_cfg.suite}: the scripted expert solved none of {episodes} episodes of {names} "
+                           f"(its record per task: reports/libero_experts.csv); leave them out with "
+                           f"env.tasks=[{','.join(map(str, keep))}], or point demos.path at recorded demos")
     return {"expert_success_rate": float(np.mean(list(per_task.values()))), "expert_episodes": episodes * len(per_task),
             "expert_success_per_task": per_task}
