@@ -796,7 +796,9 @@ class ScriptedExpert:
             e = e / n if n > 1e-6 else np.array([1.0, 0.0])
             return c + inset * e, e
 
-        speed = 0.35 if float(P[:, 2].max() - P[:, 2].min()) < 0.03 else 0.5     # plates slip over the rim
+        # plates slip over the rim; a bowl (cleared from under a drawer) takes it faster, in the 300 steps its
+        # task gives for clearing, opening and placing
+        speed = 0.35 if float(P[:, 2].max() - P[:, 2].min()) < 0.03 else 0.8
         c0 = obj["pos"][:2]
         _, e = contact(p)
         spot = c0 - 0.01 * e                                   # dip near the centre, then push outwards
