@@ -93,6 +93,16 @@ def read_csv(path: Path) -> tuple[list[str], list[dict]]:
     return comments, list(csv.DictReader(body)) if body else []
 
 
+def line_tasks(line: str) -> list[int]:
+    """The task ids a "# run <suite> ..." line measured ("scale: all tasks" or "scale: tasks [3, 9]")."""
+    scale = line.split("| scale: ", 1)[-1]
+    if scale.startswith("tasks ["):
+        return [int(t) for t in scale[len("tasks ["):scale.index("]")].split(",")]
+    from sqil_exp.domains.libero import task_names
+
+    return list(range(len(task_names(line.split()[2]))))
+
+
 def write_csv(path: Path, comments: list[str], rows: list[dict]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     rows = sorted(rows, key=lambda r: (SUITE_ORDER.index(r["suite"]) if r["suite"] in SUITE_ORDER else 99,
@@ -191,9 +201,9 @@ def main(argv: list[str] | None = None) -> int:
               "no rendering.",
               "# mean_steps: policy steps per episode (failures count their full budget); "
               "mean_steps_success: successful episodes only; mean_seconds: wall time per episode."]
-    # one "# run <suite> ..." line per measurement; a full-suite run replaces that suite's earlier lines
+    # one "# run <suite> ..." line per measurement; a line goes once every row it measured is measured again
     suite_lines = [c for c in comments if c.startswith("# run ")
-                   and not (args.tasks is None and c.split()[2] in args.suites)]
+                   and not {(c.split()[2], t) for t in line_tasks(c)} <= measured]
     cmd = "python scripts/libero_experts.py " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
     stamp = datetime.datetime.now().strftime("%Y-%m-%d %H:%M")
     for s in args.suites:
