@@ -149,14 +149,14 @@ def test_scripted_expert_solves_a_bowl_task_by_the_rim():
 
 
 def test_a_task_the_expert_cannot_do_stops_the_run_before_any_recording():
-    """The expert stage measures the scripted expert first; a task it never solves (libero_10's microwave
-    has a hinged door, which it has no script for) is named with the override that leaves it out."""
+    """The expert stage measures the scripted expert first; a task it has no script for (opening a hinged
+    door, in libero_90) is named with the override that leaves it out."""
     from omegaconf import OmegaConf
 
     from sqil_exp.config import LiberoEnvConfig
     from sqil_exp.domains.libero_suite import measure_expert
 
     env_cfg = OmegaConf.merge(OmegaConf.structured(LiberoEnvConfig),
-                              {"name": "libero_10", "suite": "libero_10", "tasks": [5, 9]})
-    with pytest.raises(RuntimeError, match=r"task 9 .*microwave.*hinged door.*env\.tasks=\[5\]"):
+                              {"name": "libero_90", "suite": "libero_90", "tasks": [33, 35]})
+    with pytest.raises(RuntimeError, match=r"task 35 'open the microwave' .*hinged door.*env\.tasks=\[33\]"):
         measure_expert(env_cfg, episodes=1)

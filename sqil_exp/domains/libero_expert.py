@@ -462,7 +462,9 @@ class ScriptedExpert:
         first, middle, last = [], [], []
         for pred in priv["goal"]:
             kind = pred[0].lower()
-            if kind in ("on", "in"):
+            if kind == "in" and self._door(priv, (priv["sites"].get(pred[2]) or {}).get("parent")):
+                middle.append(("insert", (pred[1], pred[2])))     # into an enclosure with a hinged door
+            elif kind in ("on", "in"):
                 src, target = pred[1], pred[2]
                 drawer = self._drawer_joint(priv, target)
                 if drawer is not None and not self._is_open(priv, target) and ("open", (target,)) not in first:
@@ -476,10 +478,11 @@ class ScriptedExpert:
                     middle.append(("push", (src, target)))
                 else:
                     middle.append(("pick_place", (src, target, kind)))
+            elif kind == "close" and self._door(priv, pred[1]):
+                last.append(("close_door", (pred[1],)))
+            elif kind == "open" and self._door(priv, pred[1]):
+                raise NotImplementedError(f"goal predicate {pred} is not scripted: opening a hinged door")
             elif kind in ("open", "close"):
-                joint = self._drawer_joint(priv, pred[1])
-                if joint is not None and joint[1]["type"] == "hinge":
-                    raise NotImplementedError(f"goal predicate {pred} is not scripted: {pred[1]} has a hinged door")
                 (first if kind == "open" else last).append((kind, (pred[1],)))
             elif kind == "turnon":
                 first.append(("turn_on", (pred[1],)))
@@ -653,11 +656,14 @@ class ScriptedExpert:
         self._say(f"{src} would be under the open drawer: slide it {best[0]:.2f} m to {np.round(best[1], 3)}")
         return best[1]
 
-    def _horizontal_mat(self, approach: np.ndarray, current: np.ndarray) -> np.ndarray:
-        """Hand pointing along ``approach`` (horizontal), fingers closing vertically; the closer of the two."""
+    def _horizontal_mat(self, approach: np.ndarray, current: np.ndarray, flat: bool = False) -> np.ndarray:
+        """Hand pointing along ``approach`` (horizontal), fingers closing vertically -- or, ``flat``, sideways, the
+        palm then standing only 4 cm above and below the grip site; the closer of the two such orientations."""
         z = approach / np.linalg.norm(approach)
+        side = np.cross(z, [0.0, 0.0, 1.0]) if flat else np.array([0.0, 0.0, 1.0])
+        side /= np.linalg.norm(side)
         best = None
-        for x in (np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, -1.0])):
+        for x in (side, -side):
             R = np.column_stack([x, np.cross(z, x), z])
             e = np.linalg.norm(_rot_err(R, current))
             if best is None or e < best[0]:
@@ -725,6 +731,135 @@ class ScriptedExpert:
         self._say(f"drawer {jname} at {self._joint_now(jname):.3f}")
         p = self._p()
         yield from self._move(p["eef_pos"] + np.r_[0.04 * d[:2], 0.08], R, CLOSE, tol=0.015, max_steps=30)
+
+    # ---------------------------------------------------------------- enclosures with a hinged door
+    @staticmethod
+    def _door(priv: dict, name: str) -> tuple[str, dict] | None:
+        """The hinge joint of an object's door (the microwave's), if it has one."""
+        obj = priv["objects"].get(name) or {}
+        return next(((k, j) for k, j in obj.get("joints", {}).items() if j["type"] == "hinge"), None)
+
+    def _opening(self, priv: dict, region: str) -> tuple[np.ndarray, float]:
+        """(unit horizontal vector ``out`` through the open side of the enclosure holding ``region``, and where its
+        front face is along ``out``): of the four ways out of the region's centre, the one with no wall in it."""
+        s = priv["sites"][region]
+        parent = priv["objects"][s["parent"]]
+        _, door = self._door(priv, s["parent"])
+        walls = parent["points"][parent["point_body"] != door["body"]]
+        rel = walls - s["pos"]
+        best = None
+        for axis in (0, 1):
+            tube = rel[(np.abs(rel[:, 1 - axis]) < 0.04) & (np.abs(rel[:, 2]) < 0.04)]
+            for sign in (1.0, -1.0):
+                n = int(np.sum(tube[:, axis] * sign > 0))
+                if best is None or n < best[0]:
+                    best = (n, np.eye(3)[axis] * sign)
+        out = best[1]
+        return out, float(np.max(walls @ out))
+
+    def _skill_insert(self, src: str, region: str):
+        """Put a mug into an enclosure through its side opening (the microwave). The hand, horizontal and pointing
+        in, pinches the handle's outer bar, so only the fingers go in and the palm stays below the enclosure's
+        top; the mug goes in until its handle is 2 cm inside the front (clear of the door), and is set down."""
+        p = self._pf()
+        out, front = self._opening(p, region)
+        obj = p["objects"][src]
+        P = obj["points"]
+        rim = P[P[:, 2] > P[:, 2].max() - 0.01][:, :2]
+        axis_xy = (rim.max(0) + rim.min(0)) / 2
+        r = float(np.max(np.linalg.norm(rim - axis_xy, axis=1)))
+        handle = P[np.linalg.norm(P[:, :2] - axis_xy, axis=1) > r + 0.005]
+        if not len(handle):
+            raise NotImplementedError(f"{src} has no handle to hold it by through {region}'s opening")
+        hdir = handle[:, :2].mean(0) - axis_xy
+        if hdir @ out[:2] < 0.7 * np.linalg.norm(hdir):
+            raise NotImplementedError(f"{src}'s handle does not face {region}'s opening; turning it is not scripted")
+        proj = handle @ out
+        bar = handle[proj > proj.max() - 0.008]            # the handle's outer bar
+        grip = np.r_[(bar[:, :2].max(0) + bar[:, :2].min(0)) / 2, (handle[:, 2].max() + handle[:, 2].min()) / 2]
+        reach = float((grip[:2] - axis_xy) @ out[:2])      # how far the bar is ahead of the mug's axis
+        R = self._horizontal_mat(-out, p["eef_mat"], flat=True)
+        s = p["sites"][region]
+        goal_axis = s["pos"][:2] - (s["pos"][:2] @ out[:2]) * out[:2] + (front - 0.02 - reach) * out[:2]
+        walls = p["objects"][s["parent"]]["points"]
+        under = walls[(np.linalg.norm(walls[:, :2] - goal_axis, axis=1) < r) & (walls[:, 2] < s["pos"][2])]
+        lift = float(under[:, 2].max()) + 0.02 - float(P[:, 2].min())   # mug bottom 2 cm over the floor inside
+        self._say(f"insert {src} into {region} (open towards {out[:2]}): handle bar {np.round(grip, 3)}, "
+                  f"mug axis to {np.round(goal_axis, 3)}, lift {lift:.3f}")
+        start = p["eef_pos"]
+        high = max(start[2], float(P[:, 2].max()) + 0.1)
+        behind = grip + 0.10 * out
+        yield from self._move(np.r_[start[:2], high], None, OPEN, tol=0.02, max_steps=30, settle=0.02)
+        yield from self._move(np.r_[behind[:2], high], R, OPEN, tol=0.015, rot_tol=0.08, max_steps=80, settle=0.015)
+        yield from self._move(behind, R, OPEN, tol=0.008, max_steps=50, settle=0.01)
+        yield from self._move(lambda q: q["objects"][src]["pos"] + (grip - obj["pos"]), R, OPEN, tol=0.004,
+                              max_steps=50, speed=0.5, settle=0.003)
+        yield from self._gripper(CLOSE, steps=10)
+        q = self._p()
+        yield from self._move(q["eef_pos"] + np.r_[0, 0, lift], R, CLOSE, tol=0.008, max_steps=40, settle=0.01)
+        q = self._p()
+        goal = q["eef_pos"] + np.r_[goal_axis - axis_xy, 0.0]     # the grip goes where the mug's axis goes
+        yield from self._move(goal + 0.12 * out, R, CLOSE, tol=0.01, max_steps=80, settle=0.015)
+        yield from self._move(goal, R, CLOSE, tol=0.006, max_steps=80, speed=0.5, settle=0.005)
+        yield from self._move(goal - np.r_[0, 0, lift - 0.008], R, CLOSE, tol=0.005, max_steps=30, speed=0.4,
+                              settle=0.004)
+        yield from self._gripper(OPEN, steps=8)
+        q = self._p()
+        self._say(f"set {src} down at {np.round(q['objects'][src]['pos'], 3)}")
+        yield from self._move(q["eef_pos"] + 0.14 * out, R, OPEN, tol=0.015, max_steps=40, settle=0.03)
+
+    def _skill_close_door(self, name: str):
+        """Swing a hinged door shut: the hand, pointing down with closed fingers and its narrow side to the door,
+        pushes the door's outer face three quarters of the way out from the hinge, along the arc (re-aimed
+        and turned with the door every step) until the door is shut."""
+        p = self._pf()
+        jname, j = self._door(p, name)
+        obj = self.env.inner.get_object(name)
+        if obj.is_close(self._joint_now(jname)):
+            return
+        lo, hi = j["range"]
+        closed = hi if abs(hi) < abs(lo) else lo
+        door = p["objects"][name]["points"][p["objects"][name]["point_body"] == j["body"]]
+        anchor, q0, up = j["anchor"][:2], j["qpos"], float(np.sign(j["axis"][2]))
+        arm = door[:, :2] - anchor
+        e0 = arm.mean(0) / np.linalg.norm(arm.mean(0))
+        rho = 0.75 * float(np.max(np.linalg.norm(arm, axis=1)))
+        z, top = float(door[:, 2].min()) + 0.05, float(door[:, 2].max())
+        spin = float(np.sign(closed - q0)) * up             # +1: the door shuts turning counter-clockwise
+
+        def frame(qpos: float) -> tuple[np.ndarray, np.ndarray]:
+            """(unit direction hinge -> door, unit direction the door's face moves in as it shuts)."""
+            th = (qpos - q0) * up
+            e = np.array([np.cos(th) * e0[0] - np.sin(th) * e0[1], np.sin(th) * e0[0] + np.cos(th) * e0[1]])
+            return e, spin * np.array([-e[1], e[0]])
+
+        def hand(q):
+            e, _ = frame(self._joint_now(jname))
+            return down_mat(wrist_equivalent(float(np.arctan2(e[1], e[0])), closing_angle(q["eef_mat"]),
+                                             float(q["arm_qpos"][6])))
+
+        def behind(q):
+            e, t = frame(self._joint_now(jname))
+            return np.r_[anchor + rho * e - 0.06 * t, z]
+
+        self._say(f"close {name}: push its door {rho:.2f} m out from the hinge, along the arc")
+        start = p["eef_pos"]
+        high = max(start[2], top + 0.06)
+        yield from self._move(np.r_[start[:2], high], None, CLOSE, tol=0.02, max_steps=30, settle=0.02)
+        yield from self._move(lambda q: np.r_[behind(q)[:2], high], hand, CLOSE, tol=0.012, rot_tol=0.1,
+                              max_steps=80, settle=0.015)
+        yield from self._move(behind, hand, CLOSE, tol=0.008, max_steps=50, settle=0.01)
+        for _ in range(200):
+            q = self._p()
+            now = self._joint_now(jname)
+            if obj.is_close(now):
+                break
+            e, t = frame(now)
+            yield self._servo(q, np.r_[anchor + rho * e + 0.05 * t, z], hand(q), CLOSE, speed=0.8)
+        self._say(f"door {jname} at {self._joint_now(jname):.3f}")
+        q = self._p()
+        _, t = frame(self._joint_now(jname))
+        yield from self._move(q["eef_pos"] + np.r_[-0.06 * t, 0.06], None, CLOSE, tol=0.015, max_steps=30)
 
     def _skill_turn_on(self, name: str):
         """Twist a knob about its hinge: pinch it, turn the wrist, let go."""

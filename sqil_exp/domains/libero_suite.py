@@ -10,6 +10,7 @@ episodes are kept, as in OpenVLA's LIBERO data.
 from __future__ import annotations
 
 import json
+import logging
 import queue as queue_module
 import re
 from concurrent.futures import ProcessPoolExecutor
@@ -19,6 +20,8 @@ from typing import Any
 import numpy as np
 
 from ..demos import Episode, OuNoise, encode_instruction, write_hdf5
+
+log = logging.getLogger("sqil_exp")
 
 STATE_KEYS = ("ee_pos", "ee_ori", "gripper_states", "joint_states")
 
@@ -165,8 +168,9 @@ def record_suite(cfg: Any, out_dir: Path) -> dict:
 def measure_expert(env_cfg: Any, episodes: int, seed: int = 50_000) -> dict:
     """The scripted expert's success per task, without cameras (seeds disjoint from demos and evaluation).
 
-    A task it solves in none of its episodes stops the run here, naming the task: recording would spend
-    ``demos.max_attempts`` x ``demos.episodes`` rendered episodes on it first, and then stop anyway.
+    A task it has no script for stops the run here, naming the task: recording would spend
+    ``demos.max_attempts`` x ``demos.episodes`` rendered episodes on it first, and then stop anyway. A task
+    it merely failed in these few episodes gets a warning (recording it will take more attempts).
     """
     from .libero_expert import ScriptedExpert
 
@@ -186,14 +190,17 @@ def measure_expert(env_cfg: Any, episodes: int, seed: int = 50_000) -> dict:
         except NotImplementedError as e:
             why = f" ({e})"
         per_task[str(t)] = wins / episodes
-        if not wins:
+        if why:
             unsolved[t] = f"{task.instruction!r}{why}"
+        elif not wins:
+            log.warning("%s task %s (%r): the scripted expert solved none of %d episodes; recording its demos will "
+                        "take more attempts (its record per task: reports/libero_experts.csv)",
+                        env_cfg.suite, t, task.instruction, episodes)
         task.close()
     if unsolved:
         keep = [t for t in env_cfg.tasks if t not in unsolved]
         names = "; ".join(f"task {t} {text}" for t, text in unsolved.items())
-        raise RuntimeError(f"{env_cfg.suite}: the scripted expert solved none of {episodes} episodes of {names} "
-                           f"(its record per task: reports/libero_experts.csv); leave them out with "
+        raise RuntimeError(f"{env_cfg.suite}: the scripted expert cannot do {names}; leave it out with "
                            f"env.tasks=[{','.join(map(str, keep))}], or point demos.path at recorded demos")
     return {"expert_success_rate": float(np.mean(list(per_task.values()))), "expert_episodes": episodes * len(per_task),
             "expert_success_per_task": per_task}

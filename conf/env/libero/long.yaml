@@ -4,7 +4,7 @@ defaults:
   - _self_
 name: libero_10
 suite: libero_10
-tasks: [0, 1, 2, 3, 4, 5, 6, 7, 8]   # not 9 (the microwave): the scripted expert has no script for hinged doors
+tasks: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]
 image_size: 128
 cameras: [agentview, robot0_eye_in_hand]
 max_steps: null      # OpenVLA's budget for the suite
