@@ -5,7 +5,8 @@ What it reads: the parsed BDDL goal (``(On bowl_1 plate_1)``, ``(In soup_1 baske
 collision geoms (so grasp height, closing direction and clearance come from the real geometry), region sites
 and joint positions.  It never reads the instruction text.
 
-How it acts: a sequence of skills (pick-and-place, open / close a drawer, turn a knob) built from the goal
+How it acts: a sequence of skills (pick-and-place, push, open / close a drawer, turn a knob, put a mug into a
+microwave by its handle and swing the door shut) built from the goal
 predicates, each a generator of OSC_POSE actions that servo the grip site to way-points computed from the
 *current* state every step (so a slipping object or a moving drawer is followed).  Deterministic given the env
 state.
@@ -456,9 +457,9 @@ class ScriptedExpert:
             yield self._hold()
 
     def _make_plan(self, priv: dict) -> list[tuple[str, tuple]]:
-        """Skills from the BDDL goal: open / turn on first, then pick-and-place (or push), close last.
-        Not scripted (``NotImplementedError`` naming the predicate): hinged doors (the microwave), and putting
-        things into closed-top containers from the side."""
+        """Skills from the BDDL goal: open / turn on first, then pick-and-place (or push, or insert into an
+        enclosure with a hinged door), close last. Not scripted (``NotImplementedError`` naming the predicate):
+        opening a hinged door."""
         first, middle, last = [], [], []
         for pred in priv["goal"]:
             kind = pred[0].lower()
@@ -734,10 +735,15 @@ class ScriptedExpert:
 
     # ---------------------------------------------------------------- enclosures with a hinged door
     @staticmethod
-    def _door(priv: dict, name: str) -> tuple[str, dict] | None:
-        """The hinge joint of an object's door (the microwave's), if it has one."""
+    def _door(priv: dict, name: str | None) -> tuple[str, dict] | None:
+        """The hinge joint of an object's door (the microwave's), if it has one: a hinged part reaching over
+        10 cm from its axis (a stove's knob is hinged too, and smaller)."""
         obj = priv["objects"].get(name) or {}
-        return next(((k, j) for k, j in obj.get("joints", {}).items() if j["type"] == "hinge"), None)
+        for k, j in obj.get("joints", {}).items():
+            part = obj["points"][obj["point_body"] == j["body"]][:, :2] - j["anchor"][:2]
+            if j["type"] == "hinge" and len(part) and np.linalg.norm(part, axis=1).max() > 0.10:
+                return k, j
+        return None
 
     def _opening(self, priv: dict, region: str) -> tuple[np.ndarray, float]:
         """(unit horizontal vector ``out`` through the open side of the enclosure holding ``region``, and where its
