@@ -148,6 +148,19 @@ def test_scripted_expert_solves_a_bowl_task_by_the_rim():
         env.close()
 
 
+@pytest.mark.parametrize("task, skill", [(3, "close"), (9, "close_door")])
+def test_scripted_expert_shuts_a_drawer_and_a_microwave_door(task, skill):
+    """libero_10: the bowl into the bottom drawer, the drawer pushed shut (task 3); the mug into the microwave
+    by its handle, the hinged door swung shut (task 9). Deterministic from a given reset."""
+    env = LiberoEnv("libero_10", task, render=False)
+    try:
+        expert, _, _, info = run_expert(env, seed=50_000)
+        assert info["success"], expert.log
+        assert any(line.startswith("t=0 plan") and f"'{skill}'" in line for line in expert.log)
+    finally:
+        env.close()
+
+
 def test_a_task_the_expert_cannot_do_stops_the_run_before_any_recording():
     """The expert stage measures the scripted expert first; a task it has no script for (opening a hinged
     door, in libero_90) is named with the override that leaves it out."""
