@@ -440,6 +440,7 @@ def vla_section(a, workdir: Path) -> list[list[Candidate]]:
         gs = a.vla_group
         q4 = rtn_quantize_(copy.deepcopy(fp), bits=4, group_size=gs)
         q8 = rtn_quantize_(copy.deepcopy(fp), bits=8, group_size=gs)
+        qb = rtn_quantize_(copy.deepcopy(fp), bits=4, group_size=gs, parts="both")   # quantizer.parts=both
         pc = fp.param_counts()
         name = (f"CompactVLA {size} ({pc['decoder'] / 1e6:.1f}M decoder, {pc['vision'] / 1e6:.1f}M vision params, "
                 f"FP32 decoder {pc['decoder'] * 4 / 1e6:.0f} MB)")
@@ -454,6 +455,9 @@ def vla_section(a, workdir: Path) -> list[list[Candidate]]:
                  "decode": e4.graphs["decode"]}, q4, "the faster level for each graph"),
             f"INT8 g{gs}, accuracy_level 4": (export_vla(q8, "nbits", accuracy_level=4).graphs, q8,
                                             "MatMulNBits bits=8, A quantized to int8 per block"),
+            f"INT4 g{gs} decoder + vision, accuracy_level 4": (
+                export_vla(qb, "nbits", accuracy_level=4).graphs, qb,
+                "MatMulNBits bits=4 in the decoder and the ViT + projector (quantizer.parts=both)"),
         }
         obs = vla_observations(cams, fp.vision.image_size)
         n = a.vla_deploy_n if size == "deploy" else a.vla_n
@@ -593,7 +597,8 @@ def machine() -> dict:
     except OSError:
         commit, dirty = "unknown", False
     return {"cpu": cpu, "cores": os.cpu_count(), "simd": [f for f in ("avx2", "fma", "avx512f", "avx512_vnni",
-                                                                       "avx_vnni", "hypervisor") if f in flags],
+                                                                       "avx_vnni", "amx_int8", "amx_bf16",
+                                                                       "hypervisor") if f in flags],
             "energy": energy, "commit": commit + (" (uncommitted changes)" if dirty else ""),
             "loadavg": Path("/proc/loadavg").read_text().split()[:3] if Path("/proc/loadavg").exists() else []}
 
@@ -702,8 +707,11 @@ def vla_markdown(rows: list[dict]) -> list[str]:
         return None
 
     a4 = next((r["precision"] for r in dep if r["precision"].startswith("INT4")
-               and r["precision"].endswith("level 4")), "")
+               and r["precision"].endswith("level 4") and "vision" not in r["precision"]), "")
     mixed = next((r["precision"] for r in dep if "prefill acc 0" in r["precision"]), "")
+    both = next((r["precision"] for r in dep if "decoder + vision" in r["precision"]), "")
+    whole_b = get("action step", both, "speedup_vs_fp32")
+    size_b = get("action step", both, "size_ratio")
     dec = get("decode", a4, "speedup_vs_fp32")
     whole = get("action step", a4, "speedup_vs_fp32")
     whole_m = get("action step", mixed, "speedup_vs_fp32")
@@ -717,11 +725,14 @@ def vla_markdown(rows: list[dict]) -> list[str]:
             "| target | measured | |", "|---|---|---|",
             f"| INT4 decode >= 6x FP32 | {_f(dec, '.2f')}x (accuracy_level 4) | {ok(dec, 6)} |",
             f"| whole action step >= 4x | {_f(whole, '.2f')}x (accuracy_level 4); {_f(whole_m, '.2f')}x "
-            f"(prefill acc 0 + decode acc 4) | {ok(max(v for v in (whole, whole_m, 0) if v is not None), 4)} |",
+            f"(prefill acc 0 + decode acc 4); {_f(whole_b, '.2f')}x (decoder + vision INT4, accuracy_level 4) "
+            f"| {ok(max(v for v in (whole, whole_m, whole_b, 0) if v is not None), 4)} |",
             f"| INT4 model bytes <= 1/6 of FP32 | {_f(size_r, '.3f')} of FP32 on disk (decoder linears INT4; vision, "
             f"projector, embeddings, lm_head FP32); decode graph's weights {_f(dec_r, '.3f')}; weights its matrix "
-            f"products read per step (decoder linears + lm_head) {_f(step_r, '.3f')} | {ok(size_r, 1 / 6, ge=False)} "
-            f"(folder); {ok(dec_r, 1 / 6, ge=False)} (decode graph); {ok(step_r, 1 / 6, ge=False)} (per step) |"]
+            f"products read per step (decoder linears + lm_head) {_f(step_r, '.3f')}; decoder + vision INT4: "
+            f"{_f(size_b, '.3f')} of FP32 on disk | {ok(size_r, 1 / 6, ge=False)} (folder); "
+            f"{ok(dec_r, 1 / 6, ge=False)} (decode graph); {ok(step_r, 1 / 6, ge=False)} (per step); "
+            f"{ok(size_b, 1 / 6, ge=False)} (folder, decoder + vision) |"]
     return out
 
 

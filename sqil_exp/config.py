@@ -324,9 +324,15 @@ class StageTrainConfig:
     batch_size: int = 256
     weight_decay: float = 0.0
     augment_shift: int = field(default=0, metadata=KEYED_IF_SET)   # DrQ random shift of images, pixels (0: none)
+    lr_schedule: str = field(default="constant", metadata=KEYED_IF_SET)   # constant | cosine (to 0 at `steps`)
+    warmup_steps: int = field(default=0, metadata=KEYED_IF_SET)           # linear warm-up from lr / warmup_steps
 
     def check(self, key: str) -> None:
         _require(self.steps >= 1, f"{key}.steps", "must be >= 1")
+        _require(self.lr_schedule in ("constant", "cosine"), f"{key}.lr_schedule",
+                 f"got {self.lr_schedule!r}; use constant or cosine")
+        _require(0 <= self.warmup_steps < self.steps, f"{key}.warmup_steps",
+                 f"got {self.warmup_steps}; must be >= 0 and below {key}.steps ({self.steps})")
         _require(self.augment_shift >= 0, f"{key}.augment_shift", "must be >= 0 (pixels; 0 turns it off)")
         _require(self.lr > 0, f"{key}.lr", "must be > 0")
         _require(self.batch_size >= 1, f"{key}.batch_size", "must be >= 1")

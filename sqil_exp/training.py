@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import lightning as L
 import numpy as np
@@ -37,13 +38,30 @@ class Objective:
     distance: str = "l2"
 
 
+def lr_factor(schedule: str, warmup: int, total: int) -> Callable[[int], float]:
+    """The learning rate's multiplier at optimizer step ``step``: a linear warm-up over the first ``warmup``
+    steps, then 1 (``constant``) or a cosine from 1 down to 0 at step ``total`` (``cosine``)."""
+    def factor(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / warmup
+        if schedule == "constant":
+            return 1.0
+        t = min((step - warmup) / max(total - warmup, 1), 1.0)
+        return 0.5 * (1.0 + math.cos(math.pi * t))
+    return factor
+
+
 class ImitationModule(L.LightningModule):
+    """One module for every method: the objective (BC, distillation toward the teacher, or both) is what
+    varies. ``schedule`` = (lr_schedule, warmup_steps, total steps), see :func:`lr_factor`."""
+
     def __init__(self, student: nn.Module, objective: Objective, lr: float, weight_decay: float = 0.0,
-                 teacher: nn.Module | None = None):
+                 teacher: nn.Module | None = None, schedule: tuple[str, int, int] = ("constant", 0, 0)):
         super().__init__()
         if objective.distill_weight > 0 and teacher is None:
             raise ValueError("a distillation objective needs the FP teacher")
         self.student, self.objective, self.lr, self.weight_decay = student, objective, lr, weight_decay
+        self.schedule = schedule
         self.teacher = teacher.eval().requires_grad_(False) if teacher is not None else None
 
     def loss(self, obs: torch.Tensor, action: torch.Tensor, weight: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -72,7 +90,11 @@ class ImitationModule(L.LightningModule):
 
     def configure_optimizers(self):
         params = [p for p in self.student.parameters() if p.requires_grad]
-        return torch.optim.Adam(params, lr=self.lr, weight_decay=self.weight_decay)
+        opt = torch.optim.Adam(params, lr=self.lr, weight_decay=self.weight_decay)
+        if self.schedule[:2] == ("constant", 0):
+            return opt
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_factor(*self.schedule))
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
     def train(self, mode: bool = True):
         super().train(mode)
@@ -122,6 +144,10 @@ class Draws(Sampler):
 
     def __len__(self) -> int:
         return self.total - self.start
+
+
+def schedule(train_cfg) -> tuple[str, int, int]:
+    return train_cfg.lr_schedule, train_cfg.warmup_steps, train_cfg.steps
 
 
 def _loader(obs, actions, weights, train_cfg, seed: int, out: Path) -> DataLoader:
@@ -198,7 +224,8 @@ def train_fp(cfg: Any, demo_file: Path, out: Path) -> dict:
         from .demos import decode_instruction
         rows = np.unique(np.asarray(d.obs["instruction"]), axis=0)
         policy.set_tokenizers(d.actions, [decode_instruction(r) for r in rows], d.obs)
-    module = ImitationModule(policy, Objective(bc_weight=1.0), cfg.trainer.fp.lr, cfg.trainer.fp.weight_decay)
+    module = ImitationModule(policy, Objective(bc_weight=1.0), cfg.trainer.fp.lr, cfg.trainer.fp.weight_decay,
+                             schedule=schedule(cfg.trainer.fp))
     meta = fit(module, _loader(d.obs, d.actions, np.ones(len(d), np.float32), cfg.trainer.fp, cfg.seed, out),
                cfg, cfg.trainer.fp, out, "fp")
     policy.eval()
@@ -268,7 +295,8 @@ def train_quantized(cfg: Any, demo_file: Path, fp_dir: Path, ptq_dir: Path, sis_
     weights = state_weights(sis, len(d), m.weighting if m.distill_weight > 0 else "uniform", m.beta, m.p)
     module = ImitationModule(student, Objective(m.bc_weight, m.distill_weight, m.distance),
                              cfg.trainer.finetune.lr, cfg.trainer.finetune.weight_decay,
-                             teacher=teacher if m.distill_weight > 0 else None)
+                             teacher=teacher if m.distill_weight > 0 else None,
+                             schedule=schedule(cfg.trainer.finetune))
     meta = fit(module, _loader(d.obs, d.actions, weights, cfg.trainer.finetune, cfg.seed, out),
                cfg, cfg.trainer.finetune, out, "finetune")
     student.eval()

@@ -5,7 +5,7 @@ import torch
 from torch.distributions import Normal, kl_divergence
 
 from sqil_exp.policies.mlp import GaussianMlpPolicy
-from sqil_exp.training import ImitationModule, Objective
+from sqil_exp.training import ImitationModule, Objective, lr_factor
 
 
 def _policy(seed):
@@ -64,3 +64,19 @@ def test_the_teacher_gets_no_gradient():
     module.loss(torch.randn(4, 4), torch.randn(4, 2), torch.ones(4))["loss"].backward()
     assert all(p.grad is None for p in teacher.parameters())
     assert all(p.grad is not None for p in student.net.parameters())
+
+
+def test_the_cosine_schedule_warms_up_linearly_then_decays_to_zero_at_the_last_step():
+    f = lr_factor("cosine", warmup=10, total=110)
+    assert [f(s) for s in (0, 4, 9)] == [0.1, 0.5, 1.0]
+    assert f(10) == 1.0 and abs(f(60) - 0.5) < 1e-12 and f(110) == 0.0 and f(200) == 0.0
+    assert all(f(s) >= f(s + 1) for s in range(10, 110))
+    assert [lr_factor("constant", 0, 100)(s) for s in (0, 50, 99)] == [1.0, 1.0, 1.0]
+
+
+def test_a_constant_rate_has_no_scheduler_and_a_cosine_one_steps_every_batch():
+    plain = ImitationModule(_policy(0), Objective(), 1e-3).configure_optimizers()
+    assert isinstance(plain, torch.optim.Adam)
+    cos = ImitationModule(_policy(0), Objective(), 1e-3, schedule=("cosine", 5, 50)).configure_optimizers()
+    assert cos["lr_scheduler"]["interval"] == "step"
+    assert abs(cos["optimizer"].param_groups[0]["lr"] - 1e-3 / 5) < 1e-12   # step 0 of the warm-up
