@@ -46,6 +46,7 @@ libero-experts: install
 	$(PY) scripts/libero_experts.py --suites libero_object libero_spatial libero_goal libero_10 --episodes 10
 
 deploy-bench: install
+	$(PY) -m pip install -q -e '.[bench]'
 	$(PY) benchmarks/deploy.py
 
 clean-cache:
