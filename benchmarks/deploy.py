@@ -458,6 +458,12 @@ def vla_section(a, workdir: Path) -> list[list[Candidate]]:
             f"INT4 g{gs} decoder + vision, accuracy_level 4": (
                 export_vla(qb, "nbits", accuracy_level=4).graphs, qb,
                 "MatMulNBits bits=4 in the decoder and the ViT + projector (quantizer.parts=both)"),
+            f"INT4 g{gs}, int8 GEMM prefill": (
+                export_vla(q4, "nbits", accuracy_level=4, prefill="int8").graphs, q4,
+                "decode MatMulNBits bits=4 (acc 4); prefill DynamicQuantizeMatMul over per-channel int8 copies"),
+            f"INT4 g{gs} decoder + vision, int8 GEMM prefill": (
+                export_vla(qb, "nbits", accuracy_level=4, prefill="int8").graphs, qb,
+                "decode MatMulNBits bits=4 (acc 4); ViT, projector and prefill DynamicQuantizeMatMul (int8 copies)"),
         }
         obs = vla_observations(cams, fp.vision.image_size)
         n = a.vla_deploy_n if size == "deploy" else a.vla_n
@@ -709,9 +715,11 @@ def vla_markdown(rows: list[dict]) -> list[str]:
     a4 = next((r["precision"] for r in dep if r["precision"].startswith("INT4")
                and r["precision"].endswith("level 4") and "vision" not in r["precision"]), "")
     mixed = next((r["precision"] for r in dep if "prefill acc 0" in r["precision"]), "")
-    both = next((r["precision"] for r in dep if "decoder + vision" in r["precision"]), "")
+    both = next((r["precision"] for r in dep if r["precision"].endswith("decoder + vision, accuracy_level 4")), "")
     whole_b = get("action step", both, "speedup_vs_fp32")
     size_b = get("action step", both, "size_ratio")
+    fast = {r["precision"]: r for r in dep if r["precision"].endswith("int8 GEMM prefill")
+            and r["stage"].startswith("action step")}
     dec = get("decode", a4, "speedup_vs_fp32")
     whole = get("action step", a4, "speedup_vs_fp32")
     whole_m = get("action step", mixed, "speedup_vs_fp32")
@@ -720,13 +728,17 @@ def vla_markdown(rows: list[dict]) -> list[str]:
     fp_step = get("decode", "FP32", "decode_weight_bytes_per_step")
     q_step = get("decode", a4, "decode_weight_bytes_per_step")
     step_r = q_step / fp_step if fp_step and q_step else None
+    best_step = [v for v in (whole, whole_m, whole_b) if v is not None] + [r["speedup_vs_fp32"] for r in fast.values()]
+    best_step = best_step or [0]
     ok = lambda v, t, ge=True: "-" if v is None else ("met" if (v >= t if ge else v <= t) else "not met")  # noqa: E731
     out += ["", f"Targets (the issue's, at the {size} size, ORT INT4 vs ORT FP32, measured ratios):", "",
             "| target | measured | |", "|---|---|---|",
             f"| INT4 decode >= 6x FP32 | {_f(dec, '.2f')}x (accuracy_level 4) | {ok(dec, 6)} |",
             f"| whole action step >= 4x | {_f(whole, '.2f')}x (accuracy_level 4); {_f(whole_m, '.2f')}x "
-            f"(prefill acc 0 + decode acc 4); {_f(whole_b, '.2f')}x (decoder + vision INT4, accuracy_level 4) "
-            f"| {ok(max(v for v in (whole, whole_m, whole_b, 0) if v is not None), 4)} |",
+            f"(prefill acc 0 + decode acc 4); {_f(whole_b, '.2f')}x (decoder + vision INT4, accuracy_level 4)"
+            + "".join(f"; {r['speedup_vs_fp32']:.2f}x ({p}, {r['size_ratio']:.3f} of FP32 on disk)"
+                      for p, r in fast.items())
+            + f" | {ok(max(best_step), 4)} |",
             f"| INT4 model bytes <= 1/6 of FP32 | {_f(size_r, '.3f')} of FP32 on disk (decoder linears INT4; vision, "
             f"projector, embeddings, lm_head FP32); decode graph's weights {_f(dec_r, '.3f')}; weights its matrix "
             f"products read per step (decoder linears + lm_head) {_f(step_r, '.3f')}; decoder + vision INT4: "

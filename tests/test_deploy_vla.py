@@ -25,8 +25,8 @@ from onnx import helper, numpy_helper
 
 from sqil_exp.demos import Episode, encode_instruction, write_hdf5
 from sqil_exp.deploy.vla_export import (GRAPHS, OrtVla, check_vla, export_vla, hadamard_factors, pack_matmul_nbits,
-                                        quantized_layers, rotation_module, save_vla, set_accuracy_level,
-                                        unpack_matmul_nbits)
+                                        per_channel_int8, quantized_layers, rotation_module, save_vla,
+                                        set_accuracy_level, unpack_matmul_nbits)
 from sqil_exp.policies.vla import make_compact_vla
 from sqil_exp.quant.awq import WeightOnlyQuantLinear, awq_quantize_, rtn_quantize_
 from sqil_exp.quant.lora import LoraLinear, add_lora_
@@ -174,6 +174,25 @@ def test_int8_codes_export_as_8_bit_matmulnbits():
             for a in n.attribute if a.name == "bits"}
     assert bits == {8}
     _all_equal(check_vla(q, _runner(exp, q), observations(q, n=4), batch=4))
+
+
+def test_an_int8_prefill_runs_int8_gemms_over_the_codes_on_a_finer_grid_and_keeps_the_actions(tmp_path):
+    q = rtn_quantize_(tiny_vla(seed=4), bits=4, group_size=32, parts="both")
+    exp = export_vla(q, "nbits", accuracy_level=4, prefill="int8")
+    ops = {g: {n.op_type for n in exp.graphs[g].graph.node} for g in GRAPHS}
+    for g in ("vision", "prefill"):
+        assert "DynamicQuantizeMatMul" in ops[g] and "MatMulNBits" not in ops[g]
+    assert "MatMulNBits" in ops["decode"] and "DynamicQuantizeMatMul" not in ops["decode"]
+    for key, m in quantized_layers(q).items():   # within half an int8 step of the layer's own weights
+        w8, scale = per_channel_int8(m)
+        w = m.dequantized_weight().numpy().T
+        assert np.abs(w8 * scale - w).max() <= scale.max() / 2 + 1e-7, key
+        assert scale.max() < m.scales.min().item(), key    # here finer than every one of its 4-bit groups
+    res = check_vla(q, OrtVla(exp.graphs, q), observations(q, n=8, seed=6), batch=4)
+    assert res["states_all_tokens_equal"] >= 0.75, res
+    save_vla(exp, q, tmp_path / "int8_prefill")
+    one = observations(q, n=1, seed=7, as_bytes=True)
+    assert OrtVla.load(tmp_path / "int8_prefill").act(one).shape == q.act(one).shape
 
 
 # ---------------------------------------------------------------- 3. LoRA, QuaRot, AWQ

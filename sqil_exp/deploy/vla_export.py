@@ -466,8 +466,23 @@ def trace_graphs(policy, weights: str = "float") -> tuple[dict[str, onnx.ModelPr
 
 
 # ---------------------------------------------------------------- placeholder -> MatMulNBits
+@torch.no_grad()
+def per_channel_int8(base: WeightOnlyQuantLinear) -> tuple[np.ndarray, np.ndarray]:
+    """The layer's own dequantized weight on a symmetric int8 grid per output channel: ``(q (K, N) int8,
+    scale (N,))`` with ``q * scale`` within ``scale / 2`` of each weight. For 4-bit codes that step is
+    ~1/17 of a 4-bit group step (15 levels per group against 254 per channel), so the grid is finer
+    than the codes it re-expresses, but it is not their grid: the weights move by up to half a step."""
+    w = base.dequantized_weight().float()                                       # (N, K)
+    scale = (w.abs().amax(1) / 127).clamp_min(torch.finfo(torch.float32).tiny)
+    q = torch.round(w / scale[:, None]).clamp(-127, 127).to(torch.int8)
+    return q.T.contiguous().numpy(), scale.numpy().astype(np.float32)
+
+
 def _expand(model: onnx.ModelProto, layers: dict[str, nn.Module], accuracy_level: int, lora: str,
-            packed: dict[str, NBitsWeights]) -> list[str]:
+            packed: dict[str, NBitsWeights], int8: bool = False) -> list[str]:
+    """Every quantized layer's placeholder -> MatMulNBits from its codes, or with ``int8`` ->
+    DynamicQuantizeMatMul over :func:`per_channel_int8` of them (MLAS's int8 GEMM, AMX where the CPU
+    has it: the fast path for the many rows of vision and prefill). Bias and LoRA side path as they are."""
     g = model.graph
     nodes, inits, seen = [], [], []
     for node in g.node:
@@ -482,19 +497,26 @@ def _expand(model: onnx.ModelProto, layers: dict[str, nn.Module], accuracy_level
         base = m.base if isinstance(m, LoraLinear) else m
         if isinstance(m, LoraLinear) and lora == "requant":
             base = requantized_base(m)
-        w = packed.get(key) if not (isinstance(m, LoraLinear) and lora == "requant") else None
-        w = w or pack_matmul_nbits(base)
-        packed[key] = w
         x, y = node.input[0], node.output[0]
-        names = [f"{key}.qweight", f"{key}.scales", f"{key}.zero_points"]
-        inits += [numpy_helper.from_array(w.B, names[0]), numpy_helper.from_array(w.scales, names[1]),
-                  numpy_helper.from_array(w.zero_points, names[2])]
         side = isinstance(m, LoraLinear) and lora == "side"
         has_bias = base.bias is not None
         mm_out = y if not (side or has_bias) else f"{key}/nbits_out"
-        nodes.append(helper.make_node("MatMulNBits", [x, *names], [mm_out], f"{key}/MatMulNBits", domain=MS_DOMAIN,
-                                      K=w.K, N=w.N, bits=w.bits, block_size=w.block_size,
-                                      accuracy_level=int(accuracy_level)))
+        if int8:
+            q, scale = per_channel_int8(base)
+            names = [f"{key}.qweight_s8", f"{key}.scale_s8"]
+            inits += [numpy_helper.from_array(q, names[0]), numpy_helper.from_array(scale, names[1])]
+            nodes.append(helper.make_node("DynamicQuantizeMatMul", [x, *names], [mm_out],
+                                          f"{key}/DynamicQuantizeMatMul", domain=MS_DOMAIN))
+        else:
+            w = packed.get(key) if not (isinstance(m, LoraLinear) and lora == "requant") else None
+            w = w or pack_matmul_nbits(base)
+            packed[key] = w
+            names = [f"{key}.qweight", f"{key}.scales", f"{key}.zero_points"]
+            inits += [numpy_helper.from_array(w.B, names[0]), numpy_helper.from_array(w.scales, names[1]),
+                      numpy_helper.from_array(w.zero_points, names[2])]
+            nodes.append(helper.make_node("MatMulNBits", [x, *names], [mm_out], f"{key}/MatMulNBits",
+                                          domain=MS_DOMAIN, K=w.K, N=w.N, bits=w.bits, block_size=w.block_size,
+                                          accuracy_level=int(accuracy_level)))
         cur = mm_out
         if has_bias:
             inits.append(numpy_helper.from_array(base.bias.detach().float().numpy(), f"{key}.bias"))
@@ -563,15 +585,22 @@ class VlaExport:
     info: dict = field(default_factory=dict)
 
 
-def export_vla(policy, weights: str = "nbits", accuracy_level: int = 4, lora: str = "side") -> VlaExport:
+def export_vla(policy, weights: str = "nbits", accuracy_level: int = 4, lora: str = "side",
+               prefill: str = "nbits") -> VlaExport:
     """The policy's three graphs: ``weights="nbits"`` (MatMulNBits from its own codes) or ``"float"``.
 
     ``lora``: side (the adapter as an exact FP32 low-rank path; the default) | requant (merged and
-    re-rounded onto the base's grid, for comparison). The returned ``info`` lists every layer as
+    re-rounded onto the base's grid, for comparison). ``prefill``: nbits (the default: every graph
+    runs the codes themselves) | int8 (the vision and prefill graphs, whose matrix products have one
+    row per token, run :func:`per_channel_int8` copies of the layers through int8 GEMMs; the decode
+    graph keeps MatMulNBits; the folder holds both forms). The returned ``info`` lists every layer as
     exported and the byte counts of the decoder's weights read per decode step.
     """
     if weights not in ("nbits", "float"):
         raise DeployError(f"weights: {weights!r}; nbits | float")
+    if prefill not in ("nbits", "int8"):
+        raise DeployError(f"prefill: {prefill!r}; nbits (MatMulNBits everywhere) | int8 (int8 GEMMs in the "
+                          "vision and prefill graphs)")
     if lora not in ("side", "requant"):
         raise DeployError(f"lora: {lora!r}; side | requant")
     if accuracy_level not in (0, 1, 2, 3, 4):
@@ -585,7 +614,8 @@ def export_vla(policy, weights: str = "nbits", accuracy_level: int = 4, lora: st
     reached: dict[str, list[str]] = {}
     for name, model in graphs.items():
         if weights == "nbits":
-            reached[name] = _expand(model, layers, accuracy_level, lora, packed)
+            reached[name] = _expand(model, layers, accuracy_level, lora, packed,
+                                    int8=prefill == "int8" and name != "decode")
         _finish(model, uses_ms=weights == "nbits")
     if weights == "nbits":
         missing = set(layers) - {k for v in reached.values() for k in v}
@@ -604,6 +634,7 @@ def export_vla(policy, weights: str = "nbits", accuracy_level: int = 4, lora: st
                        bytes=int(w.B.nbytes + w.scales.nbytes + w.zero_points.nbytes))
         rows.append(row)
     info.update({"weights": weights, "accuracy_level": accuracy_level if weights == "nbits" else None,
+                 "prefill": prefill if weights == "nbits" else None,
                  "lora": (lora if any(isinstance(m, LoraLinear) for m in layers.values()) else None),
                  "layers": rows, "decode_bytes": decode_weight_bytes(graphs["decode"])})
     return VlaExport(graphs, info)
