@@ -19,7 +19,7 @@ A run whose policy is a ``CompactVLA`` (an awq / quarot run) goes to :func:`sqil
 instead: INT4 / INT8 weight-only ``MatMulNBits`` graphs (vision, prefill, decode) built from the
 run's own codes, checked token by token against its torch policy on demo states and in paired
 LIBERO episodes;
-``accuracy_level``, ``lora`` and ``vla_batch`` are its keys, ``bits`` does not apply (the codes'
+``accuracy_level``, ``lora``, ``prefill`` and ``vla_batch`` are its keys, ``bits`` does not apply (the codes'
 width is the run's).
 """
 from __future__ import annotations
@@ -62,6 +62,7 @@ class DeployConfig:
     reduce_range: Optional[bool] = None   # static_ptq: 7-bit weights; null: on for x86 without VNNI
     accuracy_level: int = 4          # VLA: MatMulNBits accuracy_level (4: int8 compute; 0: fp32 compute)
     lora: str = "side"               # VLA: LoRA as an FP32 side path (side) | re-rounded onto the base grid (requant)
+    prefill: str = "nbits"           # VLA: nbits (MatMulNBits in every graph) | int8 (int8 GEMMs in vision + prefill)
     vla_batch: int = 16              # VLA: states per ORT / torch call in the check
 
     def check(self) -> None:
@@ -81,6 +82,9 @@ class DeployConfig:
             raise DeployError("rollout must be >= 0, threads >= 1, tol > 0")
         if self.accuracy_level not in (0, 1, 2, 3, 4) or self.lora not in ("side", "requant") or self.vla_batch < 1:
             raise DeployError("accuracy_level must be 0..4, lora side | requant, vla_batch >= 1")
+        if self.prefill not in ("nbits", "int8"):
+            raise DeployError(f"prefill: {self.prefill!r}; nbits (MatMulNBits in every graph) | int8 (int8 GEMMs "
+                              "over per-channel copies of the codes in the vision and prefill graphs)")
 
     def qdq_options(self) -> QdqOptions:
         return QdqOptions(self.act_dtype, self.weight_dtype, self.linear, self.requant, self.fine_bias, self.conv)

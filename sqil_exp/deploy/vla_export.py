@@ -36,6 +36,14 @@ Weights (``weights=``):
   (N, ceil(K/block * bits/8)), packed along the blocks the same way (a pad nibble 0 when the block
   count is odd). :func:`unpack_matmul_nbits` reads them back.
 
+``prefill="int8"`` (an option; the default is ``"nbits"``): the vision and prefill graphs multiply
+one row per token, where MatMulNBits is little faster than FP32 sgemm; there each quantized layer
+runs as ``com.microsoft::DynamicQuantizeMatMul`` (activations to uint8 per tensor at run time, MLAS's int8 GEMM,
+AMX tiles where the CPU has them) over :func:`per_channel_int8`, the layer's dequantized weights
+re-expressed on a symmetric int8 grid per output channel: a grid ~17x finer than 4-bit groups, but
+not the codes' own, so each weight moves by up to half an int8 step. The decode graph (one row,
+memory-bound) keeps MatMulNBits on the codes themselves. The folder then holds both forms.
+
 LoRA (a ``LoraLinear`` around a ``WeightOnlyQuantLinear``, the finetune stage of an awq/quarot run):
 the adapter stays an FP32 low-rank side path next to the base's MatMulNBits,
 ``y = MatMulNBits(x) + ((x A^T) B^T) * (alpha / r)``, which is what the torch module computes (the
@@ -927,7 +935,7 @@ def deploy_vla(cfg, run) -> dict:
     fp_dir, q_dir = out / "fp32", out / f"int{container_bits(max(bits))}"
     fp_exp = export_vla(fp, "float")
     files.update({f"fp32/{k}": v for k, v in save_vla(fp_exp, fp, fp_dir).items()})
-    q_exp = export_vla(q, "nbits", cfg.accuracy_level, cfg.lora)
+    q_exp = export_vla(q, "nbits", cfg.accuracy_level, cfg.lora, prefill=cfg.prefill)
     files.update({f"{q_dir.name}/{k}": v for k, v in save_vla(q_exp, q, q_dir).items()})
     fq_exp = export_vla(q, "float")       # the fake-quant graph: dequantized weights as FP32 constants
 
@@ -958,7 +966,7 @@ def deploy_vla(cfg, run) -> dict:
             "side: each adapter is an FP32 low-rank path next to MatMulNBits, y = MatMulNBits(x) + ((x A^T) B^T) "
             "* alpha/r, i.e. the fine-tuned function itself; the requant row below re-rounds the merged weight "
             "onto the base's grid instead (not deployed, for comparison)")
-        rq = export_vla(q, "nbits", cfg.accuracy_level, "requant")
+        rq = export_vla(q, "nbits", cfg.accuracy_level, "requant", prefill=cfg.prefill)
         checks["lora_requant_ort_vs_reference"] = check_vla(q, OrtVla(rq.graphs, q, threads=cfg.threads), states,
                                                             cfg.vla_batch, ref_tokens)
     entry = {"mode": cfg.mode, "policy_kind": "CompactVLA", "run_dir": str(run.path), "config": asdict(cfg),
