@@ -331,8 +331,7 @@ class StageTrainConfig:
         _require(self.steps >= 1, f"{key}.steps", "must be >= 1")
         _require(self.lr_schedule in ("constant", "cosine"), f"{key}.lr_schedule",
                  f"got {self.lr_schedule!r}; use constant or cosine")
-        _require(0 <= self.warmup_steps < self.steps, f"{key}.warmup_steps",
-                 f"got {self.warmup_steps}; must be >= 0 and below {key}.steps ({self.steps})")
+        _require(self.warmup_steps >= 0, f"{key}.warmup_steps", f"got {self.warmup_steps}; must be >= 0")
         _require(self.augment_shift >= 0, f"{key}.augment_shift", "must be >= 0 (pixels; 0 turns it off)")
         _require(self.lr > 0, f"{key}.lr", "must be > 0")
         _require(self.batch_size >= 1, f"{key}.batch_size", "must be >= 1")

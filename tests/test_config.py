@@ -72,7 +72,7 @@ def test_every_method_builds_its_objective(name, tiny):
     ("method.distance=cosine", "method.distance"),
     ("stop_after=evaluation", "stop_after"),
     ("trainer.fp.lr_schedule=linear", "trainer.fp.lr_schedule"),
-    ("trainer.finetune.warmup_steps=1000000", "trainer.finetune.warmup_steps"),
+    ("trainer.finetune.warmup_steps=-1", "trainer.finetune.warmup_steps"),
 ])
 def test_out_of_range_values_fail_naming_the_key(override, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):

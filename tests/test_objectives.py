@@ -72,6 +72,7 @@ def test_the_cosine_schedule_warms_up_linearly_then_decays_to_zero_at_the_last_s
     assert f(10) == 1.0 and abs(f(60) - 0.5) < 1e-12 and f(110) == 0.0 and f(200) == 0.0
     assert all(f(s) >= f(s + 1) for s in range(10, 110))
     assert [lr_factor("constant", 0, 100)(s) for s in (0, 50, 99)] == [1.0, 1.0, 1.0]
+    assert lr_factor("cosine", warmup=100, total=6)(5) == 0.06     # a run shorter than its warm-up: still warming
 
 
 def test_a_constant_rate_has_no_scheduler_and_a_cosine_one_steps_every_batch():
