@@ -40,7 +40,7 @@ Weights (``weights=``):
 one row per token, where MatMulNBits is little faster than FP32 sgemm; there each quantized layer
 runs as ``com.microsoft::DynamicQuantizeMatMul`` (activations to uint8 per tensor at run time, MLAS's int8 GEMM,
 AMX tiles where the CPU has them) over :func:`per_channel_int8`, the layer's dequantized weights
-re-expressed on a symmetric int8 grid per output channel: a grid ~17x finer than 4-bit groups, but
+re-expressed on a symmetric int8 grid per output channel: typically ~17x finer than 4-bit groups, but
 not the codes' own, so each weight moves by up to half an int8 step. The decode graph (one row,
 memory-bound) keeps MatMulNBits on the codes themselves. The folder then holds both forms.
 
@@ -477,9 +477,10 @@ def trace_graphs(policy, weights: str = "float") -> tuple[dict[str, onnx.ModelPr
 @torch.no_grad()
 def per_channel_int8(base: WeightOnlyQuantLinear) -> tuple[np.ndarray, np.ndarray]:
     """The layer's own dequantized weight on a symmetric int8 grid per output channel: ``(q (K, N) int8,
-    scale (N,))`` with ``q * scale`` within ``scale / 2`` of each weight. For 4-bit codes that step is
-    ~1/17 of a 4-bit group step (15 levels per group against 254 per channel), so the grid is finer
-    than the codes it re-expresses, but it is not their grid: the weights move by up to half a step."""
+    scale (N,))`` with ``q * scale`` within ``scale / 2`` of each weight. Where a 4-bit group spans
+    most of its channel's range, that step is ~1/17 of the group's (15 levels against 254), so the
+    grid is finer than the codes it re-expresses, but it is not their grid: weights move by up to
+    half a step."""
     w = base.dequantized_weight().float()                                       # (N, K)
     scale = (w.abs().amax(1) / 127).clamp_min(torch.finfo(torch.float32).tiny)
     q = torch.round(w / scale[:, None]).clamp(-127, 127).to(torch.int8)
