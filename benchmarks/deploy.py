@@ -457,13 +457,13 @@ def vla_section(a, workdir: Path) -> list[list[Candidate]]:
                                             "MatMulNBits bits=8, A quantized to int8 per block"),
             f"INT4 g{gs} decoder + vision, accuracy_level 4": (
                 export_vla(qb, "nbits", accuracy_level=4).graphs, qb,
-                "MatMulNBits bits=4 in the decoder and the ViT + projector (quantizer.parts=both)"),
+                "MatMulNBits bits=4 in the decoder and the ViT blocks (quantizer.parts=both; projector FP32)"),
             f"INT4 g{gs}, int8 GEMM prefill": (
                 export_vla(q4, "nbits", accuracy_level=4, prefill="int8").graphs, q4,
                 "decode MatMulNBits bits=4 (acc 4); prefill DynamicQuantizeMatMul over per-channel int8 copies"),
             f"INT4 g{gs} decoder + vision, int8 GEMM prefill": (
                 export_vla(qb, "nbits", accuracy_level=4, prefill="int8").graphs, qb,
-                "decode MatMulNBits bits=4 (acc 4); ViT, projector and prefill DynamicQuantizeMatMul (int8 copies)"),
+                "decode MatMulNBits bits=4 (acc 4); ViT blocks and prefill DynamicQuantizeMatMul (int8 copies)"),
         }
         obs = vla_observations(cams, fp.vision.image_size)
         n = a.vla_deploy_n if size == "deploy" else a.vla_n
