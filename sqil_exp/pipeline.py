@@ -193,15 +193,24 @@ def _metrics(cfg: Config, stages: dict[str, Stage], cache: Cache) -> dict:
     return m
 
 
+def _num(x: float) -> str:
+    """A return as a person reads it: 872.2, or 0.467 for a success-like return in [0, 1]."""
+    return f"{x:.1f}" if abs(x) >= 10 else f"{x:.3f}"
+
+
 def results_table(metrics: dict) -> str:
-    """This run's policy beside the FP (and PTQ) policy on the same evaluation episodes."""
+    """This run's policy beside the FP (and PTQ) policy on the same evaluation episodes (with the
+    success rate where the domain has one)."""
     rows = [("FP", "evaluate_fp"), ("PTQ", "evaluate_quantize"), (metrics["method"].upper(), "evaluate")]
-    lines = [f"{'policy':<8}{'return':>10}{'std':>9}{'episodes':>10}   ({metrics['task']}, "
-             f"W{metrics['weight_bits']}A{metrics['act_bits']}, seed {metrics['seed']})"]
+    rate = "evaluate.success_rate" in metrics
+    success = f"{'success':>9}" if rate else ""
+    lines = [f"{'policy':<8}{'return':>10}{'std':>9}{success}{'episodes':>10}   "
+             f"({metrics['task']}, W{metrics['weight_bits']}A{metrics['act_bits']}, seed {metrics['seed']})"]
     for label, key in rows:
         if f"{key}.return_mean" in metrics:
-            lines.append(f"{label:<8}{metrics[key + '.return_mean']:>10.1f}{metrics[key + '.return_std']:>9.1f}"
-                         f"{metrics[key + '.episodes']:>10d}")
+            success = f"{100 * metrics[key + '.success_rate']:>8.1f}%" if rate else ""
+            lines.append(f"{label:<8}{_num(metrics[key + '.return_mean']):>10}{_num(metrics[key + '.return_std']):>9}"
+                         f"{success}{metrics[key + '.episodes']:>10d}")
     return "\n".join(lines)
 
 
@@ -229,8 +238,10 @@ def run_from_hydra(hcfg) -> float | None:
     ret = metrics.get("evaluate.return_mean")
     summary = {k: metrics[k] for k in ("task", "method", "quantizer", "weight_bits", "act_bits", "seed")}
     if ret is not None:
-        summary.update(return_mean=round(ret, 1), return_std=round(metrics["evaluate.return_std"], 1),
+        summary.update(return_mean=float(f"{ret:.4g}"), return_std=float(f"{metrics['evaluate.return_std']:.4g}"),
                        episodes=metrics["evaluate.episodes"])
+        if "evaluate.success_rate" in metrics:
+            summary["success_rate"] = float(f"{metrics['evaluate.success_rate']:.4g}")
     print(json.dumps(summary), flush=True)
     if ret is not None:
         print(results_table(metrics), flush=True)

@@ -199,3 +199,21 @@ def test_raising_a_step_budget_continues_the_shorter_run(tiny, tmp_path):
     other_seed = pipeline.run(tiny("method=qat", "seed=5", "stop_after=finetune"), tmp_path / "other")
     assert "continued_from" not in json.loads(
         ((tmp_path / "other" / "stages" / "finetune").resolve() / "_done.json").read_text())
+
+
+def test_the_summary_table_reads_success_rates_and_large_returns_alike():
+    """LIBERO returns are 0/1 per episode: the table shows 0.467 and the success rate, not a rounded 0.5;
+    a DMC return keeps one decimal and has no success column."""
+    from sqil_exp.pipeline import results_table
+
+    run = {"method": "sqil", "task": "libero_object", "weight_bits": 4, "act_bits": 32, "seed": 0}
+    libero = {**run, **{f"{k}.{m}": v for k in ("evaluate_fp", "evaluate")
+                        for m, v in (("return_mean", 14 / 30), ("return_std", 0.499), ("success_rate", 14 / 30),
+                                     ("episodes", 30))}}
+    rows = results_table(libero).splitlines()
+    assert "success" in rows[0] and rows[1].split() == ["FP", "0.467", "0.499", "46.7%", "30"]
+    assert [r.split()[0] for r in rows[1:]] == ["FP", "SQIL"]          # no PTQ row was evaluated
+
+    dmc = {**run, "evaluate.return_mean": 872.21, "evaluate.return_std": 55.55, "evaluate.episodes": 10}
+    rows = results_table(dmc).splitlines()
+    assert "success" not in rows[0] and rows[1].split() == ["SQIL", "872.2", "55.5", "10"]
