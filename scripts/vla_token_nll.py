@@ -1,0 +1,40 @@
+"""Teacher-forced cross-entropy of a VLA policy's action tokens on states of its demos, per token.
+
+    python scripts/vla_token_nll.py <policy.pt> <demo folder or file> [--states 256 --seed 0]
+
+Prints the mean cross-entropy (nats) of each of the 7 action tokens (3 position, 3 rotation, gripper)
+and their sum, the BC loss. It says which action dimensions a policy cannot predict from its inputs,
+e.g. the expert's corrections of injected DART noise.
+"""
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+
+from sqil_exp.demos import load_demos
+from sqil_exp.obs import take, to_tensor
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("policy")
+    ap.add_argument("demos")
+    ap.add_argument("--states", type=int, default=256)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    pol = torch.load(args.policy, weights_only=False).eval()
+    d = load_demos(args.demos, pol.obs_keys)
+    idx = np.sort(np.random.default_rng(args.seed).choice(len(d.actions), args.states, replace=False))
+    o, a = to_tensor(take(d.obs, idx)), torch.as_tensor(d.actions[idx])
+    with torch.no_grad():
+        logits = pol(o, a)
+        tokens = pol.action_tokenizer.encode(a)
+        ce = torch.nn.functional.cross_entropy(logits.transpose(1, 2), tokens, reduction="none").mean(0)
+    print(f"{args.states} states: per-token CE", np.round(ce.numpy(), 2), "sum", round(float(ce.sum()), 2))
+
+
+if __name__ == "__main__":
+    main()
