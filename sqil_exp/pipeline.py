@@ -238,10 +238,8 @@ def run_from_hydra(hcfg) -> float | None:
     ret = metrics.get("evaluate.return_mean")
     summary = {k: metrics[k] for k in ("task", "method", "quantizer", "weight_bits", "act_bits", "seed")}
     if ret is not None:
-        summary.update(return_mean=float(f"{ret:.4g}"), return_std=float(f"{metrics['evaluate.return_std']:.4g}"),
-                       episodes=metrics["evaluate.episodes"])
-        if "evaluate.success_rate" in metrics:
-            summary["success_rate"] = float(f"{metrics['evaluate.success_rate']:.4g}")
+        summary.update({k: float(f"{metrics[f'evaluate.{k}']:.4g}") for k in ("return_mean", "return_std", "success_rate")
+                        if f"evaluate.{k}" in metrics}, episodes=metrics["evaluate.episodes"])
     print(json.dumps(summary), flush=True)
     if ret is not None:
         print(results_table(metrics), flush=True)
