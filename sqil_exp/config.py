@@ -219,11 +219,13 @@ class VlaPolicyConfig:
     cameras: List[str] = field(default_factory=lambda: ["agentview_rgb", "eye_in_hand_rgb"])
     max_instr_len: int = 24
     proprio: List[str] = field(default_factory=list, metadata=KEYED_IF_SET)   # e.g. [ee_pos, ee_ori, gripper_states]
+    label_sigma: float = field(default=0.0, metadata=KEYED_IF_SET)   # BC target: one-hot bin (0) or HL-Gauss of this std in bins
 
     def check(self, key: str) -> None:
         from .policies.vla import SIZES   # noqa: PLC0415 (torch-free module import is cheap)
         _require(self.size in SIZES, f"{key}.size", f"got {self.size!r}; one of {', '.join(SIZES)}")
         _require(len(self.cameras) >= 1, f"{key}.cameras", "needs at least one camera key")
+        _require(self.label_sigma >= 0, f"{key}.label_sigma", f"got {self.label_sigma}; a std in bins, >= 0 (0: one-hot)")
 
 
 # ---------------------------------------------------------------- quantizer

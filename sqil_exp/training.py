@@ -194,8 +194,22 @@ def fit(module: ImitationModule, loader: DataLoader, cfg: Any, train_cfg: Any, o
         trainer.fit(module, loader, ckpt_path=str(last) if last.exists() else None)
     if earlier:
         _prepend_rows(log, earlier)
-    final = {k: float(v) for k, v in trainer.callback_metrics.items()}
+    final = _final_metrics(log, train_cfg.steps) or {k: float(v) for k, v in trainer.callback_metrics.items()}
     return {"steps": int(trainer.global_step), **{k.replace("train/", "final_"): v for k, v in final.items()}}
+
+
+def _final_metrics(log: Path, steps: int, tail: float = 0.1) -> dict[str, float]:
+    """Each logged training term averaged over the last ``tail`` of the run's steps: one batch's loss
+    (batch 16) is too noisy to stand for where training ended."""
+    import pandas as pd
+
+    if not log.exists():
+        return {}
+    rows = pd.read_csv(log)
+    if "step" not in rows:
+        return {}
+    rows = rows[rows["step"] >= (1 - tail) * steps]
+    return {k: float(rows[k].mean()) for k in rows if k.startswith("train/") and rows[k].notna().any()}
 
 
 def _prepend_rows(log: Path, earlier: str) -> None:

@@ -5,7 +5,7 @@ import torch
 from torch.distributions import Normal, kl_divergence
 
 from sqil_exp.policies.mlp import GaussianMlpPolicy
-from sqil_exp.training import ImitationModule, Objective, lr_factor
+from sqil_exp.training import ImitationModule, Objective, _final_metrics, lr_factor
 
 
 def _policy(seed):
@@ -81,3 +81,13 @@ def test_a_constant_rate_has_no_scheduler_and_a_cosine_one_steps_every_batch():
     cos = ImitationModule(_policy(0), Objective(), 1e-3, schedule=("cosine", 5, 50)).configure_optimizers()
     assert cos["lr_scheduler"]["interval"] == "step"
     assert abs(cos["optimizer"].param_groups[0]["lr"] - 1e-3 / 5) < 1e-12   # step 0 of the warm-up
+
+
+def test_a_runs_final_loss_is_the_mean_of_its_last_tenth_not_its_last_batch(tmp_path):
+    log = tmp_path / "metrics.csv"
+    rows = ["epoch,step,train/bc,train/loss"] + [f"0,{s},{20 - s / 10},{20 - s / 10}" for s in range(0, 100, 10)]
+    log.write_text("\n".join(rows + ["0,99,50.0,50.0"]) + "\n")    # a noisy last batch
+    final = _final_metrics(log, steps=100)
+    assert set(final) == {"train/bc", "train/loss"}
+    assert final["train/bc"] == (11.0 + 50.0) / 2                  # the rows at steps 90 and 99
+    assert _final_metrics(tmp_path / "missing.csv", steps=100) == {}

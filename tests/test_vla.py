@@ -151,6 +151,28 @@ def test_head_nll_and_distances():
         policy.head.distance(other, logits, "js")
 
 
+def test_hl_gauss_targets_make_a_near_miss_cheaper_than_a_far_one():
+    head = tiny_vla().head
+    actions = torch.randn(4, 7, generator=torch.Generator().manual_seed(1))
+    tokens = head.tokenizer.encode(actions)
+    smooth = type(head)(head.tokenizer, label_sigma=2.0)
+    q = smooth.soft_targets(actions)
+    assert q.shape == (4, 7, head.tokenizer.bins) and torch.allclose(q.sum(-1), torch.ones(4, 7))
+    assert (q.argmax(-1) - tokens).abs().max() <= 1          # the mass sits on the demo action's bin
+    # logits that put all mass one bin off vs 40 bins off the demo action (away from the edges)
+    mid = torch.full((1, 7), 0.0)
+    t = head.tokenizer.encode(mid)[0]
+    def peaked(offset):
+        return torch.nn.functional.one_hot(t + offset, head.tokenizer.bins)[None].float() * 20
+    assert smooth.nll(peaked(1), mid) < smooth.nll(peaked(40), mid)
+    assert torch.allclose(head.nll(peaked(1), mid), head.nll(peaked(40), mid))   # one-hot: a miss is a miss
+    sharp = type(head)(head.tokenizer, label_sigma=1e-3)      # a vanishing std is the one-hot cross-entropy
+    logits = torch.randn(4, 7, head.tokenizer.bins)
+    assert torch.allclose(sharp.nll(logits, actions), head.nll(logits, actions), atol=1e-3)
+    with pytest.raises(ValueError, match="label_sigma"):
+        type(head)(head.tokenizer, label_sigma=-1.0)
+
+
 def test_a_few_adam_steps_of_the_token_nll_reduce_the_loss_on_a_fixed_batch():
     policy = tiny_vla().train()
     obs, actions = batch(policy, b=8)

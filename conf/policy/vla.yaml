@@ -8,3 +8,4 @@ size: default
 cameras: [agentview_rgb, eye_in_hand_rgb]
 max_instr_len: 24
 proprio: [ee_pos, ee_ori, gripper_states]   # one standardised proprioception token after the vision tokens ([] for images only, as OpenVLA)
+label_sigma: 0.0     # BC target per action token: the demo action's bin (0, OpenVLA) or a Gaussian over the bins of this std in bins (HL-Gauss)

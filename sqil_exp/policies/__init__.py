@@ -20,7 +20,7 @@ def make_policy(policy_cfg: Any, obs_shape: Any, act_dim: int):
             raise ValueError(f"policy.proprio: {missing} not in the demos' observations (they have: "
                              f"{', '.join(sorted(obs_shape or {}))})")
         return make_compact_vla(policy_cfg.size, list(policy_cfg.cameras), action_dim=act_dim,
-                                max_instr_len=policy_cfg.max_instr_len,
+                                max_instr_len=policy_cfg.max_instr_len, label_sigma=policy_cfg.label_sigma,
                                 proprio={k: int(np.prod(obs_shape[k])) for k in policy_cfg.proprio})
     if policy_cfg.kind == "mlp":
         from .mlp import GaussianMlpPolicy

@@ -240,17 +240,36 @@ class ActionTokenHead(nn.Module):
     """The categorical distribution over each action token; owns the action tokenizer.
 
     ``nll``: -log pi(a|s) of the whole tokenized action under teacher forcing = the cross-entropy
-    SUMMED over the action tokens (the Gaussian heads also sum over action dimensions).
+    SUMMED over the action tokens (the Gaussian heads also sum over action dimensions). With
+    ``label_sigma`` > 0 the target of each token is not the demo action's bin but a Gaussian over the
+    bins centred on the demo action, of std ``label_sigma`` bins (HL-Gauss: Imani & White, 2018;
+    Farebrother et al., 2024, who use 0.75 bin), so a near miss costs less than a far one.
     ``distance``: per state, 'l2' = sum over bins of (p_q - p_fp)^2, MEAN over tokens;
     'kl' = KL(p_fp || p_q) SUMMED over tokens (the KL of the teacher-forced joint);
     'logits_mse' = mean over bins of (logits_q - logits_fp)^2, MEAN over tokens.
     """
 
-    def __init__(self, tokenizer: ActionTokenizer):
+    label_sigma = 0.0      # the class default: a head saved before the option existed trains one-hot
+
+    def __init__(self, tokenizer: ActionTokenizer, label_sigma: float = 0.0):
         super().__init__()
-        self.tokenizer = tokenizer
+        if label_sigma < 0:
+            raise ValueError(f"policy.label_sigma: must be >= 0 bins, got {label_sigma}")
+        self.tokenizer, self.label_sigma = tokenizer, float(label_sigma)
+
+    def soft_targets(self, actions: torch.Tensor) -> torch.Tensor:
+        """(B, A) actions -> (B, A, bins): the mass a Gaussian of std ``label_sigma`` bins, centred on each
+        normalised action, puts in each bin, renormalised over the bins."""
+        bins = self.tokenizer.bins
+        u = (self.tokenizer.normalize(actions) + 1) / 2 * bins                      # in bin units
+        edges = torch.arange(bins + 1, device=u.device, dtype=torch.float32)
+        cdf = torch.special.ndtr((edges - u.float()[..., None]) / self.label_sigma)
+        mass = cdf[..., 1:] - cdf[..., :-1]
+        return mass / mass.sum(-1, keepdim=True)
 
     def nll(self, logits: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        if self.label_sigma > 0:
+            return -(self.soft_targets(actions) * logits.float().log_softmax(-1)).sum(-1).sum(-1)
         tokens = self.tokenizer.encode(actions)
         return F.cross_entropy(logits.transpose(1, 2).float(), tokens, reduction="none").sum(-1)
 
@@ -278,7 +297,7 @@ class CompactVLA(nn.Module):
                  vit_depth: int = 4, vit_heads: int = 3, dim: int = 384, depth: int = 6, heads: int = 6,
                  mlp_ratio: float = 8 / 3, action_dim: int = 7, bins: int = 256, max_instr_len: int = 24,
                  vocab: int = 512, rope_theta: float = 10000.0, norm_eps: float = 1e-5, mlp_multiple_of: int = 128,
-                 proprio: dict[str, int] | None = None):
+                 proprio: dict[str, int] | None = None, label_sigma: float = 0.0):
         super().__init__()
         if not cameras:
             raise ValueError("policy.cameras: the VLA needs at least one camera")
@@ -292,7 +311,7 @@ class CompactVLA(nn.Module):
         self.max_instr_len, self.rope_theta = max_instr_len, rope_theta
         self.hidden = mlp_multiple_of * math.ceil(mlp_ratio * dim / mlp_multiple_of)
         self.instruction_tokenizer = InstructionTokenizer(vocab)
-        self.head = ActionTokenHead(ActionTokenizer(action_dim, bins))
+        self.head = ActionTokenHead(ActionTokenizer(action_dim, bins), label_sigma)
         self.vision = VisionEncoder(len(cameras), image_size, patch, vit_dim, vit_depth, vit_heads)
         self.projector = Projector(vit_dim, dim)
         self.proprio_projector = Projector(n_proprio, dim) if n_proprio else None
