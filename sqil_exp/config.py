@@ -328,12 +328,14 @@ class StageTrainConfig:
     augment_shift: int = field(default=0, metadata=KEYED_IF_SET)   # DrQ random shift of images, pixels (0: none)
     lr_schedule: str = field(default="constant", metadata=KEYED_IF_SET)   # constant | cosine (to 0 at `steps`)
     warmup_steps: int = field(default=0, metadata=KEYED_IF_SET)           # linear warm-up from lr / warmup_steps
+    ema_decay: float = field(default=0.0, metadata=KEYED_IF_SET)          # > 0: the stage's policy is this EMA of the weights
 
     def check(self, key: str) -> None:
         _require(self.steps >= 1, f"{key}.steps", "must be >= 1")
         _require(self.lr_schedule in ("constant", "cosine"), f"{key}.lr_schedule",
                  f"got {self.lr_schedule!r}; use constant or cosine")
         _require(self.warmup_steps >= 0, f"{key}.warmup_steps", f"got {self.warmup_steps}; must be >= 0")
+        _require(0 <= self.ema_decay < 1, f"{key}.ema_decay", f"got {self.ema_decay}; in [0, 1) (0: no weight average)")
         _require(self.augment_shift >= 0, f"{key}.augment_shift", "must be >= 0 (pixels; 0 turns it off)")
         _require(self.lr > 0, f"{key}.lr", "must be > 0")
         _require(self.batch_size >= 1, f"{key}.batch_size", "must be >= 1")

@@ -53,16 +53,26 @@ def lr_factor(schedule: str, warmup: int, total: int) -> Callable[[int], float]:
 
 class ImitationModule(L.LightningModule):
     """One module for every method: the objective (BC, distillation toward the teacher, or both) is what
-    varies. ``schedule`` = (lr_schedule, warmup_steps, total steps), see :func:`lr_factor`."""
+    varies. ``schedule`` = (lr_schedule, warmup_steps, total steps), see :func:`lr_factor`.
+
+    ``ema_decay`` > 0 keeps an exponential moving average of the student's weights (``self.ema``, in
+    every checkpoint), updated after each optimizer step with decay min(ema_decay, (1 + t) / (10 + t)) at
+    the t-th update; :meth:`trained` is then the average rather than the last iterate. The average never feeds
+    back into training: the student's trajectory is the one the same run without it takes.
+    """
 
     def __init__(self, student: nn.Module, objective: Objective, lr: float, weight_decay: float = 0.0,
-                 teacher: nn.Module | None = None, schedule: tuple[str, int, int] = ("constant", 0, 0)):
+                 teacher: nn.Module | None = None, schedule: tuple[str, int, int] = ("constant", 0, 0),
+                 ema_decay: float = 0.0):
         super().__init__()
         if objective.distill_weight > 0 and teacher is None:
             raise ValueError("a distillation objective needs the FP teacher")
         self.student, self.objective, self.lr, self.weight_decay = student, objective, lr, weight_decay
-        self.schedule = schedule
+        self.schedule, self.ema_decay = schedule, float(ema_decay)
         self.teacher = teacher.eval().requires_grad_(False) if teacher is not None else None
+        self.ema = copy.deepcopy(student).eval().requires_grad_(False) if self.ema_decay > 0 else None
+        if self.ema is not None:
+            self.register_buffer("ema_updates", torch.zeros((), dtype=torch.long))
 
     def loss(self, obs: torch.Tensor, action: torch.Tensor, weight: torch.Tensor) -> dict[str, torch.Tensor]:
         out = forward(self.student, obs, action)
@@ -88,6 +98,26 @@ class ImitationModule(L.LightningModule):
         self.log_dict({f"train/{k}": v.detach() for k, v in terms.items()}, prog_bar=True)
         return terms["loss"]
 
+    def optimizer_step(self, *args, **kwargs) -> None:
+        super().optimizer_step(*args, **kwargs)
+        if self.ema is not None:      # here, not in on_train_batch_end: a checkpoint of this step must hold it
+            self._update_ema()
+
+    @torch.no_grad()
+    def _update_ema(self) -> None:
+        t = int(self.ema_updates)
+        keep = min(self.ema_decay, (1 + t) / (10 + t))
+        for avg, now in zip(self.ema.parameters(), self.student.parameters()):
+            if now.requires_grad:
+                avg.lerp_(now, 1.0 - keep)
+        for avg, now in zip(self.ema.buffers(), self.student.buffers()):
+            avg.copy_(now)
+        self.ema_updates += 1
+
+    def trained(self) -> nn.Module:
+        """The policy this training produced: the weight average if one is kept, else the student."""
+        return self.student if self.ema is None else self.ema
+
     def configure_optimizers(self):
         params = [p for p in self.student.parameters() if p.requires_grad]
         opt = torch.optim.Adam(params, lr=self.lr, weight_decay=self.weight_decay)
@@ -98,8 +128,9 @@ class ImitationModule(L.LightningModule):
 
     def train(self, mode: bool = True):
         super().train(mode)
-        if self.teacher is not None:
-            self.teacher.eval()
+        for frozen in (self.teacher, self.ema):
+            if frozen is not None:
+                frozen.eval()
         return self
 
 
@@ -239,10 +270,10 @@ def train_fp(cfg: Any, demo_file: Path, out: Path) -> dict:
         rows = np.unique(np.asarray(d.obs["instruction"]), axis=0)
         policy.set_tokenizers(d.actions, [decode_instruction(r) for r in rows], d.obs)
     module = ImitationModule(policy, Objective(bc_weight=1.0), cfg.trainer.fp.lr, cfg.trainer.fp.weight_decay,
-                             schedule=schedule(cfg.trainer.fp))
+                             schedule=schedule(cfg.trainer.fp), ema_decay=cfg.trainer.fp.ema_decay)
     meta = fit(module, _loader(d.obs, d.actions, np.ones(len(d), np.float32), cfg.trainer.fp, cfg.seed, out),
                cfg, cfg.trainer.fp, out, "fp")
-    policy.eval()
+    policy = module.trained().eval()
     torch.save(policy, out / "policy.pt")
     return {**meta, **action_errors(policy, d)}
 
@@ -310,10 +341,10 @@ def train_quantized(cfg: Any, demo_file: Path, fp_dir: Path, ptq_dir: Path, sis_
     module = ImitationModule(student, Objective(m.bc_weight, m.distill_weight, m.distance),
                              cfg.trainer.finetune.lr, cfg.trainer.finetune.weight_decay,
                              teacher=teacher if m.distill_weight > 0 else None,
-                             schedule=schedule(cfg.trainer.finetune))
+                             schedule=schedule(cfg.trainer.finetune), ema_decay=cfg.trainer.finetune.ema_decay)
     meta = fit(module, _loader(d.obs, d.actions, weights, cfg.trainer.finetune, cfg.seed, out),
                cfg, cfg.trainer.finetune, out, "finetune")
-    student.eval()
+    student = module.trained().eval()
     torch.save(student, out / "policy.pt")
     extra = {"weight_mean": float(weights.mean()), "weight_max": float(weights.max())}
     if sis is not None and m.weighting == "sis":

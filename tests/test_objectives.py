@@ -91,3 +91,36 @@ def test_a_runs_final_loss_is_the_mean_of_its_last_tenth_not_its_last_batch(tmp_
     assert set(final) == {"train/bc", "train/loss"}
     assert final["train/bc"] == (11.0 + 50.0) / 2                  # the rows at steps 90 and 99
     assert _final_metrics(tmp_path / "missing.csv", steps=100) == {}
+
+
+def _train(module, steps=20):
+    """``steps`` Adam steps on a fixed random regression set; returns the student's weights after each step."""
+    import lightning as L
+
+    seen = []
+
+    class Record(L.Callback):
+        def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+            seen.append(torch.nn.utils.parameters_to_vector(pl_module.student.parameters()).detach().clone())
+
+    g = torch.Generator().manual_seed(0)
+    data = [(torch.randn(8, 4, generator=g), torch.randn(8, 2, generator=g), torch.ones(8)) for _ in range(steps)]
+    torch.manual_seed(0)
+    loader = torch.utils.data.DataLoader(data, batch_size=None)
+    L.Trainer(max_steps=steps, callbacks=[Record()], logger=False, enable_checkpointing=False,
+              enable_progress_bar=False, enable_model_summary=False).fit(module, loader)
+    return seen
+
+
+def test_a_weight_average_is_the_ema_of_the_students_steps_and_leaves_them_unchanged():
+    plain = ImitationModule(_policy(0), Objective(), 1e-2)
+    averaged = ImitationModule(_policy(0), Objective(), 1e-2, ema_decay=0.9)
+    steps, steps_with_ema = _train(plain), _train(averaged)
+    assert all(torch.equal(a, b) for a, b in zip(steps, steps_with_ema))     # training itself is untouched
+    expected = torch.nn.utils.parameters_to_vector(_policy(0).parameters())
+    for t, w in enumerate(steps):
+        keep = min(0.9, (1 + t) / (10 + t))
+        expected = keep * expected + (1 - keep) * w
+    got = torch.nn.utils.parameters_to_vector(averaged.trained().parameters())
+    assert torch.allclose(got, expected, atol=1e-6) and not torch.allclose(got, steps[-1])
+    assert plain.trained() is plain.student

@@ -76,6 +76,35 @@ def test_an_interrupted_finetune_resumes_from_its_checkpoint(tiny, tmp_path, mon
     assert steps == sorted(set(steps)) and steps[0] < 40 <= steps[-1]    # the rows before the crash are kept
 
 
+def test_a_resumed_run_carries_its_weight_average(tiny, tmp_path, monkeypatch):
+    """trainer.finetune.ema_decay: the average lives in the checkpoint, so a run interrupted at step 45 and
+    resumed ends with the policy of the same run in one go."""
+    pipeline.run(tiny("method=qat", "seed=6", "stop_after=quantize"), tmp_path / "run")
+    cfg = tiny("method=qat", "seed=6", "stop_after=finetune", "trainer.finetune.ema_decay=0.9")
+    original = ImitationModule.training_step
+
+    def crash_at_step_45(self, batch, idx):
+        if self.global_step == 45:
+            raise RuntimeError("simulated crash")
+        return original(self, batch, idx)
+
+    monkeypatch.setattr(ImitationModule, "training_step", crash_at_step_45)
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        pipeline.run(cfg, tmp_path / "run")
+    monkeypatch.setattr(ImitationModule, "training_step", original)
+    resumed = pipeline.run(cfg, tmp_path / "run")
+    fresh = tmp_path / "fresh_cache"
+    for s in ("expert", "demos", "fp", "quantize"):
+        shutil.copytree(Path(cfg.cache_dir) / s, fresh / s)
+    once_cfg = tiny("method=qat", "seed=6", "stop_after=finetune", "trainer.finetune.ema_decay=0.9")
+    once_cfg.cache_dir = str(fresh)
+    once = pipeline.run(once_cfg, tmp_path / "once")
+    assert resumed["computed"] == once["computed"] == ["finetune"]
+    assert resumed["finetune.action_mse"] == once["finetune.action_mse"]
+    last_iterate = pipeline.run(tiny("method=qat", "seed=6", "stop_after=finetune"), tmp_path / "plain")
+    assert last_iterate["finetune.action_mse"] != once["finetune.action_mse"]
+
+
 def test_an_interrupted_evaluation_resumes_at_the_next_episode(tiny, tmp_path):
     cfg = tiny("method=fp", "seed=4")
     pipeline.run(cfg, tmp_path / "run")
