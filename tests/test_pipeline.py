@@ -19,6 +19,15 @@ from .conftest import TINY
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _crash_at(step: int, training_step):
+    """``training_step`` that raises at global step ``step``: a run killed mid-training."""
+    def crashing(self, batch, idx):
+        if self.global_step == step:
+            raise RuntimeError("simulated crash")
+        return training_step(self, batch, idx)
+    return crashing
+
+
 def test_tiny_pipeline_runs_every_stage_and_reports_paired_returns(tiny, tmp_path):
     m = pipeline.run(tiny("method=sqil", "seed=1"), tmp_path / "run")
     assert m["computed"][-7:] == ["fp", "saliency", "quantize", "finetune", "evaluate", "evaluate", "evaluate"]
@@ -54,13 +63,7 @@ def test_an_interrupted_finetune_resumes_from_its_checkpoint(tiny, tmp_path, mon
     pipeline.run(tiny("method=qat", "seed=3", "stop_after=quantize"), tmp_path / "run")
     cfg = tiny("method=qat", "seed=3", "stop_after=finetune")
     original = ImitationModule.training_step
-
-    def crash_at_step_45(self, batch, idx):
-        if self.global_step == 45:
-            raise RuntimeError("simulated crash")
-        return original(self, batch, idx)
-
-    monkeypatch.setattr(ImitationModule, "training_step", crash_at_step_45)
+    monkeypatch.setattr(ImitationModule, "training_step", _crash_at(45, original))
     with pytest.raises(RuntimeError, match="simulated crash"):
         pipeline.run(cfg, tmp_path / "run")
     ft = next(d for d in (Path(cfg.cache_dir) / "finetune").iterdir()
@@ -82,13 +85,7 @@ def test_a_resumed_run_carries_its_weight_average(tiny, tmp_path, monkeypatch):
     pipeline.run(tiny("method=qat", "seed=6", "stop_after=quantize"), tmp_path / "run")
     cfg = tiny("method=qat", "seed=6", "stop_after=finetune", "trainer.finetune.ema_decay=0.9")
     original = ImitationModule.training_step
-
-    def crash_at_step_45(self, batch, idx):
-        if self.global_step == 45:
-            raise RuntimeError("simulated crash")
-        return original(self, batch, idx)
-
-    monkeypatch.setattr(ImitationModule, "training_step", crash_at_step_45)
+    monkeypatch.setattr(ImitationModule, "training_step", _crash_at(45, original))
     with pytest.raises(RuntimeError, match="simulated crash"):
         pipeline.run(cfg, tmp_path / "run")
     monkeypatch.setattr(ImitationModule, "training_step", original)
