@@ -308,9 +308,13 @@ class SaliencyConfig:
     grid: int = 8                   # N: N x N patches for image observations
     batch_states: int = 256
     seed: int = 0
+    # what moves: the policy's action (act) or, for a token policy, each token's expected action (mean_action)
+    score: str = field(default="action", metadata=KEYED_IF_SET)
 
     def check(self, key: str) -> None:
         _require(self.every_k >= 1, f"{key}.every_k", f"got {self.every_k}; k must be >= 1")
+        _require(self.score in ("action", "mean_action"), f"{key}.score",
+                 f"got {self.score!r}; action | mean_action (token policies)")
         _require(self.grid >= 1, f"{key}.grid", f"got {self.grid}; N must be >= 1")
         _require(self.samples >= 1, f"{key}.samples", "must be >= 1")
         _require(self.noise_scale > 0, f"{key}.noise_scale", "must be > 0")
@@ -461,6 +465,10 @@ def to_typed(cfg: DictConfig) -> Config:
                               f"(add e.g. '- {f.name}_schema' is missing in its defaults list)")
     if obj.stop_after is not None:
         _require(obj.stop_after in STAGES, "stop_after", f"got {obj.stop_after!r}; one of {', '.join(STAGES)}")
+    if obj.saliency.score == "mean_action":
+        _require(getattr(obj.policy, "kind", None) == "vla", "saliency.score",
+                 f"mean_action needs a token policy (policy=vla), not {getattr(obj.policy, 'kind', '?')}; "
+                 "use saliency.score=action")
     if isinstance(obj.env, LiberoEnvConfig):   # episode i starts from the suite's fixed initial state i
         _require(obj.eval.episodes <= obj.env.init_states, "eval.episodes",
                  f"got {obj.eval.episodes}; a LIBERO task has {obj.env.init_states} fixed initial states")

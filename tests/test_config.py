@@ -73,6 +73,9 @@ def test_every_method_builds_its_objective(name, tiny):
     ("stop_after=evaluation", "stop_after"),
     ("trainer.fp.lr_schedule=linear", "trainer.fp.lr_schedule"),
     ("trainer.finetune.warmup_steps=-1", "trainer.finetune.warmup_steps"),
+    ("trainer.fp.ema_decay=1.0", "trainer.fp.ema_decay"),
+    ("saliency.score=logits", "saliency.score"),
+    ("saliency.score=mean_action", "saliency.score"),       # the default MLP policy has no action tokens
 ])
 def test_out_of_range_values_fail_naming_the_key(override, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):

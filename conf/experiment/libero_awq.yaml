@@ -20,6 +20,7 @@ demos:
 saliency:
   every_k: 16           # CPU-sized: every 16th frame is scored (the paper: k = 4)
   batch_states: 4       # x 64 perturbed copies per forward pass
+  score: mean_action    # each action token's expected value: the greedy decode scores most states exactly 0
 
 hydra:
   mode: MULTIRUN

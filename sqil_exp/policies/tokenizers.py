@@ -53,10 +53,13 @@ class ActionTokenizer(nn.Module):
         """The normalised value each token decodes to, (bins,)."""
         return -1 + (torch.arange(self.bins, device=self.q_low.device, dtype=self.q_low.dtype) + 0.5) * 2 / self.bins
 
+    def unnormalize(self, u: torch.Tensor) -> torch.Tensor:
+        """Normalised values in [-1, 1] -> actions (the inverse of :meth:`normalize` inside the quantiles)."""
+        return (u + 1) / 2 * self._span() + self.q_low
+
     def decode(self, tokens: torch.Tensor) -> torch.Tensor:
         """(B, A) long -> (B, A) float: the bin centre, mapped back through the quantiles."""
-        c = self.bin_centers()[tokens.long().clamp(0, self.bins - 1)]
-        return (c + 1) / 2 * self._span() + self.q_low
+        return self.unnormalize(self.bin_centers()[tokens.long().clamp(0, self.bins - 1)])
 
 
 PAD, UNK, BOS = "<pad>", "<unk>", "<bos>"

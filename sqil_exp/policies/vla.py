@@ -491,6 +491,14 @@ class CompactVLA(nn.Module):
         return torch.stack(tokens, 1)
 
     @torch.no_grad()
+    def expected_action(self, obs: dict, actions: torch.Tensor) -> torch.Tensor:
+        """(B, action_dim): each token's expected value under its distribution, teacher-forced on the tokens
+        of ``actions`` before it, mapped back to an action. Continuous in the input, where :meth:`act`'s
+        greedy decode is piecewise constant."""
+        probs = self(obs, actions).float().softmax(-1)
+        return self.action_tokenizer.unnormalize(probs @ self.action_tokenizer.bin_centers())
+
+    @torch.no_grad()
     def act(self, obs: dict, use_cache: bool = True) -> torch.Tensor:
         """(B, action_dim) continuous actions: greedy tokens decoded to their bin centres."""
         return self.action_tokenizer.decode(self.act_tokens(obs, use_cache))
