@@ -44,10 +44,13 @@ class ActionTokenizer(nn.Module):
         a = actions.to(self.q_low.dtype)
         return (2 * (a - self.q_low) / self._span() - 1).clamp(-1, 1)
 
+    def bin_position(self, actions: torch.Tensor) -> torch.Tensor:
+        """(B, A) float -> (B, A) float in [0, bins]: where each action falls, in units of bins."""
+        return (self.normalize(actions) + 1) / 2 * self.bins
+
     def encode(self, actions: torch.Tensor) -> torch.Tensor:
         """(B, A) float -> (B, A) long bin indices."""
-        u = (self.normalize(actions) + 1) / 2 * self.bins
-        return u.floor().long().clamp(0, self.bins - 1)
+        return self.bin_position(actions).floor().long().clamp(0, self.bins - 1)
 
     def bin_centers(self) -> torch.Tensor:
         """The normalised value each token decodes to, (bins,)."""

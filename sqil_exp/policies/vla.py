@@ -261,7 +261,7 @@ class ActionTokenHead(nn.Module):
         """(B, A) actions -> (B, A, bins): the mass a Gaussian of std ``label_sigma`` bins, centred on each
         normalised action, puts in each bin, renormalised over the bins."""
         bins = self.tokenizer.bins
-        u = (self.tokenizer.normalize(actions) + 1) / 2 * bins                      # in bin units
+        u = self.tokenizer.bin_position(actions)
         edges = torch.arange(bins + 1, device=u.device, dtype=torch.float32)
         cdf = torch.special.ndtr((edges - u.float()[..., None]) / self.label_sigma)
         mass = cdf[..., 1:] - cdf[..., :-1]
