@@ -6,7 +6,8 @@ defaults:
   - cpu
   - _self_
 fp:
-  steps: 2500
+  steps: 5000           # 2500 left the BC loss falling steeply, and the 800-step fine-tune then halved the
+                        # action error, so the QAT / SQIL rows measured FP's budget more than quantization
   lr: 5.0e-4
   batch_size: 16
 finetune:
