@@ -190,9 +190,19 @@ def render(spec: dict, runs: pd.DataFrame, failed: list[Path], command: str) -> 
     return agg[cols_out], "\n".join(lines) + "\n"
 
 
+def _stage_seconds(folder: Path) -> float:
+    """A finished stage's wall time, with the shorter-budget runs it continued from (their steps are part of
+    it; see cache.py). A stage resumed after a kill counts its last session only."""
+    from .cache import DONE
+
+    meta = json.loads((folder / DONE).read_text())
+    shorter = folder.parent / meta.get("continued_from", "")
+    return meta.get("seconds", float("nan")) + (_stage_seconds(shorter) if meta.get("continued_from")
+                                                and (shorter / DONE).exists() else 0.0)
+
+
 def stage_times(runs: pd.DataFrame) -> str:
-    """Wall time of every stage the table's runs used, each cached stage once (whichever run computed it;
-    a stage resumed from a checkpoint counts its last session only)."""
+    """Wall time of every stage the table's runs used, each cached stage once (whichever run computed it)."""
     from .cache import DONE
 
     seen, rows = set(), []
@@ -205,7 +215,7 @@ def stage_times(runs: pd.DataFrame) -> str:
             seen.add(st["path"])
             label = {"evaluate": f"evaluate {r.method}", "evaluate_fp": "evaluate fp",
                      "evaluate_quantize": "evaluate ptq", "finetune": f"finetune {r.method}"}.get(name, name)
-            rows.append((label, json.loads(meta.read_text()).get("seconds", float("nan")) / 60))
+            rows.append((label, _stage_seconds(Path(st["path"])) / 60))
     if not rows:
         return ""
     t = pd.DataFrame(rows, columns=["stage", "minutes"]).round(1)

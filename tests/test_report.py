@@ -70,10 +70,14 @@ def _libero_run(root: Path, suite: str, method: str, per_task: list[int], episod
     m.update({f"evaluate.{i}.success_rate": s / episodes for i, s in enumerate(per_task)})
     (d / "metrics.json").write_text(json.dumps(m))
     stages = {}   # the cached stages the run used: the FP policy is shared, each evaluation its own
-    for name, folder, seconds in [("fp", "fp/k1", 1200.0), ("evaluate", f"evaluate/{method}", 300.0)]:
+    for name, folder, meta in [("fp", "fp/k1", {"seconds": 600.0, "continued_from": "k0"}),
+                               ("evaluate", f"evaluate/{method}", {"seconds": 300.0})]:
         (root / "cache" / folder).mkdir(parents=True, exist_ok=True)
-        (root / "cache" / folder / "_done.json").write_text(json.dumps({"seconds": seconds}))
+        (root / "cache" / folder / "_done.json").write_text(json.dumps(meta))
         stages[name] = {"key": folder, "path": str(root / "cache" / folder)}
+    # the FP policy continued a shorter budget's run (k0, 600 s), which no run of the table names
+    (root / "cache" / "fp" / "k0").mkdir(parents=True, exist_ok=True)
+    (root / "cache" / "fp" / "k0" / "_done.json").write_text(json.dumps({"seconds": 600.0}))
     (d / "stages.json").write_text(json.dumps(stages))
 
 
@@ -92,7 +96,9 @@ def test_a_libero_table_has_methods_as_rows_suites_as_columns_and_each_tasks_rat
     assert "Scale: demo episodes 30," in text                           # the demos stored, over all tasks
     assert "| ptq      |  40 |  20 |   0 |" in text                      # each task's success rate (%)
     assert "Not run yet (rerun the sweep command to resume them): qat/seed 0, sqil/seed 0." in text
-    # the shared FP policy's 20 minutes count once, beside each method's own 5-minute evaluation
+    # the shared FP policy's 20 minutes (10 of its own, 10 of the shorter run it continued) count once,
+    # beside each method's own 5-minute evaluation
+    assert "| fp           |        20 |" in text
     assert "30 minutes in all" in text and "| evaluate ptq |         5 |" in text
 
 
