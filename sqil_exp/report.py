@@ -182,6 +182,13 @@ def render(spec: dict, runs: pd.DataFrame, failed: list[Path], command: str) -> 
     lines += [wide.to_markdown(), "", _counts(agg)]
     if table.get("per_condition"):
         lines += ["", per_condition(runs, metric, scale, order, table.get("condition_label", "condition"))]
+    if table.get("paired"):
+        known = set(str(spec.get("params", {}).get("method", "")).split(",")) | set(runs["method"])
+        bad = [p for p in table["paired"] if not (isinstance(p, list) and len(p) == 2 and set(p) <= known)]
+        if bad:
+            raise SystemExit(f"{spec.get('_file', spec['name'])}: table.paired entries {bad} are not pairs of "
+                             f"the sweep's methods {sorted(known - {''})} (write e.g. [sqil, fp])")
+        lines += ["", paired(runs, table["paired"])]
     if table.get("stage_times"):
         lines += ["", stage_times(runs)]
     lines += _footer(spec, failed, runs)
@@ -221,6 +228,53 @@ def stage_times(runs: pd.DataFrame) -> str:
     t = pd.DataFrame(rows, columns=["stage", "minutes"]).round(1)
     return (f"Wall time of each stage on this machine (computed once, then cached; {t['minutes'].sum():.0f} "
             "minutes in all):\n\n" + t.to_markdown(index=False))
+
+
+def _episode_outcomes(run_dir: str) -> dict[tuple, bool]:
+    """A run's own evaluation, episode by episode: (condition, eval seed, episode) -> success."""
+    f = Path(run_dir) / "stages.json"
+    st = json.loads(f.read_text()).get("evaluate") if f.exists() else None
+    log = Path(st["path"]) / "episodes.jsonl" if st else None
+    if log is None or not log.exists():
+        return {}
+    rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+    return {(r["condition"], r["eval_seed"], r["episode"]): r["success"] > 0 for r in rows}
+
+
+def sign_test(a: int, b: int) -> float:
+    """Two-sided exact sign test (McNemar's exact test) on ``a`` against ``b`` discordant pairs."""
+    from math import comb
+
+    n = a + b
+    return 1.0 if n == 0 else min(1.0, 2 * sum(comb(n, i) for i in range(min(a, b) + 1)) / 2 ** n)
+
+
+def paired(runs: pd.DataFrame, pairs: list[list[str]]) -> str:
+    """Each pair of methods on the same episodes (same task, training seed and initial state): the episodes
+    both solve, either alone, and the exact sign test on the ones they disagree on. At tens of episodes this
+    says more than two success rates side by side, whose standard errors overlap."""
+    rows = []
+    for a, b in pairs:
+        both = only_a = only_b = neither = 0
+        for (task, seed), g in runs.groupby(["task", "seed"]):
+            ra, rb = g[g["method"] == a], g[g["method"] == b]
+            if ra.empty or rb.empty:
+                continue
+            ea, eb = _episode_outcomes(ra["run_dir"].iloc[0]), _episode_outcomes(rb["run_dir"].iloc[0])
+            for k in ea.keys() & eb.keys():
+                both += ea[k] and eb[k]
+                only_a += ea[k] and not eb[k]
+                only_b += eb[k] and not ea[k]
+                neither += not (ea[k] or eb[k])
+        n = both + only_a + only_b + neither
+        if n:
+            rows.append({"pair": f"{a} vs {b}", "episodes": n, "both": both, "first only": only_a,
+                         "second only": only_b, "neither": neither, "sign-test p": round(sign_test(only_a, only_b), 3)})
+    if not rows:
+        return ""
+    return ("The same episodes, paired (solved by both, by the first method only, by the second only; the "
+            "two-sided exact sign test on the episodes solved by one only):\n\n"
+            + pd.DataFrame(rows).to_markdown(index=False))
 
 
 def per_condition(runs: pd.DataFrame, metric: str, scale: float, order: list | None, label: str) -> str:

@@ -18,6 +18,7 @@ table:
   rate: true                    # one seed: the binomial standard error of its episodes
   per_condition: true           # and each task's success rate
   condition_label: task (task index in the suite)
+  paired: [[ptq, fp], [qat, fp], [sqil, fp], [sqil, qat]]   # the same episodes, method against method
   stage_times: true             # the wall time of every stage
   order: [fp, ptq, qat, sqil]
   paper:                        # the paper's Table "libero_comparison" (OpenVLA, INT4 AWQ)

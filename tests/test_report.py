@@ -7,7 +7,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from sqil_exp.report import load_spec, write_report
+from sqil_exp.report import load_spec, sign_test, write_report
 from sqil_exp.sweep import commands
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -75,6 +75,10 @@ def _libero_run(root: Path, suite: str, method: str, per_task: list[int], episod
         (root / "cache" / folder).mkdir(parents=True, exist_ok=True)
         (root / "cache" / folder / "_done.json").write_text(json.dumps(meta))
         stages[name] = {"key": folder, "path": str(root / "cache" / folder)}
+    # its episodes: on task i, the first per_task[i] of them succeed
+    (root / "cache" / "evaluate" / method / "episodes.jsonl").write_text("".join(
+        json.dumps({"condition": str(i), "eval_seed": 0, "episode": j, "success": float(j < s)}) + "\n"
+        for i, s in enumerate(per_task) for j in range(episodes)))
     # the FP policy continued a shorter budget's run (k0, 600 s), which no run of the table names
     (root / "cache" / "fp" / "k0").mkdir(parents=True, exist_ok=True)
     (root / "cache" / "fp" / "k0" / "_done.json").write_text(json.dumps({"seconds": 600.0}))
@@ -100,6 +104,24 @@ def test_a_libero_table_has_methods_as_rows_suites_as_columns_and_each_tasks_rat
     # beside each method's own 5-minute evaluation
     assert "| fp           |        20 |" in text
     assert "30 minutes in all" in text and "| evaluate ptq |         5 |" in text
+    # paired by episode: FP solves 9 of the 15 that PTQ misses and PTQ none that FP misses; the sign test
+    # on 0 against 9 is 2 / 2^9. The pairs with QAT or SQIL have no runs yet and are left out.
+    assert "| ptq vs fp |         15 |      3 |            0 |             9 |         3 |         0.004 |" in text
+    assert "qat vs fp" not in text
+
+
+def test_the_sign_test_is_exact_and_two_sided():
+    assert sign_test(0, 0) == 1.0 and sign_test(3, 3) == 1.0
+    assert sign_test(0, 5) == sign_test(5, 0) == pytest.approx(2 / 32)
+    assert sign_test(8, 5) == pytest.approx(0.581, abs=1e-3)        # 2 * P(X <= 5), X ~ Bin(13, 1/2)
+
+
+def test_a_paired_entry_that_is_not_two_of_the_sweeps_methods_is_named(tmp_path):
+    _libero_run(tmp_path / "runs", "libero_object", "fp", [1, 1])
+    spec = load_spec(ROOT / "sweeps" / "libero_awq.yaml")
+    spec["table"]["paired"] = [["qat", "fp"], ["sqil", "awq"]]
+    with pytest.raises(SystemExit, match=r"table.paired entries \[\['sqil', 'awq'\]\]"):
+        write_report(spec, tmp_path / "runs", tmp_path / "reports", command="x")
 
 
 @pytest.mark.parametrize("experiment", ["libero_awq", "libero_quarot"])
