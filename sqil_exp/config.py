@@ -215,7 +215,7 @@ class CilrsPolicyConfig:
 @dataclass
 class VlaPolicyConfig:
     kind: str = "vla"
-    size: str = "default"         # tiny | small (= default) | base | base_p16 | deploy (policies/vla.py SIZES)
+    size: str = "default"         # tiny | small (= default) | small_p16 | base | base_p16 | deploy (policies/vla.py SIZES)
     cameras: List[str] = field(default_factory=lambda: ["agentview_rgb", "eye_in_hand_rgb"])
     max_instr_len: int = 24
     proprio: List[str] = field(default_factory=list, metadata=KEYED_IF_SET)   # e.g. [ee_pos, ee_ori, gripper_states]

@@ -39,6 +39,8 @@ SIZES: dict[str, dict[str, Any]] = {
                  mlp_ratio=2.0, max_instr_len=8, vocab=64),
     "small": dict(image_size=128, patch=32, vit_dim=128, vit_depth=4, vit_heads=4, dim=256, depth=6, heads=4,
                   mlp_ratio=8 / 3, max_instr_len=24, vocab=512),
+    "small_p16": dict(image_size=128, patch=16, vit_dim=128, vit_depth=4, vit_heads=4, dim=256, depth=6, heads=4,
+                      mlp_ratio=8 / 3, max_instr_len=24, vocab=512),
     "base": dict(image_size=128, patch=32, vit_dim=256, vit_depth=4, vit_heads=4, dim=384, depth=6, heads=6,
                  mlp_ratio=8 / 3, max_instr_len=24, vocab=512),
     "base_p16": dict(image_size=128, patch=16, vit_dim=256, vit_depth=4, vit_heads=4, dim=384, depth=6, heads=6,
