@@ -203,9 +203,10 @@ def _stage_seconds(folder: Path) -> float:
     from .cache import DONE
 
     meta = json.loads((folder / DONE).read_text())
-    shorter = folder.parent / meta.get("continued_from", "")
-    return meta.get("seconds", float("nan")) + (_stage_seconds(shorter) if meta.get("continued_from")
-                                                and (shorter / DONE).exists() else 0.0)
+    seconds, shorter = meta.get("seconds", float("nan")), meta.get("continued_from")
+    if shorter and (folder.parent / shorter / DONE).exists():
+        seconds += _stage_seconds(folder.parent / shorter)
+    return seconds
 
 
 def stage_times(runs: pd.DataFrame) -> str:
