@@ -254,6 +254,7 @@ def paired(runs: pd.DataFrame, pairs: list[list[str]]) -> str:
     """Each pair of methods on the same episodes (same task, training seed and initial state): the episodes
     both solve, either alone, and the exact sign test on the ones they disagree on. At tens of episodes this
     says more than two success rates side by side, whose standard errors overlap."""
+    outcomes = {d: _episode_outcomes(d) for d in runs["run_dir"]}     # each run's episodes, read once
     rows = []
     for a, b in pairs:
         both = only_a = only_b = neither = 0
@@ -261,7 +262,7 @@ def paired(runs: pd.DataFrame, pairs: list[list[str]]) -> str:
             ra, rb = g[g["method"] == a], g[g["method"] == b]
             if ra.empty or rb.empty:
                 continue
-            ea, eb = _episode_outcomes(ra["run_dir"].iloc[0]), _episode_outcomes(rb["run_dir"].iloc[0])
+            ea, eb = outcomes[ra["run_dir"].iloc[0]], outcomes[rb["run_dir"].iloc[0]]
             for k in ea.keys() & eb.keys():
                 both += ea[k] and eb[k]
                 only_a += ea[k] and not eb[k]
