@@ -104,10 +104,32 @@ def _pending(spec: dict, runs: pd.DataFrame) -> list[str]:
     return ["", "Not run yet (rerun the sweep command to resume them): " + ", ".join(missing) + "."] if missing else []
 
 
+def _fp_key(run_dir: str) -> str | None:
+    """The cache key of the FP policy a run used (None for a run folder from before stages.json)."""
+    f = Path(run_dir) / "stages.json"
+    return json.loads(f.read_text()).get("fp", {}).get("key") if f.exists() else None
+
+
+def _mixed_fp(runs: pd.DataFrame) -> list[str]:
+    """The (task, seed) cells whose methods' runs used different FP policies: a sweep re-run part-way with a
+    changed config leaves some methods' folders from the old run, and a table over them compares two configs."""
+    keys = runs.assign(_fp=[_fp_key(d) for d in runs["run_dir"]])
+    lines = []
+    for (task, seed), g in keys[keys["_fp"].notna()].groupby(["task", "seed"]):
+        if g["_fp"].nunique() > 1:
+            uses = "; ".join(f"{', '.join(sorted(m['method']))}: FP key {k}" for k, m in g.groupby("_fp"))
+            lines.append(f"- {task}, seed {seed}: {uses}")
+    if not lines:
+        return []
+    return ["", "**Warning: these runs do not share one FP policy** (a sweep re-run part-way after a config "
+                "change; rerun the sweep command so every method uses the current one, and the paired rows "
+                "leave these cells out):"] + lines
+
+
 def _footer(spec: dict, failed: list[Path], runs: pd.DataFrame | None = None) -> list[str]:
     lines = ["", spec["notes"].strip()] if spec.get("notes") else []
     if runs is not None:
-        lines += _pending(spec, runs)
+        lines += _pending(spec, runs) + _mixed_fp(runs)
     if failed:
         lines += ["", "Failed runs (traceback in each folder's error.txt):"] + [f"- `{p}`" for p in failed]
     return lines
@@ -260,8 +282,8 @@ def paired(runs: pd.DataFrame, pairs: list[list[str]]) -> str:
         both = only_a = only_b = neither = 0
         for (task, seed), g in runs.groupby(["task", "seed"]):
             ra, rb = g[g["method"] == a], g[g["method"] == b]
-            if ra.empty or rb.empty:
-                continue
+            if ra.empty or rb.empty or _fp_key(ra["run_dir"].iloc[0]) != _fp_key(rb["run_dir"].iloc[0]):
+                continue                    # not run, or fine-tuned from different FP policies (_mixed_fp)
             ea, eb = outcomes[ra["run_dir"].iloc[0]], outcomes[rb["run_dir"].iloc[0]]
             for k in ea.keys() & eb.keys():
                 both += ea[k] and eb[k]

@@ -56,8 +56,10 @@ def test_sweep_prepares_shared_stages_then_runs_the_table():
     assert "trainer=paper" in paper[2] and "eval=paper" in paper[2]
 
 
-def _libero_run(root: Path, suite: str, method: str, per_task: list[int], episodes: int = 5) -> None:
-    """A finished LIBERO run: ``per_task[i]`` successes out of ``episodes`` on task i."""
+def _libero_run(root: Path, suite: str, method: str, per_task: list[int], episodes: int = 5,
+                fp: str = "k1") -> None:
+    """A finished LIBERO run: ``per_task[i]`` successes out of ``episodes`` on task i, fine-tuned (or
+    quantized) from the FP policy cached under key ``fp``."""
     d = root / suite / f"method={method}"
     d.mkdir(parents=True)
     q = method != "fp"
@@ -70,7 +72,7 @@ def _libero_run(root: Path, suite: str, method: str, per_task: list[int], episod
     m.update({f"evaluate.{i}.success_rate": s / episodes for i, s in enumerate(per_task)})
     (d / "metrics.json").write_text(json.dumps(m))
     stages = {}   # the cached stages the run used: the FP policy is shared, each evaluation its own
-    for name, folder, meta in [("fp", "fp/k1", {"seconds": 600.0, "continued_from": "k0"}),
+    for name, folder, meta in [("fp", f"fp/{fp}", {"seconds": 600.0, "continued_from": "k0"}),
                                ("evaluate", f"evaluate/{method}", {"seconds": 300.0})]:
         (root / "cache" / folder).mkdir(parents=True, exist_ok=True)
         (root / "cache" / folder / "_done.json").write_text(json.dumps(meta))
@@ -108,6 +110,19 @@ def test_a_libero_table_has_methods_as_rows_suites_as_columns_and_each_tasks_rat
     # on 0 against 9 is 2 / 2^9. The pairs with QAT or SQIL have no runs yet and are left out.
     assert "| ptq vs fp |         15 |      3 |            0 |             9 |         3 |         0.004 |" in text
     assert "qat vs fp" not in text
+    assert "do not share one FP policy" not in text
+
+
+def test_a_table_whose_methods_came_from_different_fp_policies_says_so_and_does_not_pair_them(tmp_path):
+    # FP was re-run with a new config (key k2); PTQ's folder is still the old run's, from FP k1
+    _libero_run(tmp_path / "runs", "libero_object", "fp", [5, 4, 3], fp="k2")
+    _libero_run(tmp_path / "runs", "libero_object", "ptq", [2, 1, 0], fp="k1")
+    spec = load_spec(ROOT / "sweeps" / "libero_awq.yaml")
+    _, md = write_report(spec, tmp_path / "runs", tmp_path / "reports", command="x")
+    text = md.read_text()
+    assert "**Warning: these runs do not share one FP policy**" in text
+    assert "- libero_object, seed 0: ptq: FP key fp/k1; fp: FP key fp/k2" in text
+    assert "ptq vs fp" not in text
 
 
 def test_the_sign_test_is_exact_and_two_sided():
