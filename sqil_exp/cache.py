@@ -7,8 +7,8 @@ share a stage compute it once: the second waits, then reads the result.
 
 A training stage names its step budget (``budget="train.steps"``): raising the budget continues
 from the checkpoint of the same stage at a smaller budget (same config and inputs otherwise) rather
-than training again from step 0. Training runs at a constant learning rate, so the longer run is
-the shorter one trained on.
+than training again from step 0. The pipeline names the budget only for a constant learning rate, where
+the longer run is the shorter one trained on (a cosine rate depends on the budget).
 """
 from __future__ import annotations
 

@@ -59,6 +59,12 @@ def demo_source(stage: Stage) -> Path:
     return stage.path / "demos" if (stage.path / "demos").is_dir() else stage.path / "demos.hdf5"
 
 
+def _budget(train_cfg) -> str | None:
+    """The step budget a training stage may continue at (see cache.py): only under a constant rate, where the
+    longer run is the shorter one trained on. A cosine rate decays to 0 at the budget, so it trains afresh."""
+    return "train.steps" if train_cfg.lr_schedule == "constant" else None
+
+
 def fp_policy(cache: Cache, cfg: Config, demo_stage: Stage) -> Stage:
     from .training import train_fp
 
@@ -66,7 +72,7 @@ def fp_policy(cache: Cache, cfg: Config, demo_stage: Stage) -> Stage:
         return train_fp(cfg, demo_source(demo_stage), out)
 
     return cache.run("fp", {"policy": cfg.policy, "train": cfg.trainer.fp, "seed": cfg.seed}, (demo_stage,), compute,
-                     budget="train.steps")
+                     budget=_budget(cfg.trainer.fp))
 
 
 def saliency(cache: Cache, cfg: Config, demo_stage: Stage, fp_stage: Stage) -> Stage:
@@ -104,7 +110,7 @@ def finetune(cache: Cache, cfg: Config, demo_stage: Stage, fp_stage: Stage, ptq_
 
     return cache.run("finetune", {"objective": objective, "quantizer": cfg.quantizer,
                                   "train": cfg.trainer.finetune, "seed": cfg.seed}, inputs, compute,
-                     budget="train.steps")
+                     budget=_budget(cfg.trainer.finetune))
 
 
 def evaluate(cache: Cache, cfg: Config, policy_stage: Stage) -> Stage:

@@ -227,6 +227,17 @@ def test_raising_a_step_budget_continues_the_shorter_run(tiny, tmp_path):
         ((tmp_path / "other" / "stages" / "finetune").resolve() / "_done.json").read_text())
 
 
+def test_a_cosine_rate_run_trains_afresh_at_a_larger_budget(tiny, tmp_path):
+    """A cosine rate reaches 0 at the budget, so a 60-step cosine run is not the 40-step one trained on:
+    it starts from step 0, not from the shorter run's checkpoint."""
+    cosine = ("method=qat", "seed=4", "stop_after=finetune", "trainer.finetune.lr_schedule=cosine")
+    pipeline.run(tiny(*cosine, "trainer.finetune.steps=40"), tmp_path / "short")
+    long = pipeline.run(tiny(*cosine), tmp_path / "long")
+    assert long["computed"] == ["finetune"] and long["finetune.steps"] == 60
+    stage = (tmp_path / "long" / "stages" / "finetune").resolve()
+    assert "continued_from" not in json.loads((stage / "_done.json").read_text())
+
+
 def test_the_summary_table_reads_success_rates_and_large_returns_alike():
     """LIBERO returns are 0/1 per episode: the table shows 0.467 and the success rate, not a rounded 0.5;
     a DMC return keeps one decimal and has no success column."""
