@@ -211,12 +211,38 @@ def render(spec: dict, runs: pd.DataFrame, failed: list[Path], command: str) -> 
             raise SystemExit(f"{spec.get('_file', spec['name'])}: table.paired entries {bad} are not pairs of "
                              f"the sweep's methods {sorted(known - {''})} (write e.g. [sqil, fp])")
         lines += ["", paired(runs, table["paired"])]
+    if table.get("fit"):
+        lines += ["", policy_fit(runs, order)]
     if table.get("stage_times"):
         lines += ["", stage_times(runs)]
     lines += _footer(spec, failed, runs)
     cols_out = ["task", "method", "quantizer", "bits", "weight_bits", "act_bits", "metric", "mean", "std",
                 "n_episodes", "n_seeds", "paper"] + (["error"] if rate else []) + [k for k in KEYS[5:] if k in agg]
     return agg[cols_out], "\n".join(lines) + "\n"
+
+
+def policy_fit(runs: pd.DataFrame, order: list | None) -> str:
+    """Each method's final policy offline, on the demo states: its action error against the demos and
+    against the FP policy, and its training losses (a fine-tune's last tenth). Precise where tens of
+    rollouts are not: it shows whether a fine-tune moved the quantized policy towards FP or away."""
+    rows = []
+    for r in runs.to_dict("records"):
+        stage = next((s for s in ("finetune", "quantize", "fp") if pd.notna(r.get(f"{s}.action_mse"))), None)
+        if stage is None:
+            continue
+        row = {"method": r["method"], "seed": r["seed"], "policy": stage,
+               "action MSE": r[f"{stage}.action_mse"], "action MSE to FP": r.get(f"{stage}.action_mse_to_fp"),
+               "final BC": r.get(f"{stage}.final_bc"), "final distill": r.get(f"{stage}.final_distill")}
+        rows.append(row)
+    if not rows:
+        return ""
+    t = pd.DataFrame(rows).groupby(["method", "policy"], sort=False).mean(numeric_only=True).drop(columns="seed")
+    t = t.dropna(axis=1, how="all").reset_index()
+    if order:
+        t = t.set_index("method").loc[[m for m in order if m in set(t["method"])]].reset_index()
+    t = t.astype(object).where(t.notna(), None)          # "-" where a stage has no such figure
+    return ("Each method's policy on the demo states (mean over seeds; each training stage's losses over its last "
+            "tenth):\n\n" + t.to_markdown(index=False, floatfmt=".4g", missingval="-"))
 
 
 def _stage_seconds(folder: Path) -> float:

@@ -19,6 +19,7 @@ table:
   per_condition: true           # and each task's success rate
   condition_label: task (task index in the suite)
   paired: [[ptq, fp], [qat, fp], [sqil, fp], [sqil, qat]]   # the same episodes, method against method
+  fit: true                     # each policy's action error on the demo states, to the demos and to FP
   stage_times: true             # the wall time of every stage
   order: [fp, ptq, qat, sqil]
   paper:                        # the paper's Table "libero_comparison" (OpenVLA, INT4 QuaRot)

@@ -68,7 +68,10 @@ def _libero_run(root: Path, suite: str, method: str, per_task: list[int], episod
          "weight_bits": 4 if q else 32, "act_bits": 32, "beta": 2.0, "p": 0.2, "distance": "l2",
          "weighting": "sis", "every_k": 16, "perturbation": "blur", "demo_episodes": 10,
          "demos.episodes": 10 * len(per_task),           # demos.episodes asks 10 a task; the stage stored 30
-         "evaluate.success_rate": sum(per_task) / n, "evaluate.episodes": n}
+         "evaluate.success_rate": sum(per_task) / n, "evaluate.episodes": n,
+         "fp.action_mse": 0.006, "fp.final_bc": 9.0}
+    if q:                                               # the quantized policy, 0.0013 from FP's actions
+        m.update({"quantize.action_mse": 0.0064, "quantize.action_mse_to_fp": 0.0013})
     m.update({f"evaluate.{i}.success_rate": s / episodes for i, s in enumerate(per_task)})
     (d / "metrics.json").write_text(json.dumps(m))
     stages = {}   # the cached stages the run used: the FP policy is shared, each evaluation its own
@@ -111,6 +114,9 @@ def test_a_libero_table_has_methods_as_rows_suites_as_columns_and_each_tasks_rat
     assert "| ptq vs fp |         15 |      3 |            0 |             9 |         3 |         0.004 |" in text
     assert "qat vs fp" not in text
     assert "do not share one FP policy" not in text
+    # each method's own policy offline: FP's trained one, PTQ's quantized one (no fine-tune ran)
+    assert "| fp       | fp       |       0.006  |             -      |          9 |" in text
+    assert "| ptq      | quantize |       0.0064 |             0.0013 |          - |" in text
 
 
 def test_a_table_whose_methods_came_from_different_fp_policies_says_so_and_does_not_pair_them(tmp_path):
