@@ -1,4 +1,4 @@
-# The paper's Table "libero_comparison", AWQ rows: LIBERO success rates of the compact VLA at INT4.
+# The paper's Table "libero_comparison", QuaRot rows: LIBERO success rates of the compact VLA at INT4.
 # Run:     python -m sqil_exp +experiment=libero_quarot    (the same multirun; or python -m sqil_exp.sweep sweeps/libero_quarot.yaml)
 #          env=libero/spatial|goal|long picks another suite; eval=paper the paper's protocol
 # Report:  python -m sqil_exp.report sweeps/libero_quarot.yaml

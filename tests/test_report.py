@@ -145,7 +145,7 @@ def test_a_paired_entry_that_is_not_two_of_the_sweeps_methods_is_named(tmp_path)
         write_report(spec, tmp_path / "runs", tmp_path / "reports", command="x")
 
 
-@pytest.mark.parametrize("experiment", ["libero_awq", "libero_quarot"])
+@pytest.mark.parametrize("experiment", ["libero_awq", "libero_quarot", "libero_awq_w3"])
 def test_the_libero_headline_command_is_its_sweep_files_table(experiment):
     """``python -m sqil_exp +experiment=libero_awq`` is a multirun over the sweep file's methods that
     ends by writing the sweep file's report."""
