@@ -228,18 +228,16 @@ def policy_fit(runs: pd.DataFrame, order: list | None) -> str:
     rows = []
     for r in runs.to_dict("records"):
         stage = next((s for s in ("finetune", "quantize", "fp") if pd.notna(r.get(f"{s}.action_mse"))), None)
-        if stage is None:
-            continue
-        row = {"method": r["method"], "seed": r["seed"], "policy": stage,
-               "action MSE": r[f"{stage}.action_mse"], "action MSE to FP": r.get(f"{stage}.action_mse_to_fp"),
-               "final BC": r.get(f"{stage}.final_bc"), "final distill": r.get(f"{stage}.final_distill")}
-        rows.append(row)
+        if stage is not None:
+            rows.append({"task": r["task"], "method": r["method"], "policy": stage,
+                         "action MSE": r[f"{stage}.action_mse"], "action MSE to FP": r.get(f"{stage}.action_mse_to_fp"),
+                         "final BC": r.get(f"{stage}.final_bc"), "final distill": r.get(f"{stage}.final_distill")})
     if not rows:
         return ""
-    t = pd.DataFrame(rows).groupby(["method", "policy"], sort=False).mean(numeric_only=True).drop(columns="seed")
-    t = t.dropna(axis=1, how="all").reset_index()
-    if order:
-        t = t.set_index("method").loc[[m for m in order if m in set(t["method"])]].reset_index()
+    keys = (["task"] if runs["task"].nunique() > 1 else []) + ["method", "policy"]
+    t = pd.DataFrame(rows).groupby(keys, sort=False).mean(numeric_only=True).dropna(axis=1, how="all").reset_index()
+    rank = {m: i for i, m in enumerate(order or [])}
+    t = t.sort_values(keys[:-1], key=lambda c: c.map(rank) if c.name == "method" else c, kind="stable")
     t = t.astype(object).where(t.notna(), None)          # "-" where a stage has no such figure
     return ("Each method's policy on the demo states (mean over seeds; each training stage's losses over its last "
             "tenth):\n\n" + t.to_markdown(index=False, floatfmt=".4g", missingval="-"))
