@@ -280,7 +280,7 @@ class MethodConfig:
     weighting: str = "sis"         # distillation weights: sis (beta on the top-p) | uniform | raw_sis (SIS / mean SIS)
     beta: float = 2.0
     p: float = 0.2
-    distance: str = "l2"           # D: l2 | kl
+    distance: str = "l2"           # D: l2 | kl | logits_mse (token policies: the authors' code's QRD)
 
     def check(self, key: str) -> None:
         _require(self.name in ("fp", "ptq", "qat", "qrd", "sqil", "lppd"), f"{key}.name",
@@ -288,7 +288,8 @@ class MethodConfig:
         _require(self.beta >= 1.0, f"{key}.beta",
                  f"got {self.beta}; beta must be >= 1 (it up-weights the salient states)")
         _require(0.0 < self.p < 1.0, f"{key}.p", f"got {self.p}; p is the salient fraction, in (0, 1)")
-        _require(self.distance in ("l2", "kl"), f"{key}.distance", f"got {self.distance!r}; D is l2 or kl")
+        _require(self.distance in ("l2", "kl", "logits_mse"), f"{key}.distance",
+                 f"got {self.distance!r}; D is l2, kl or logits_mse (token policies)")
         _require(self.weighting in ("sis", "uniform", "raw_sis"), f"{key}.weighting",
                  f"got {self.weighting!r}; sis | uniform | raw_sis")
         _require(self.bc_weight >= 0 and self.distill_weight >= 0, key, "loss weights must be >= 0")
@@ -469,6 +470,10 @@ def to_typed(cfg: DictConfig) -> Config:
         _require(getattr(obj.policy, "kind", None) == "vla", "saliency.score",
                  f"mean_action needs a token policy (policy=vla), not {getattr(obj.policy, 'kind', '?')}; "
                  "use saliency.score=action")
+    if obj.method.distance == "logits_mse":
+        _require(getattr(obj.policy, "kind", None) == "vla", "method.distance",
+                 f"logits_mse needs a token policy (policy=vla), not {getattr(obj.policy, 'kind', '?')}; "
+                 "use method.distance=l2 or kl")
     if isinstance(obj.env, LiberoEnvConfig):   # episode i starts from the suite's fixed initial state i
         _require(obj.eval.episodes <= obj.env.init_states, "eval.episodes",
                  f"got {obj.eval.episodes}; a LIBERO task has {obj.env.init_states} fixed initial states")

@@ -76,10 +76,16 @@ def test_every_method_builds_its_objective(name, tiny):
     ("trainer.fp.ema_decay=1.0", "trainer.fp.ema_decay"),
     ("saliency.score=logits", "saliency.score"),
     ("saliency.score=mean_action", "saliency.score"),       # the default MLP policy has no action tokens
+    ("method.distance=logits_mse", "method.distance"),      # ... nor logits over action bins
 ])
 def test_out_of_range_values_fail_naming_the_key(override, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
         to_typed(compose_cfg([override]))
+
+
+def test_the_authors_logits_distance_is_a_token_policys_option():
+    cfg = to_typed(compose_cfg(["policy=vla", "method=sqil", "method.distance=logits_mse"]))
+    assert cfg.method.distance == "logits_mse"
 
 
 @pytest.mark.parametrize("override", ["method.betta=2", "quantizer.bits=4", "env.episode_lenght=10"])
