@@ -19,12 +19,18 @@ KEYS = ["task", "method", "quantizer", "weight_bits", "act_bits", "beta", "p", "
         "every_k", "perturbation"]
 
 
+def _fp_key(run_dir: str) -> str | None:
+    """The cache key of the FP policy a run used (None for a run folder from before stages.json)."""
+    f = Path(run_dir) / "stages.json"
+    return json.loads(f.read_text()).get("fp", {}).get("key") if f.exists() else None
+
+
 def collect(root: Path) -> tuple[pd.DataFrame, list[Path]]:
-    """One row per finished run under ``root``; also the run folders that failed."""
+    """One row per finished run under ``root`` (its metrics, folder and FP policy key); also the failed folders."""
     rows = []
     for f in sorted(root.rglob("metrics.json")):
         m = json.loads(f.read_text())
-        m["run_dir"] = str(f.parent)
+        m["run_dir"], m["fp_key"] = str(f.parent), _fp_key(f.parent)
         rows.append(m)
     failed = sorted(p.parent for p in root.rglob("error.txt") if not (p.parent / "metrics.json").exists())
     return pd.DataFrame(rows), failed
@@ -104,20 +110,13 @@ def _pending(spec: dict, runs: pd.DataFrame) -> list[str]:
     return ["", "Not run yet (rerun the sweep command to resume them): " + ", ".join(missing) + "."] if missing else []
 
 
-def _fp_key(run_dir: str) -> str | None:
-    """The cache key of the FP policy a run used (None for a run folder from before stages.json)."""
-    f = Path(run_dir) / "stages.json"
-    return json.loads(f.read_text()).get("fp", {}).get("key") if f.exists() else None
-
-
 def _mixed_fp(runs: pd.DataFrame) -> list[str]:
     """The (task, seed) cells whose methods' runs used different FP policies: a sweep re-run part-way with a
     changed config leaves some methods' folders from the old run, and a table over them compares two configs."""
-    keys = runs.assign(_fp=[_fp_key(d) for d in runs["run_dir"]])
     lines = []
-    for (task, seed), g in keys[keys["_fp"].notna()].groupby(["task", "seed"]):
-        if g["_fp"].nunique() > 1:
-            uses = "; ".join(f"{', '.join(sorted(m['method']))}: FP key {k}" for k, m in g.groupby("_fp"))
+    for (task, seed), g in runs[runs["fp_key"].notna()].groupby(["task", "seed"]):
+        if g["fp_key"].nunique() > 1:
+            uses = "; ".join(f"{', '.join(sorted(m['method']))}: FP key {k}" for k, m in g.groupby("fp_key"))
             lines.append(f"- {task}, seed {seed}: {uses}")
     if not lines:
         return []
@@ -306,7 +305,7 @@ def paired(runs: pd.DataFrame, pairs: list[list[str]]) -> str:
         both = only_a = only_b = neither = 0
         for (task, seed), g in runs.groupby(["task", "seed"]):
             ra, rb = g[g["method"] == a], g[g["method"] == b]
-            if ra.empty or rb.empty or _fp_key(ra["run_dir"].iloc[0]) != _fp_key(rb["run_dir"].iloc[0]):
+            if ra.empty or rb.empty or ra["fp_key"].iloc[0] != rb["fp_key"].iloc[0]:
                 continue                    # not run, or fine-tuned from different FP policies (_mixed_fp)
             ea, eb = outcomes[ra["run_dir"].iloc[0]], outcomes[rb["run_dir"].iloc[0]]
             for k in ea.keys() & eb.keys():
