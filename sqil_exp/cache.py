@@ -142,3 +142,12 @@ class Cache:
             tmp.replace(done)
             self.misses.append(stage)
         return Stage(stage, key, out)
+
+
+class PlanCache(Cache):
+    """A cache that only names the stage folders: ``run`` returns the stage with its key, computing nothing."""
+
+    def run(self, stage: str, cfg: Any, inputs: tuple["Stage", ...], compute: Callable[[Path], dict],
+            budget: str | None = None) -> Stage:
+        key = stage_key(stage, cfg, tuple(s.key for s in inputs))
+        return Stage(stage, key, self.root / stage / key)

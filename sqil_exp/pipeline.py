@@ -12,7 +12,7 @@ import os
 from pathlib import Path
 
 
-from .cache import Cache, Stage
+from .cache import Cache, PlanCache, Stage
 from .config import STAGES, Config
 
 log = logging.getLogger("sqil_exp")
@@ -128,14 +128,9 @@ def _needs_saliency(cfg: Config) -> bool:
     return m.finetune and m.distill_weight > 0 and m.weighting in ("sis", "raw_sis")
 
 
-def run(cfg: Config, run_dir: Path) -> dict:
-    """Run the pipeline for one config; write ``run_dir/metrics.json``; return the metrics."""
-    import torch
-
-    torch.set_num_threads(cfg.trainer.threads)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    cache = Cache(cfg.cache_dir)
-    stages: dict[str, Stage] = {}
+def chain(cache: Cache, cfg: Config) -> dict[str, Stage]:
+    """Every stage ``cfg`` asks for, in the data path's order, each computed unless cached."""
+    stages: dict[str, Stage | None] = {}
     last = STAGES.index(cfg.stop_after) if cfg.stop_after else len(STAGES) - 1
 
     def want(name: str) -> bool:
@@ -160,8 +155,22 @@ def run(cfg: Config, run_dir: Path) -> dict:
         for ref in ("fp", "quantize"):
             if ref in stages and stages[ref] is not policy and cfg.eval.references:
                 stages[f"evaluate_{ref}"] = evaluate(cache, cfg, stages[ref])
+    return {k: v for k, v in stages.items() if v is not None}
 
-    stages = {k: v for k, v in stages.items() if v is not None}
+
+def plan(cfg: Config) -> dict[str, str]:
+    """The stage keys a run of ``cfg`` uses, computing nothing (what ``chain`` would look up)."""
+    return {name: st.key for name, st in chain(PlanCache(cfg.cache_dir), cfg).items()}
+
+
+def run(cfg: Config, run_dir: Path) -> dict:
+    """Run the pipeline for one config; write ``run_dir/metrics.json``; return the metrics."""
+    import torch
+
+    torch.set_num_threads(cfg.trainer.threads)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    cache = Cache(cfg.cache_dir)
+    stages = chain(cache, cfg)
     _link_stages(run_dir, stages)
     metrics = _metrics(cfg, stages, cache)
     (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))

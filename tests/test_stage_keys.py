@@ -1,0 +1,54 @@
+"""The cache keys of existing stages, pinned: a refactor that changed one would recompute (or orphan)
+every cached expert, demo set, policy and evaluation downstream of it.
+
+The values are the keys at commit 0c6337c. A deliberate change of a stage's config (a new keyed field,
+a new default) updates its row here, in the same commit, and says so in the README.
+"""
+from __future__ import annotations
+
+import pytest
+
+from sqil_exp.config import to_typed
+from sqil_exp.pipeline import plan
+
+from .conftest import compose_cfg
+
+PINNED = {
+    "smoke, sqil": (["+experiment=smoke"], {
+        "expert": "1813ef4c6541f129", "demos": "661dcdb5a2813f97", "fp": "c55715ad54be07d4",
+        "saliency": "447251e303a81e85", "quantize": "0afafab53ce21140", "finetune": "86010994fd0b56af",
+        "evaluate": "e525444ee87c27ab", "evaluate_fp": "4ec745b8ec142b4c", "evaluate_quantize": "884089d0714de1cf"}),
+    "dmc walker, lppd, seed 1": (["+experiment=dmc_w4a4", "env=dmc/walker_stand", "method=lppd", "seed=1"], {
+        "expert": "6e0fe077ad7a2e20", "demos": "333a3f8d6f2b52bf", "fp": "739275793c746df0",
+        "quantize": "0860339bc0b3a06f", "finetune": "05f0408e478ebb85", "evaluate": "12c2384996c343a6",
+        "evaluate_fp": "b63a4e122529a487", "evaluate_quantize": "25c1d3139e36a589"}),
+    "driving, qat": (["+experiment=highway_w4a4", "method=qat"], {
+        "expert": "d337a2ecf363e6a3", "demos": "ea2bfb5f2d7e475b", "fp": "cabd2071571d1f21",
+        "quantize": "ea786eebd4de45b5", "finetune": "f250f2655836e028", "evaluate": "99583c8a76c59047",
+        "evaluate_fp": "6cb3abbd080fedd2", "evaluate_quantize": "578dc6cc61944f48"}),
+    "libero awq, sqil": (["+experiment=libero_awq", "method=sqil"], {
+        "expert": "0df1dfa009989b84", "demos": "1b0025f98af4d6f5", "fp": "2485bd2fb4f5a2c4",
+        "saliency": "20e5a1680903b7cb", "quantize": "5cdd6f51ecbdf805", "finetune": "050f3ca17fd0915a",
+        "evaluate": "e8e9a9be98f2f2da", "evaluate_fp": "b5074692dcef55af", "evaluate_quantize": "697aee53bc0b9582"}),
+    "libero quarot, qat": (["+experiment=libero_quarot", "method=qat"], {
+        "expert": "0df1dfa009989b84", "demos": "1b0025f98af4d6f5", "fp": "2485bd2fb4f5a2c4",
+        "quantize": "896d16b3df49029b", "finetune": "8c8e6754dbb77de3", "evaluate": "66189a815d9711df",
+        "evaluate_fp": "b5074692dcef55af", "evaluate_quantize": "e1a54a0e283f19ea"}),
+    "libero awq w3, ptq": (["+experiment=libero_awq_w3", "method=ptq"], {
+        "expert": "0df1dfa009989b84", "demos": "1b0025f98af4d6f5", "fp": "2485bd2fb4f5a2c4",
+        "quantize": "892adab6f0978937", "evaluate": "395b23c266ab7e24", "evaluate_fp": "b5074692dcef55af"}),
+}
+
+
+@pytest.mark.parametrize("case", list(PINNED))
+def test_stage_keys_are_unchanged(case):
+    overrides, keys = PINNED[case]
+    assert plan(to_typed(compose_cfg(overrides))) == keys
+
+
+def test_a_new_method_field_enters_the_fine_tune_key(tiny):
+    """The fine-tune key is derived from the method config: any objective setting moves it."""
+    base = plan(tiny("method=sqil"))
+    assert plan(tiny("method=sqil", "method.beta=3"))["finetune"] != base["finetune"]
+    assert plan(tiny("method=sqil", "method.distance=kl"))["finetune"] != base["finetune"]
+    assert plan(tiny("method=sqil", "method.beta=3"))["fp"] == base["fp"]
