@@ -156,38 +156,38 @@ class DemoSteps(Dataset):
 
 
 class Draws(Sampler):
-    """``total`` indices drawn with replacement from a seeded generator, from draw ``start`` on.
+    """``total`` indices drawn with replacement from a seeded generator, each pass from draw ``start()`` on.
 
-    The draws come in fixed chunks, so the first k of them are the same whatever ``total`` is: a run
-    resumed at step s (``start = s * batch``) sees the batches an uninterrupted run sees from step s,
-    and a longer budget sees the shorter one's batches first.
+    The draws come in fixed chunks, so the first k of them are the same whatever ``total`` is. ``start`` is
+    asked anew at every pass (:func:`fit` points it at the trainer's step): however Lightning counts the
+    epoch a checkpoint interrupted, a resumed run sees the batches an uninterrupted run sees from its step
+    on, and a longer budget sees the shorter one's batches first.
     """
 
     CHUNK = 4096
 
-    def __init__(self, n: int, total: int, seed: int, start: int = 0):
-        self.n, self.total, self.seed, self.start = n, total, seed, min(start, total)
+    def __init__(self, n: int, total: int, seed: int, start: Callable[[], int] = lambda: 0):
+        self.n, self.total, self.seed, self.start = n, total, seed, start
 
     def __iter__(self):
         g = torch.Generator().manual_seed(self.seed)
         chunks = [torch.randint(self.n, (self.CHUNK,), generator=g) for _ in range(-(-self.total // self.CHUNK))]
-        return iter(torch.cat(chunks)[self.start:self.total].tolist()) if chunks else iter([])
+        start = min(self.start(), self.total)
+        return iter(torch.cat(chunks)[start:self.total].tolist()) if chunks else iter([])
 
     def __len__(self) -> int:
-        return self.total - self.start
+        return self.total
 
 
 def schedule(train_cfg) -> tuple[str, int, int]:
     return train_cfg.lr_schedule, train_cfg.warmup_steps, train_cfg.steps
 
 
-def _loader(obs, actions, weights, train_cfg, seed: int, out: Path) -> DataLoader:
-    """Batches for ``train_cfg.steps`` steps; when ``out`` holds a checkpoint at step s, from step s on."""
+def _loader(obs, actions, weights, train_cfg, seed: int) -> DataLoader:
+    """Batches for ``train_cfg.steps`` steps (from the trainer's step on, once :func:`fit` attaches it)."""
     ds = DemoSteps(obs, actions, weights, train_cfg.augment_shift, seed)
-    last = out / CHECKPOINT
-    done = torch.load(last, map_location="cpu", weights_only=False)["global_step"] if last.exists() else 0
     b = train_cfg.batch_size
-    return DataLoader(ds, batch_size=b, sampler=Draws(len(ds), train_cfg.steps * b, seed, done * b), drop_last=True,
+    return DataLoader(ds, batch_size=b, sampler=Draws(len(ds), train_cfg.steps * b, seed), drop_last=True,
                       collate_fn=lambda x: x)
 
 
@@ -212,13 +212,14 @@ def fit(module: ImitationModule, loader: DataLoader, cfg: Any, train_cfg: Any, o
                         strategy=t.strategy, precision=t.precision, callbacks=callbacks,
                         logger=CSVLogger(out, name="logs", version=name), log_every_n_steps=t.log_every,
                         enable_progress_bar=t.progress_bar, enable_model_summary=False, deterministic=True)
+    loader.sampler.start = lambda: trainer.global_step * loader.batch_size   # read when each pass begins
     log = out / "logs" / name / "metrics.csv"       # a resumed run's earlier rows, which CSVLogger would drop
     earlier = log.read_text() if log.exists() and last.exists() else None
     log.unlink(missing_ok=True)
     module.student.train()
     with warnings.catch_warnings():   # the frozen FP teacher is in eval mode on purpose
         warnings.filterwarnings("ignore", message=".*module\\(s\\) in eval mode.*")
-        # the sampler itself starts at the checkpoint's step (Draws), and a budget raised past a shorter
+        # the sampler itself starts each pass at the trainer's step (Draws), and a budget raised past a shorter
         # run's copies that run's checkpoint from its folder: both are intended
         warnings.filterwarnings("ignore", message=".*your dataloader is not resumable.*")
         warnings.filterwarnings("ignore", message=".*The dirpath has changed from.*")
@@ -271,7 +272,7 @@ def train_fp(cfg: Any, demo_file: Path, out: Path) -> dict:
         policy.set_tokenizers(d.actions, [decode_instruction(r) for r in rows], d.obs)
     module = ImitationModule(policy, Objective(bc_weight=1.0), cfg.trainer.fp.lr, cfg.trainer.fp.weight_decay,
                              schedule=schedule(cfg.trainer.fp), ema_decay=cfg.trainer.fp.ema_decay)
-    meta = fit(module, _loader(d.obs, d.actions, np.ones(len(d), np.float32), cfg.trainer.fp, cfg.seed, out),
+    meta = fit(module, _loader(d.obs, d.actions, np.ones(len(d), np.float32), cfg.trainer.fp, cfg.seed),
                cfg, cfg.trainer.fp, out, "fp")
     policy = module.trained().eval()
     torch.save(policy, out / "policy.pt")
@@ -342,7 +343,7 @@ def train_quantized(cfg: Any, demo_file: Path, fp_dir: Path, ptq_dir: Path, sis_
                              cfg.trainer.finetune.lr, cfg.trainer.finetune.weight_decay,
                              teacher=teacher if m.distill_weight > 0 else None,
                              schedule=schedule(cfg.trainer.finetune), ema_decay=cfg.trainer.finetune.ema_decay)
-    meta = fit(module, _loader(d.obs, d.actions, weights, cfg.trainer.finetune, cfg.seed, out),
+    meta = fit(module, _loader(d.obs, d.actions, weights, cfg.trainer.finetune, cfg.seed),
                cfg, cfg.trainer.finetune, out, "finetune")
     student = module.trained().eval()
     torch.save(student, out / "policy.pt")

@@ -1,0 +1,87 @@
+"""A killed training stage resumes to the policy of an uninterrupted run, bit for bit, wherever the kill
+fell: before or after half of the budget, in FP training and in a fine-tune, and when a raised budget
+continues a shorter run. The kill is simulated in-process (``training_step`` raises); the last checkpoint
+is then the one a ``kill -9`` leaves (``trainer.checkpoint_every=20``)."""
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+
+from sqil_exp import pipeline
+from sqil_exp.training import ImitationModule
+
+from .test_pipeline import _crash_at
+
+
+def _weights(run_dir: Path, stage: str) -> dict[str, torch.Tensor]:
+    policy = torch.load(run_dir / "stages" / stage / "policy.pt", weights_only=False)
+    return policy.state_dict()
+
+
+def _equal(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def _fresh(cfg, tmp_path: Path, name: str, stages=("expert", "demos")):
+    """``cfg`` on a cache of its own that shares only the given stages (computed on the shared cache)."""
+    if not all((Path(cfg.cache_dir) / s).is_dir() for s in stages):
+        import dataclasses
+        pipeline.run(dataclasses.replace(cfg, stop_after=stages[-1]), tmp_path / "prep")
+    fresh = tmp_path / name
+    for s in stages:
+        shutil.copytree(Path(cfg.cache_dir) / s, fresh / s)
+    cfg.cache_dir = str(fresh)
+    return cfg
+
+
+def _killed_then_resumed(cfg, tmp_path: Path, step: int, monkeypatch) -> tuple[dict, Path]:
+    run_dir = tmp_path / f"killed_{step}"
+    original = ImitationModule.training_step
+    monkeypatch.setattr(ImitationModule, "training_step", _crash_at(step, original))
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        pipeline.run(cfg, run_dir)
+    monkeypatch.setattr(ImitationModule, "training_step", original)
+    return pipeline.run(cfg, run_dir), run_dir
+
+
+@pytest.mark.parametrize("step", [5, 25, 45, 70, 115])
+def test_fp_training_killed_at_any_step_resumes_to_the_same_policy(tiny, tmp_path, monkeypatch, step):
+    seed = (f"seed={20 + step}",)
+    ref = _fresh(tiny(*seed, "method=fp", "stop_after=fp"), tmp_path, "ref")
+    reference = pipeline.run(ref, tmp_path / "ref_run")
+    cfg = _fresh(tiny(*seed, "method=fp", "stop_after=fp"), tmp_path, "killed")
+    resumed, run_dir = _killed_then_resumed(cfg, tmp_path, step, monkeypatch)
+    assert resumed["computed"] == ["fp"] and resumed["fp.steps"] == 120
+    assert _equal(_weights(run_dir, "fp"), _weights(tmp_path / "ref_run", "fp"))
+    assert resumed["fp.final_loss"] == reference["fp.final_loss"]
+    assert resumed["fp.action_mse"] == reference["fp.action_mse"]
+
+
+@pytest.mark.parametrize("step", [10, 33])
+def test_a_fine_tune_killed_early_resumes_to_the_same_policy(tiny, tmp_path, monkeypatch, step):
+    pipeline.run(tiny("method=sqil", "seed=40", "stop_after=quantize"), tmp_path / "prep")
+    shared = ("expert", "demos", "fp", "saliency", "quantize")
+    ref = _fresh(tiny("method=sqil", "seed=40", "stop_after=finetune"), tmp_path, "ref", shared)
+    reference = pipeline.run(ref, tmp_path / "ref_run")
+    cfg = _fresh(tiny("method=sqil", "seed=40", "stop_after=finetune"), tmp_path, "killed", shared)
+    resumed, run_dir = _killed_then_resumed(cfg, tmp_path, step, monkeypatch)
+    assert resumed["computed"] == ["finetune"]
+    assert _equal(_weights(run_dir, "finetune"), _weights(tmp_path / "ref_run", "finetune"))
+    assert resumed["finetune.final_loss"] == reference["finetune.final_loss"]
+
+
+def test_a_raised_fp_budget_continues_to_the_policy_of_one_longer_run(tiny, tmp_path):
+    """trainer.fp.steps=50, then 120 (continuing from the 50-step checkpoint) = 120 steps in one go."""
+    cfg = _fresh(tiny("seed=41", "method=fp", "stop_after=fp", "trainer.fp.steps=50"), tmp_path, "cont")
+    pipeline.run(cfg, tmp_path / "short")
+    longer = tiny("seed=41", "method=fp", "stop_after=fp")
+    longer.cache_dir = cfg.cache_dir
+    continued = pipeline.run(longer, tmp_path / "long")
+    assert continued["computed"] == ["fp"] and continued.get("fp.continued_from")
+    ref = _fresh(tiny("seed=41", "method=fp", "stop_after=fp"), tmp_path, "ref")
+    reference = pipeline.run(ref, tmp_path / "ref_run")
+    assert _equal(_weights(tmp_path / "long", "fp"), _weights(tmp_path / "ref_run", "fp"))
+    assert continued["fp.final_loss"] == reference["fp.final_loss"]
