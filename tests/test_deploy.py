@@ -14,6 +14,8 @@
    become one ONNX input per key.
 5. A run folder deploys end to end (check.json with the action and rollout checks), and a
    missing or incomplete run folder is an error that names the path.
+6. The exporter is the one the policy's ``export_kind`` names; the deploy modules import each
+   other without a cycle.
 """
 from __future__ import annotations
 
@@ -407,3 +409,56 @@ def test_a_missing_run_folder_is_an_error_that_names_the_path(tmp_path, capsys):
     with pytest.raises(DeployError, match=r"half/\.hydra/config\.yaml: missing"):
         deploy(DeployConfig(run_dir=str(tmp_path / "half")))
     assert main(["run_dir=x", "bitz=8"]) == 2 and "bitz" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- 6. the exporter registry
+def test_the_policys_export_kind_picks_its_exporter():
+    from sqil_exp.deploy import EXPORTERS, exporter_for
+    from sqil_exp.deploy.onnx_int8 import OnnxInt8
+    from sqil_exp.deploy.vla_ort import VlaOrt
+    from sqil_exp.policies.cilrs import CilrsPolicy
+    from sqil_exp.policies.vla import CompactVLA
+
+    assert {"onnx_int8", "vla_ort"} <= set(EXPORTERS)
+    assert isinstance(exporter_for(GaussianMlpPolicy(5, 1, [8], -5.0, 2.0)), OnnxInt8)
+    assert isinstance(exporter_for(CilrsPolicy(4, 2, [1, 1, 1, 1], 4, 16, 30.0, 0.05)), OnnxInt8)
+    assert CompactVLA.export_kind == "vla_ort" and isinstance(exporter_for(object.__new__(CompactVLA)), VlaOrt)
+    assert isinstance(exporter_for(nn.Linear(2, 2)), OnnxInt8)      # a class without export_kind
+    odd = nn.Linear(2, 2)
+    odd.export_kind = "no_such_kind"
+    with pytest.raises(DeployError, match="no_such_kind"):
+        exporter_for(odd)
+
+
+def test_the_deploy_modules_import_each_other_without_a_cycle():
+    """Every import between sqil_exp.deploy's modules, at the top or inside a function."""
+    import ast
+
+    import sqil_exp.deploy as pkg
+
+    root = Path(pkg.__file__).parent
+    mods = {p.stem for p in root.glob("*.py")} - {"__init__"}
+    edges: dict[str, set[str]] = {m: set() for m in mods}
+    for m in mods:
+        for node in ast.walk(ast.parse((root / f"{m}.py").read_text())):
+            if isinstance(node, ast.ImportFrom) and node.level == 1:
+                names = [node.module] if node.module else [a.name for a in node.names]
+                edges[m] |= {n.split(".")[0] for n in names} & mods
+            elif isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("sqil_exp.deploy."):
+                edges[m] |= {node.module.split(".")[2]} & mods
+    state: dict[str, int] = {}
+
+    def visit(m: str, path: list[str]) -> None:
+        if state.get(m) == 1:
+            raise AssertionError("import cycle: " + " -> ".join(path + [m]))
+        if state.get(m) == 2:
+            return
+        state[m] = 1
+        for n in sorted(edges[m]):
+            visit(n, path + [m])
+        state[m] = 2
+
+    for m in sorted(mods):
+        visit(m, [])
+    assert "common" not in edges["onnx_export"] and not edges["common"] - {"onnx_export"}
+

@@ -74,6 +74,8 @@ class CilrsHead(GaussianHead):
 
 
 class CilrsPolicy(nn.Module):
+    export_kind = "onnx_int8"   # sqil_exp.deploy: the QDQ / integer-op ONNX graph of its LSQ layers
+
     def __init__(self, in_channels: int, act_dim: int, blocks: list[int], width: int, hidden: int,
                  speed_scale: float, speed_loss_weight: float, n_commands: int = 3, dropout: float = 0.0):
         super().__init__()

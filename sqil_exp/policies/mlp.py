@@ -18,6 +18,8 @@ class GaussianMlpPolicy(nn.Module):
     the policy fits the demos and leaves an unscaled L2 distillation term negligible beside it.
     """
 
+    export_kind = "onnx_int8"   # sqil_exp.deploy: the QDQ / integer-op ONNX graph of its LSQ layers
+
     def __init__(self, obs_dim: int, act_dim: int, hidden: list[int], log_std_min: float, log_std_max: float,
                  std: str = "state"):
         super().__init__()

@@ -293,6 +293,7 @@ class ActionTokenHead(nn.Module):
 
 # ----------------------------------------------------------------------------- the policy
 class CompactVLA(nn.Module):
+    export_kind = "vla_ort"    # sqil_exp.deploy: three ORT graphs, MatMulNBits from the codes
     teacher_forced = True      # forward(obs, actions): the training loop passes the ground-truth actions
 
     def __init__(self, cameras: list[str], image_size: int = 128, patch: int = 32, vit_dim: int = 192,
