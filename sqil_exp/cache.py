@@ -9,6 +9,10 @@ A training stage names its step budget (``budget="train.steps"``): raising the b
 from the checkpoint of the same stage at a smaller budget (same config and inputs otherwise) rather
 than training again from step 0. The pipeline names the budget only for a constant learning rate, where
 the longer run is the shorter one trained on (a cosine rate depends on the budget).
+
+``_done.json`` records the size and SHA-256 of every output file (not the resumable state: checkpoints,
+replay buffers, logs, videos). A stage read from the cache is checked against it: sizes every time,
+checksums on the first read in a process. ``python -m sqil_exp.cache verify [--repair]`` checks every entry.
 """
 from __future__ import annotations
 
@@ -17,11 +21,15 @@ import dataclasses
 import fcntl
 import hashlib
 import json
+import os
 import shutil
+import sys
 import time
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Callable
+
+from .errors import UserError
 
 DONE = "_done.json"
 CHECKPOINT = "ckpt/last.ckpt"     # a training stage's resumable state (Lightning's last checkpoint)
@@ -57,6 +65,59 @@ def stage_key(stage: str, cfg: Any, inputs: tuple[str, ...] = ()) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
+class CacheError(UserError):
+    """A cache that cannot be written, or an entry whose files are not the ones it recorded."""
+
+
+# not outputs: a stage's resumable state and side products, which may change after the stage is done
+_UNCHECKED_DIRS = {"ckpt", "logs", "videos"}
+_UNCHECKED_FILES = {DONE, "config.json", "ckpt.zip", "replay.pkl", "progress.json"}
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def outputs(folder: Path) -> dict[str, dict]:
+    """``{relative path: {size, sha256}}`` of a stage folder's output files (symlinks to user data left out)."""
+    files = {}
+    for p in sorted(folder.rglob("*")):
+        rel = p.relative_to(folder)
+        if (p.is_symlink() or not p.is_file() or rel.parts[0] in _UNCHECKED_DIRS or p.name in _UNCHECKED_FILES
+                or ".tmp" in p.name or any(part.is_symlink() for part in list(p.parents)[:len(rel.parts) - 1])):
+            continue
+        files[str(rel)] = {"size": p.stat().st_size, "sha256": _sha256(p)}
+    return files
+
+
+_CHECKSUMMED: set[str] = set()     # stage folders whose checksums this process has verified
+
+
+def verify(folder: Path, checksums: bool = True) -> list[str]:
+    """What is wrong with a finished stage folder's recorded outputs (empty if nothing): a missing file,
+    another size, or (``checksums``) other bytes. A folder from before checksums records no files."""
+    recorded = json.loads((folder / DONE).read_text()).get("files", {})
+    problems = []
+    for rel, want in recorded.items():
+        f = folder / rel
+        if not f.is_file():
+            problems.append(f"{f}: missing")
+        elif f.stat().st_size != want["size"]:
+            problems.append(f"{f}: {f.stat().st_size} bytes, {want['size']} when it was written (truncated?)")
+        elif checksums and _sha256(f) != want["sha256"]:
+            problems.append(f"{f}: its checksum differs from the one recorded when it was written")
+    return problems
+
+
+def _fix(folder: Path) -> str:
+    return (f"delete {folder} to recompute it, or run `python -m sqil_exp.cache verify --repair "
+            f"{folder.parents[1]}`")
+
+
 @dataclasses.dataclass(frozen=True)
 class Stage:
     """A finished stage output: where it lives and its key (for downstream keys)."""
@@ -85,6 +146,27 @@ class Cache:
         self.root = Path(root)
         self.hits: list[str] = []
         self.misses: list[str] = []
+        self._check_writable()
+
+    def _check_writable(self) -> None:
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+            probe = self.root / f".write-probe-{os.getpid()}"
+            probe.write_text("")
+            probe.unlink()
+        except OSError as e:
+            raise CacheError(f"cache_dir={self.root}: cannot write there ({e.strerror or e}); set cache_dir=<folder> "
+                             f"or the SQIL_CACHE environment variable to a writable folder") from None
+
+    def _hit(self, stage: str, key: str, out: Path) -> Stage:
+        """A finished stage, checked against the files it recorded before anything reads them."""
+        first = str(out) not in _CHECKSUMMED
+        problems = verify(out, checksums=first)
+        if problems:
+            raise CacheError(f"cached {stage} stage is damaged: {problems[0]}; {_fix(out)}")
+        _CHECKSUMMED.add(str(out))
+        self.hits.append(stage)
+        return Stage(stage, key, out)
 
     def shorter_budget(self, stage: str, cfg: Any, inputs: tuple["Stage", ...], budget: str) -> Path | None:
         """The folder of ``stage`` whose config and inputs equal these except a smaller value at the
@@ -116,12 +198,10 @@ class Cache:
         out = self.root / stage / key
         done = out / DONE
         if done.exists():
-            self.hits.append(stage)
-            return Stage(stage, key, out)
+            return self._hit(stage, key, out)
         with _locked(self.root / stage / f".{key}.lock"):
             if done.exists():
-                self.hits.append(stage)
-                return Stage(stage, key, out)
+                return self._hit(stage, key, out)
             out.mkdir(parents=True, exist_ok=True)
             (out / "config.json").write_text(json.dumps(
                 {"stage": stage, "cfg": _plain(cfg), "inputs": {s.name: s.key for s in inputs}}, indent=2))
@@ -136,7 +216,9 @@ class Cache:
                     continued = {"continued_from": shorter.name}
             t0 = time.time()
             meta = compute(out) or {}
-            meta = {"stage": stage, "key": key, "seconds": round(time.time() - t0, 2), **continued, **meta}
+            meta = {"stage": stage, "key": key, "seconds": round(time.time() - t0, 2), **continued, **meta,
+                    "files": outputs(out)}
+            _CHECKSUMMED.add(str(out))
             tmp = out / (DONE + ".tmp")
             tmp.write_text(json.dumps(meta, indent=2))
             tmp.replace(done)
@@ -147,7 +229,63 @@ class Cache:
 class PlanCache(Cache):
     """A cache that only names the stage folders: ``run`` returns the stage with its key, computing nothing."""
 
+    def _check_writable(self) -> None:
+        pass
+
     def run(self, stage: str, cfg: Any, inputs: tuple["Stage", ...], compute: Callable[[Path], dict],
             budget: str | None = None) -> Stage:
         key = stage_key(stage, cfg, tuple(s.key for s in inputs))
         return Stage(stage, key, self.root / stage / key)
+
+
+def verify_all(root: Path, repair: bool = False) -> int:
+    """Check every finished entry under ``root``; print one line per entry that is not fine. ``repair``
+    marks a damaged entry unfinished (its ``_done.json`` kept aside as ``_done.damaged.json``), so the next
+    run recomputes it (a training stage resumes from its checkpoint), and records the checksums of an entry
+    from before checksums. Returns the number of damaged entries (before repair)."""
+    damaged = legacy = fine = 0
+    for done in sorted(root.glob(f"*/*/{DONE}")):
+        folder = done.parent
+        meta = json.loads(done.read_text())
+        if "files" not in meta:
+            legacy += 1
+            if repair:
+                meta["files"] = outputs(folder)
+                done.write_text(json.dumps(meta, indent=2))
+            print(f"{folder}: no checksums recorded (written before they were){'; recorded now' if repair else ''}")
+            continue
+        problems = verify(folder)
+        if not problems:
+            fine += 1
+            continue
+        damaged += 1
+        print(f"{folder}: DAMAGED: " + "; ".join(problems))
+        if repair:
+            done.replace(folder / "_done.damaged.json")
+            print(f"{folder}: marked unfinished; the next run that needs it recomputes it")
+    print(f"{fine} entries fine, {damaged} damaged{' (repaired)' if repair and damaged else ''}, "
+          f"{legacy} without checksums, under {root}")
+    return damaged
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m sqil_exp.cache", description="Check the stage cache.")
+    sub = ap.add_subparsers(dest="command", required=True)
+    v = sub.add_parser("verify", help="check every finished stage's files against the sizes and checksums it recorded")
+    v.add_argument("root", nargs="?", default=os.environ.get("SQIL_CACHE", ".cache"),
+                   help="the cache folder (default: $SQIL_CACHE or .cache)")
+    v.add_argument("--repair", action="store_true", help="mark damaged entries unfinished so they are recomputed")
+    a = ap.parse_args(argv)
+    root = Path(a.root)
+    if not root.is_dir():
+        print(f"python -m sqil_exp.cache: {root}: no such cache folder (pass the cache_dir / SQIL_CACHE)",
+              file=sys.stderr)
+        return 2
+    damaged = verify_all(root, a.repair)
+    return 1 if damaged and not a.repair else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

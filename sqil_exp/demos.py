@@ -14,9 +14,11 @@ from typing import Any
 import h5py
 import numpy as np
 
+from .errors import UserError
 
-class DemoFileError(ValueError):
-    pass
+
+class DemoFileError(UserError):
+    """A demonstration file that is missing, truncated or not in the layout; the message names it."""
 
 
 @dataclass

@@ -125,7 +125,7 @@ def evaluate_policy(cfg: Any, policy_dir: Path, out: Path) -> dict:
     from tqdm.auto import tqdm
 
     log = out / "episodes.jsonl"
-    done = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
+    done = read_episodes(log)
     seen = {_job_id(r) for r in done}
     todo = [j for j in episode_jobs(cfg.eval, conditions(cfg.env), out / "videos") if _job_id(j) not in seen]
     bar = tqdm(total=len(seen) + len(todo), initial=len(seen), desc=f"eval {cfg.env.name}", unit="ep")
@@ -140,12 +140,36 @@ def evaluate_policy(cfg: Any, policy_dir: Path, out: Path) -> dict:
                 bar.update(1)
             todo = [j for j in todo if _job_id(j) not in finished]
     bar.close()
+    if done and not any(r["ok"] for r in done):   # a set-up error, not a result: never cache it
+        log.replace(out / "episodes.failed.jsonl")
+        raise RuntimeError(f"every one of the {len(done)} evaluation episodes failed, so nothing is cached "
+                           f"(their records: {out / 'episodes.failed.jsonl'}); the first: "
+                           f"{str(done[0].get('error', '?')).strip().splitlines()[-1]}")
     summary = summarize(done)
     videos = sorted(r["video"] for r in done if r.get("video") and r["ok"])
     if videos:   # LeRobot's layout: per-episode results, the aggregate, and the videos beside them
         (out / "eval_info.json").write_text(json.dumps({"per_episode": done, "aggregated": summary,
                                                         "video_paths": videos}, indent=1))
     return summary
+
+
+def read_episodes(log: Path) -> list[dict]:
+    """The episodes recorded so far. A torn last line (a kill mid-write) is dropped from the file, so that
+    episode is played again; a damaged line before it is an error naming the file."""
+    if not log.exists():
+        return []
+    lines = log.read_text().splitlines()
+    done = []
+    for i, line in enumerate(lines):
+        try:
+            done.append(json.loads(line))
+        except json.JSONDecodeError:
+            if i < len(lines) - 1:
+                from .cache import CacheError
+                raise CacheError(f"{log}: line {i + 1} of {len(lines)} is not a JSON record; delete the file to "
+                                 "evaluate again from the first episode") from None
+            log.write_text("".join(x + "\n" for x in lines[:-1]))   # the torn tail: replay that episode
+    return done
 
 
 def _pool(cfg: Any, policy_dir: Path, n: int) -> ProcessPoolExecutor:
@@ -207,7 +231,7 @@ def _summary(episodes: list[dict]) -> dict:
     out = {"episodes": len(episodes), "seeds": len(per_seed), "failed_episodes": sum(not r["ok"] for r in episodes),
            "return_mean": float(rets.mean()), "return_std": float(rets.std()),
            "return_seed_std": float(np.std([np.mean(v) for v in per_seed.values()]))}
-    if episodes and all("success" in r or not r["ok"] for r in episodes):
+    if any("success" in r for r in episodes) and all("success" in r or not r["ok"] for r in episodes):
         out["success_rate"] = float(np.mean([r.get("success", 0.0) for r in episodes]))
         out["success_seed_std"] = float(np.std([np.mean([r.get("success", 0.0) for r in episodes
                                                          if r["eval_seed"] == s]) for s in per_seed]))

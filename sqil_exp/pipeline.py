@@ -230,26 +230,39 @@ def results_table(metrics: dict) -> str:
 
 
 def run_from_hydra(hcfg) -> float | None:
-    """The ``@hydra.main`` body: type-check, run into Hydra's output dir, print a summary."""
+    """The ``@hydra.main`` body: type-check, run into Hydra's output dir, print a summary.
+
+    A failed run leaves ``error.txt`` (the traceback) in its folder, which the report lists. In a multirun
+    the others go on; a single run exits with the one-line message of a :class:`UserError` (bad input: the
+    key or file and the fix) or the traceback of anything else.
+    """
+    import sys
+    import traceback
+
     from hydra.core.hydra_config import HydraConfig
     from hydra.types import RunMode
 
     from .config import to_typed
+    from .errors import UserError, full_error
 
-    cfg = to_typed(hcfg)
     hc = HydraConfig.get()
     run_dir = Path(hc.runtime.output_dir)
+    for stale in ("metrics.json", "error.txt"):    # a run folder reused by a resumed sweep: this attempt's only
+        (run_dir / stale).unlink(missing_ok=True)
     try:
+        cfg = to_typed(hcfg)
         metrics = run(cfg, run_dir)
-    except Exception:
-        if hc.mode != RunMode.MULTIRUN:
-            raise
-        # one failing run of a sweep must not stop the others: record it, the report lists it
-        import traceback
-
+    except Exception as e:
+        run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "error.txt").write_text(traceback.format_exc())
-        log.error("run failed, traceback in %s", run_dir / "error.txt")
-        return None
+        if hc.mode == RunMode.MULTIRUN:   # one failing run of a sweep must not stop the others
+            log.error("run failed (%s: %s), traceback in %s", type(e).__name__, str(e).splitlines()[0] if str(e)
+                      else "", run_dir / "error.txt")
+            return None
+        if isinstance(e, UserError) and not full_error():
+            print(f"{type(e).__name__}: {e}", file=sys.stderr, flush=True)
+            raise SystemExit(2) from None
+        raise
     ret = metrics.get("evaluate.return_mean")
     summary = {k: metrics[k] for k in ("task", "method", "quantizer", "weight_bits", "act_bits", "seed")}
     if ret is not None:

@@ -1,0 +1,13 @@
+"""Errors a user can fix: the entry points print their one-line message (the key or file and the fix)
+instead of a traceback; ``SQIL_FULL_ERROR=1`` (or Hydra's ``HYDRA_FULL_ERROR=1``) shows the traceback."""
+from __future__ import annotations
+
+import os
+
+
+class UserError(ValueError):
+    """Bad input or a broken file; the message names the key or file and how to fix it."""
+
+
+def full_error() -> bool:
+    return any(os.environ.get(k, "") not in ("", "0") for k in ("SQIL_FULL_ERROR", "HYDRA_FULL_ERROR"))
