@@ -1,6 +1,7 @@
 # LPPD: uniform distillation from the FP policy into the low-bit policy.
 defaults:
   - schema
+  - /method_defaults@_here_
   - _self_
 name: lppd
 quantized: true
@@ -8,6 +9,3 @@ finetune: true
 bc_weight: 0.0
 distill_weight: 1.0
 weighting: uniform
-beta: 2.0
-p: 0.2
-distance: l2

@@ -1,6 +1,7 @@
 # QRD alone (Eq. 6): SIS-weighted distillation toward the FP policy, no BC term.
 defaults:
   - schema
+  - /method_defaults@_here_
   - _self_
 name: qrd
 quantized: true
@@ -8,6 +9,3 @@ finetune: true
 bc_weight: 0.0
 distill_weight: 1.0
 weighting: sis
-beta: 2.0
-p: 0.2
-distance: l2

@@ -1,6 +1,7 @@
 # SQIL (Eq. 7): QAT + QRD.
 defaults:
   - schema
+  - /method_defaults@_here_
   - _self_
 name: sqil
 quantized: true
@@ -8,6 +9,3 @@ finetune: true
 bc_weight: 1.0
 distill_weight: 1.0
 weighting: sis
-beta: 2.0
-p: 0.2
-distance: l2
