@@ -1,4 +1,5 @@
-# The composition root: one option per group. An experiment (+experiment=NAME) overrides them.
+# The composition root: one option per group. An experiment (experiment=NAME, or +experiment=NAME)
+# overrides them; experiment=T where sweeps/T.yaml is a table runs that table (sqil_exp/__main__.py).
 defaults:
   - base_config
   - env: dmc/cartpole_balance
@@ -11,6 +12,7 @@ defaults:
   - trainer: cpu
   - eval: default
   - _self_
+  - experiment: null
 
 seed: 0
 cache_dir: ${oc.env:SQIL_CACHE,.cache}

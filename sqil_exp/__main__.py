@@ -1,18 +1,62 @@
-"""``python -m sqil_exp [+experiment=...] [overrides]``: one pipeline run (or a -m multirun)."""
+"""``python -m sqil_exp [experiment=NAME] [overrides]``: one pipeline run, a -m multirun, or a table.
+
+- ``experiment=NAME`` (``+experiment=NAME`` says the same) picks ``conf/experiment/NAME.yaml``.
+- When ``sweeps/NAME.yaml`` is a table, ``experiment=NAME`` without ``-m`` is that whole table: the
+  same run as ``python -m sqil_exp.sweep NAME`` (the other overrides go to every run of it).
+- A ``-m`` multirun composes every job from a snapshot of ``conf/`` taken when it starts, so editing
+  a yaml while it runs changes none of its jobs.
+"""
 from __future__ import annotations
 
-import hydra
-from omegaconf import DictConfig
+import os
+import sys
+from pathlib import Path
 
 from .config import register
 
 register()
 
 
-@hydra.main(version_base="1.3", config_path="../conf", config_name="config")
-def main(cfg: DictConfig) -> float | None:
+def _task(cfg) -> float | None:
     from .pipeline import run_from_hydra
     return run_from_hydra(cfg)
+
+
+def _table(args: list[str]):
+    """The table spec that ``experiment=NAME`` names, if NAME is a table and nothing asks Hydra itself."""
+    from .table import load_table, table_path
+
+    names = [a.partition("=")[2] for a in args if a.startswith("experiment=")]
+    if len(names) != 1 or any(a.startswith("-") for a in args):     # -m, --cfg, --help, ...: Hydra's
+        return None
+    return load_table(names[0]) if table_path(names[0]) else None
+
+
+def main(argv: list[str] | None = None, conf: str | Path | None = None) -> None:
+    from .table import SpecError, exit_with
+
+    given = list(sys.argv[1:] if argv is None else argv)
+    args = [a[1:] if a.startswith("+experiment=") else a for a in given]     # the defaults list has the slot
+    try:
+        spec = _table(args)
+    except SpecError as e:
+        exit_with(e)
+    if spec is not None:
+        from . import sweep
+
+        extra = [a for a in args if not a.startswith("experiment=")]
+        raise SystemExit(sweep.run(spec, extra=extra, command="python -m sqil_exp " + " ".join(given)))
+
+    import hydra
+
+    from .sweep import CONF_ENV, snapshot_conf
+    from .table import CONF
+
+    conf = Path(conf or os.environ.get(CONF_ENV) or CONF).resolve()
+    if "-m" in args or "--multirun" in args:
+        conf = snapshot_conf(conf)
+    sys.argv = [sys.argv[0], *args]
+    hydra.main(version_base="1.3", config_path=str(conf), config_name="config")(_task)()
 
 
 if __name__ == "__main__":

@@ -445,8 +445,9 @@ def compose(overrides: list[str] | None = None, hydra_node: bool = False) -> Dic
     from hydra import compose as hydra_compose, initialize_config_dir
 
     register()
+    overrides = [o[1:] if o.startswith("+experiment=") else o for o in overrides or []]   # the experiment slot
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        return hydra_compose("config", overrides=list(overrides or []), return_hydra_config=hydra_node)
+        return hydra_compose("config", overrides=overrides, return_hydra_config=hydra_node)
 
 
 def to_typed(cfg: DictConfig) -> Config:

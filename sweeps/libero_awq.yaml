@@ -1,5 +1,5 @@
 # The paper's Table "libero_comparison", AWQ rows: LIBERO success rates of the compact VLA at INT4.
-# Run:     python -m sqil_exp +experiment=libero_awq    (the same multirun; or python -m sqil_exp.sweep sweeps/libero_awq.yaml)
+# Run:     python -m sqil_exp +experiment=libero_awq    (the same run as python -m sqil_exp.sweep libero_awq)
 #          env=libero/spatial|goal|long picks another suite; eval=paper the paper's protocol
 # Report:  python -m sqil_exp.report sweeps/libero_awq.yaml
 name: libero_awq
@@ -7,8 +7,7 @@ title: "LIBERO, compact VLA at INT4 weight-only (AWQ) (paper Table \"libero_comp
 experiment: libero_awq
 command: python -m sqil_exp +experiment=libero_awq     # how the report names its producer
 params:
-  method: fp,ptq,qat,sqil
-  seed: "0"
+  method: fp,ptq,qat,sqil       # one seed, not swept: the runs are multirun/libero_awq/<suite>/method=<method>
 paper_scale: [eval=paper, "seed=0,1,2"]
 table:
   rows: method

@@ -1,14 +1,13 @@
 # The paper's Fig. "3bit_reb" (aggressive quantization, OpenVLA on LIBERO) at INT3: the libero_awq table
 # with AWQ at 3 bits. The paper gives that figure as a plot only, so there is no paper column.
-# Run:     python -m sqil_exp +experiment=libero_awq_w3    (or python -m sqil_exp.sweep sweeps/libero_awq_w3.yaml)
+# Run:     python -m sqil_exp +experiment=libero_awq_w3    (the same run as python -m sqil_exp.sweep libero_awq_w3)
 # Report:  python -m sqil_exp.report sweeps/libero_awq_w3.yaml
 name: libero_awq_w3
 title: "LIBERO, compact VLA at INT3 weight-only (AWQ) (paper Fig. \"3bit_reb\")"
 experiment: libero_awq_w3
 command: python -m sqil_exp +experiment=libero_awq_w3     # how the report names its producer
 params:
-  method: fp,ptq,qat,sqil
-  seed: "0"
+  method: fp,ptq,qat,sqil       # one seed, not swept: the runs are multirun/libero_awq_w3/<suite>/method=<method>
 paper_scale: [eval=paper, "seed=0,1,2"]
 table:
   rows: method

@@ -1,5 +1,5 @@
 # The paper's Table "libero_comparison", QuaRot rows: LIBERO success rates of the compact VLA at INT4.
-# Run:     python -m sqil_exp +experiment=libero_quarot    (the same multirun; or python -m sqil_exp.sweep sweeps/libero_quarot.yaml)
+# Run:     python -m sqil_exp +experiment=libero_quarot    (the same run as python -m sqil_exp.sweep libero_quarot)
 #          env=libero/spatial|goal|long picks another suite; eval=paper the paper's protocol
 # Report:  python -m sqil_exp.report sweeps/libero_quarot.yaml
 name: libero_quarot
@@ -7,8 +7,7 @@ title: "LIBERO, compact VLA at INT4 weight-only (QuaRot) (paper Table \"libero_c
 experiment: libero_quarot
 command: python -m sqil_exp +experiment=libero_quarot     # how the report names its producer
 params:
-  method: fp,ptq,qat,sqil
-  seed: "0"
+  method: fp,ptq,qat,sqil       # one seed, not swept: the runs are multirun/libero_quarot/<suite>/method=<method>
 paper_scale: [eval=paper, "seed=0,1,2"]
 table:
   rows: method

@@ -137,25 +137,47 @@ def test_the_sign_test_is_exact_and_two_sided():
     assert sign_test(8, 5) == pytest.approx(0.581, abs=1e-3)        # 2 * P(X <= 5), X ~ Bin(13, 1/2)
 
 
-def test_a_paired_entry_that_is_not_two_of_the_sweeps_methods_is_named(tmp_path):
-    _libero_run(tmp_path / "runs", "libero_object", "fp", [1, 1])
-    spec = load_spec(ROOT / "sweeps" / "libero_awq.yaml")
-    spec["table"]["paired"] = [["qat", "fp"], ["sqil", "awq"]]
-    with pytest.raises(SystemExit, match=r"table.paired entries \[\['sqil', 'awq'\]\]"):
-        write_report(spec, tmp_path / "runs", tmp_path / "reports", command="x")
+@pytest.mark.parametrize("table", ["libero_awq", "libero_quarot", "libero_awq_w3"])
+def test_the_libero_headline_command_is_its_tables_run(table, monkeypatch):
+    """``python -m sqil_exp +experiment=libero_awq`` is the table ``sweeps/libero_awq.yaml``: the same
+    ``sweep.run`` as ``python -m sqil_exp.sweep libero_awq``, its methods swept from the spec alone."""
+    from sqil_exp import __main__ as entry, sweep
+
+    calls = []
+    monkeypatch.setattr(sweep, "run", lambda spec, **kw: calls.append((spec, kw)) or 0)
+    for main, argv in [(entry.main, [f"+experiment={table}", "env=libero/spatial"]),
+                       (entry.main, [f"experiment={table}", "env=libero/spatial"]),
+                       (sweep.main, [table, "env=libero/spatial"]),
+                       (sweep.main, [f"sweeps/{table}.yaml", "env=libero/spatial"])]:
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        assert e.value.code == 0
+    assert [c[0] for c in calls] == [calls[0][0]] * 4 and calls[0][0].name == table
+    assert all(kw["extra"] == ["env=libero/spatial"] for _, kw in calls)
+    assert calls[0][1]["command"] == f"python -m sqil_exp +experiment={table} env=libero/spatial"
+    (cmd,) = commands(calls[0][0], extra=["env=libero/spatial"])
+    assert cmd[3:] == ["-m", f"+experiment={table}", "method=fp,ptq,qat,sqil", "env=libero/spatial",
+                       f"hydra.sweep.dir=multirun/{table}"]       # folders multirun/<table>/<suite>/method=...
+
+
+def test_an_experiment_that_is_no_table_and_a_hand_made_multirun_go_to_hydra():
+    from sqil_exp.__main__ import _table
+
+    assert _table(["experiment=dmc_w4a4", "env=dmc/walker_stand"]) is None
+    assert _table(["experiment=smoke"]) is None and _table(["method=sqil"]) is None
+    assert _table(["-m", "experiment=libero_awq", "method=fp,sqil"]) is None
+    assert _table(["experiment=libero_awq", "--cfg", "job"]) is None
+    assert _table(["experiment=libero_awq", "method=sqil"]).name == "libero_awq"
 
 
 @pytest.mark.parametrize("experiment", ["libero_awq", "libero_quarot", "libero_awq_w3"])
-def test_the_libero_headline_command_is_its_sweep_files_table(experiment):
-    """``python -m sqil_exp +experiment=libero_awq`` is a multirun over the sweep file's methods that
-    ends by writing the sweep file's report."""
+def test_a_table_experiment_holds_the_config_only(experiment):
+    """The swept keys, the sweep folder and the report live in the table spec, not in the experiment."""
     from omegaconf import OmegaConf
 
     from .conftest import compose_cfg_with_hydra
 
-    cfg = compose_cfg_with_hydra([f"+experiment={experiment}"])
-    spec = load_spec(ROOT / "sweeps" / f"{experiment}.yaml")
-    assert str(cfg.hydra.mode) == "RunMode.MULTIRUN"
-    assert cfg.hydra.sweeper.params.method == spec["params"]["method"]
-    assert cfg.hydra.callbacks.report.sweep == f"sweeps/{experiment}.yaml"
-    assert OmegaConf.select(cfg, "hydra.sweep.dir") == f"multirun/{spec['name']}"
+    for prefix in ("", "+"):
+        cfg = compose_cfg_with_hydra([f"{prefix}experiment={experiment}"])
+        assert cfg.hydra.mode is None and not OmegaConf.select(cfg, "hydra.sweeper.params")
+        assert not cfg.hydra.callbacks and cfg.policy.kind == "vla"

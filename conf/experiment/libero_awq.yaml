@@ -3,9 +3,9 @@
 # demonstrations on one LIBERO suite -> FP compact VLA -> SIS (8 x 8 blurred patches of the agent view)
 # -> AWQ INT4 weight-only PTQ -> QLoRA fine-tuning (QAT / SQIL) -> LIBERO evaluation from
 # the suite's fixed initial states. env=libero/spatial|object|goal|long picks the suite; eval=paper
-# runs the paper's protocol (50 episodes per task, 3 rounds). The command is the whole table: a multirun over
-# the methods (FP, PTQ, QAT, SQIL share the demos, the FP policy and the PTQ model through the cache) that
-# ends by writing reports/libero_awq.{csv,md}; method=sqil picks one row.
+# runs the paper's protocol (50 episodes per task, 3 rounds). python -m sqil_exp experiment=libero_awq is
+# the whole table sweeps/libero_awq.yaml (its methods share the demos, the FP policy and the PTQ model
+# through the cache) and writes reports/libero_awq.{csv,md}; method=sqil picks one row.
 defaults:
   - override /env: libero/object
   - override /expert: scripted
@@ -22,14 +22,3 @@ saliency:
   batch_states: 4       # x 64 perturbed copies per forward pass
   score: mean_action    # each action token's expected value: the greedy decode scores most states exactly 0
 
-hydra:
-  mode: MULTIRUN
-  sweeper:
-    params:
-      method: fp,ptq,qat,sqil      # = sweeps/libero_awq.yaml's params
-  sweep:
-    dir: multirun/libero_awq        # one table for every suite run: a column per suite
-  callbacks:
-    report:
-      _target_: sqil_exp.sweep.WriteReport
-      sweep: sweeps/libero_awq.yaml
