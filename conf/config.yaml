@@ -19,9 +19,9 @@ cache_dir: ${oc.env:SQIL_CACHE,.cache}
 
 hydra:
   run:
-    dir: runs/${now:%Y-%m-%d}/${now:%H-%M-%S}_${env.name}_${method.name}_s${seed}
+    dir: runs/${now:%Y-%m-%d}/${now:%H-%M-%S}_${env.name}_${method.name}_s${seed}_${pid:}   # pid: two runs started in one second never share a folder
   sweep:
-    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}_${pid:}
     subdir: ${env.name}/${hydra.job.override_dirname}
   job:
     chdir: false

@@ -15,9 +15,10 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from .cache import KEYED_IF_SET, NOT_KEYED
+from .errors import UserError
 
 
-class ConfigError(ValueError):
+class ConfigError(UserError):
     """A config value that cannot work; the message names the key and how to fix it."""
 
 
@@ -175,7 +176,7 @@ class DemosConfig:
     noise_correlation: float = field(default=0.8, metadata=KEYED_IF_SET)   # OU: x' = c x + sqrt(1 - c^2) sigma e
 
     def check(self, key: str) -> None:
-        _require(self.episodes >= 1, f"{key}.episodes", "must be >= 1 (N, the number of demo episodes)")
+        _require(self.episodes >= 1, f"{key}.episodes", f"got {self.episodes}; must be >= 1 (N, the number of demo episodes)")
         _require(all(x >= 0 for x in self.action_noise) and 0 <= self.noise_correlation < 1, key,
                  "action_noise stds >= 0 and noise_correlation in [0, 1)")
 
@@ -380,9 +381,11 @@ class EvalConfig:
     videos: int = field(default=0, metadata=NOT_KEYED)   # episodes per condition saved as mp4 (+ eval_info.json)
 
     def check(self, key: str) -> None:
-        _require(self.episodes >= 1, f"{key}.episodes", "must be >= 1")
-        _require(self.seeds >= 1, f"{key}.seeds", "must be >= 1")
-        _require(self.workers >= 1, f"{key}.workers", "must be >= 1")
+        _require(self.episodes >= 1, f"{key}.episodes", f"got {self.episodes}; must be >= 1")
+        _require(self.seeds >= 1, f"{key}.seeds", f"got {self.seeds}; must be >= 1")
+        _require(self.workers >= 1, f"{key}.workers", f"got {self.workers}; must be >= 1")
+        _require(self.episode_timeout > 0, f"{key}.episode_timeout",
+                 f"got {self.episode_timeout}; seconds before a hung episode counts as failed, > 0")
         _require(0 < self.brightness <= 2, f"{key}.brightness", f"got {self.brightness}; a factor in (0, 2]")
         _require(self.paraphrase in (None, "pick up", "grab", "remove", "lift"), f"{key}.paraphrase",
                  f"got {self.paraphrase!r}; null, 'pick up', grab, remove or lift")
@@ -429,7 +432,12 @@ _SCHEMAS = {
 
 
 def register() -> None:
-    """Register the schemas with Hydra's ConfigStore (idempotent)."""
+    """Register the schemas with Hydra's ConfigStore, and the ``pid`` resolver that makes a run folder's
+    name unique among the runs going at once (idempotent)."""
+    import os
+
+    if not OmegaConf.has_resolver("pid"):
+        OmegaConf.register_new_resolver("pid", os.getpid, use_cache=True)
     cs = ConfigStore.instance()
     cs.store(name="base_config", node=Config)
     for (group, name), node in _SCHEMAS.items():
@@ -455,7 +463,11 @@ def to_typed(cfg: DictConfig) -> Config:
     try:
         obj = OmegaConf.to_object(cfg)
     except Exception as e:  # missing mandatory values and type errors carry the key in the message
-        raise ConfigError(str(e).splitlines()[0]) from e
+        msg, key = str(e).splitlines()[0], getattr(e, "full_key", None)
+        if "Interpolation key" in msg and key:   # e.g. the sac expert's budget ${env.expert_steps} on a driving env
+            msg = (f"{key}: {msg}; the chosen group options do not fit together (e.g. the expert of another "
+                   "domain: the experiments in conf/experiment/ pick matching ones)")
+        raise ConfigError(msg) from e
     if not isinstance(obj, Config):
         raise ConfigError("config was not composed on the base_config schema (conf/config.yaml defaults)")
     for f in fields(obj):
