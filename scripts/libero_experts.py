@@ -76,7 +76,8 @@ def git_commit() -> str:
     try:
         sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
                              text=True, check=True).stdout.strip()
-        files = ["sqil_exp/domains/libero.py", "sqil_exp/domains/libero_expert.py", "scripts/libero_experts.py"]
+        files = ["sqil_exp/domains/libero.py", "sqil_exp/domains/libero_expert.py", "sqil_exp/domains/libero_skills",
+                 "scripts/libero_experts.py"]
         dirty = subprocess.run(["git", "status", "--porcelain", "--", *files], cwd=ROOT, capture_output=True,
                                text=True, check=True).stdout.strip()
         return sha + ("+dirty" if dirty else "")
