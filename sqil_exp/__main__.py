@@ -1,8 +1,9 @@
 """``python -m sqil_exp [experiment=NAME] [overrides]``: one pipeline run, a -m multirun, or a table.
 
 - ``experiment=NAME`` (``+experiment=NAME`` says the same) picks ``conf/experiment/NAME.yaml``.
-- When ``sweeps/NAME.yaml`` is a table, ``experiment=NAME`` without ``-m`` is that whole table: the
-  same run as ``python -m sqil_exp.sweep NAME`` (the other overrides go to every run of it).
+- When ``sweeps/NAME.yaml`` is a table, ``experiment=NAME`` is that whole table: the same run as
+  ``python -m sqil_exp.sweep NAME`` (the other overrides go to every run of it). With ``-m`` or
+  ``hydra.mode=RUN`` it is a plain Hydra multirun or one run of the experiment's config.
 - A ``-m`` multirun composes every job from a snapshot of ``conf/`` taken when it starts, so editing
   a yaml while it runs changes none of its jobs.
 """
@@ -27,7 +28,7 @@ def _table(args: list[str]):
     from .table import load_table, table_path
 
     names = [a.partition("=")[2] for a in args if a.startswith("experiment=")]
-    if len(names) != 1 or any(a.startswith("-") for a in args):     # -m, --cfg, --help, ...: Hydra's
+    if len(names) != 1 or any(a.startswith(("-", "hydra.mode=")) for a in args):   # -m, --cfg, hydra.mode=RUN: Hydra's
         return None
     return load_table(names[0]) if table_path(names[0]) else None
 
@@ -53,7 +54,7 @@ def main(argv: list[str] | None = None, conf: str | Path | None = None) -> None:
     from .table import CONF
 
     conf = Path(conf or os.environ.get(CONF_ENV) or CONF).resolve()
-    if "-m" in args or "--multirun" in args:
+    if {"-m", "--multirun", "hydra.mode=MULTIRUN"} & set(args):
         conf = snapshot_conf(conf)
     sys.argv = [sys.argv[0], *args]
     hydra.main(version_base="1.3", config_path=str(conf), config_name="config")(_task)()

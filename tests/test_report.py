@@ -167,6 +167,7 @@ def test_an_experiment_that_is_no_table_and_a_hand_made_multirun_go_to_hydra():
     assert _table(["experiment=smoke"]) is None and _table(["method=sqil"]) is None
     assert _table(["-m", "experiment=libero_awq", "method=fp,sqil"]) is None
     assert _table(["experiment=libero_awq", "--cfg", "job"]) is None
+    assert _table(["experiment=libero_awq", "hydra.mode=RUN", "method=fp", "hydra.run.dir=runs/x"]) is None
     assert _table(["experiment=libero_awq", "method=sqil"]).name == "libero_awq"
 
 
