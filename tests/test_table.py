@@ -237,6 +237,24 @@ def test_a_multiruns_later_jobs_compose_the_config_it_started_with(tmp_path):
     assert jobs == [{"method": "qat", "beta": 2.0}, {"method": "sqil", "beta": 2.0}]
 
 
+def test_a_tables_multiruns_share_one_snapshot_and_its_report_reads_multirun_name(tmp_path, monkeypatch):
+    import shutil
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("SQIL_CACHE", str(tmp_path / "cache"))
+    monkeypatch.delenv(sweep.CONF_ENV, raising=False)
+    launched, reported = [], []
+    monkeypatch.setattr(sweep.subprocess, "run", lambda cmd, env: launched.append((cmd, env[sweep.CONF_ENV]))
+                        or subprocess.CompletedProcess(cmd, 0))
+    monkeypatch.setattr(report, "write_report", lambda spec, root, out, command: reported.append((root, command))
+                        or (shutil.copy(ROOT / "README.md", tmp_path / "t.md"), tmp_path / "t.md"))
+    assert sweep.run(load_table(ROOT / "sweeps" / "mujoco.yaml"), command="python -m sqil_exp.sweep mujoco") == 0
+    assert len(launched) == 3 and len({snap for _, snap in launched}) == 1          # prefetch x 2, the table
+    snap = Path(launched[0][1])
+    assert snap.parent == (tmp_path / "cache" / "conf").resolve() and (snap / "method_defaults.yaml").exists()
+    assert reported == [(Path("multirun/mujoco"), "python -m sqil_exp.sweep mujoco")]
+
+
 # ---------------------------------------------------------------- the method defaults, once
 def test_the_methods_share_their_defaults_from_one_file():
     from .conftest import compose_cfg
