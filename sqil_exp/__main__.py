@@ -33,11 +33,35 @@ def _table(args: list[str]):
     return load_table(names[0]) if table_path(names[0]) else None
 
 
+def options(conf: Path, group: str) -> list[str]:
+    """The options of a config group: its yaml files, with their sub-folders (``dmc/cartpole_balance``)."""
+    root = conf / group
+    return sorted(str(f.relative_to(root).with_suffix("")) for f in root.rglob("*.yaml"))
+
+
+def unknown_option(args: list[str], conf: Path) -> str | None:
+    """The one-line error for ``group=option`` where the group has no such option (None if all exist)."""
+    for a in args:
+        key, eq, value = a.lstrip("+").partition("=")
+        if not eq or "." in key or key.startswith("hydra") or not (conf / key).is_dir() or "," in value:
+            continue
+        if value not in ("null", *options(conf, key)):
+            return f"{key}={value}: no such option; the options of {key}: {', '.join(options(conf, key))}"
+    return None
+
+
 def main(argv: list[str] | None = None, conf: str | Path | None = None) -> None:
     from .table import SpecError, exit_with
 
     given = list(sys.argv[1:] if argv is None else argv)
     args = [a[1:] if a.startswith("+experiment=") else a for a in given]     # the defaults list has the slot
+    from .sweep import CONF_ENV
+    from .table import CONF
+
+    bad = unknown_option(args, Path(conf or os.environ.get(CONF_ENV) or CONF))
+    if bad:
+        print(bad, file=sys.stderr)
+        raise SystemExit(2)
     try:
         spec = _table(args)
     except SpecError as e:

@@ -441,7 +441,15 @@ def register() -> None:
     cs = ConfigStore.instance()
     cs.store(name="base_config", node=Config)
     for (group, name), node in _SCHEMAS.items():
-        cs.store(group=group, name=name, node=node)
+        cs.store(group=f"schema/{group}", name=name.removesuffix("_schema"), node=node)
+        if group == "quantizer":   # still named in its group too: conf/quantizer/*.yaml read it as `- schema`
+            cs.store(group=group, name=name, node=node)
+
+
+def schema_path(group: str, name: str) -> str:
+    """Where a group's schema lives: ``schema/<group>/<name>``, out of the group's own options, so that
+    ``env=...`` lists the tasks and ``method=schema`` is no option."""
+    return f"/schema/{group}/{name.removesuffix('_schema')}"
 
 
 CONF_DIR = Path(__file__).resolve().parents[1] / "conf"

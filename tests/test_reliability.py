@@ -232,3 +232,26 @@ def test_a_misspelt_key_or_option_fails_at_composition_naming_it(overrides, key)
     with pytest.raises(Exception) as e:
         to_typed(compose_cfg(overrides))
     assert key in str(e.value).splitlines()[0]
+
+
+UNKNOWN_OPTIONS = [
+    ("env=dmc/nope", "env=dmc/nope: no such option; the options of env: dmc/cartpole_balance, dmc/cheetah_run"),
+    ("method=schema", "method=schema: no such option; the options of method: fp, lppd, ptq, qat, qrd, sqil"),
+    ("+experiment=nope", "experiment=nope: no such option; the options of experiment: dmc_w4a4"),
+    ("quantizer=w5a5", "quantizer=w5a5: no such option; the options of quantizer:"),
+]
+
+
+@pytest.mark.parametrize("arg,message", UNKNOWN_OPTIONS)
+def test_an_unknown_group_option_lists_the_real_options(arg, message):
+    """The schemas live under schema/, out of the groups: an unknown option lists the tasks, not them."""
+    from sqil_exp.__main__ import unknown_option
+    from sqil_exp.config import CONF_DIR
+
+    assert unknown_option([arg], CONF_DIR).startswith(message)
+    assert unknown_option(["env=dmc/walker_stand", "method=qat,sqil", "method.beta=3"], CONF_DIR) is None
+
+
+def test_the_entry_point_stops_at_an_unknown_option_with_one_line(tmp_path):
+    proc = _cli(["env=dmc/nope"], tmp_path / "cache")
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1

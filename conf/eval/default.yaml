@@ -1,5 +1,5 @@
 defaults:
-  - schema
+  - /schema/eval/schema@_here_
   - _self_
 episodes: 10
 seeds: 1

@@ -1,5 +1,5 @@
 # highway-env's IDM + MOBIL driving a twin of the ego: a demonstrator that needs no training.
 defaults:
-  - idm_schema
+  - /schema/expert/idm@_here_
   - _self_
 eval_episodes: 10

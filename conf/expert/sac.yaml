@@ -1,6 +1,6 @@
 # State-based SAC (stable-baselines3). The step budget is the task's: env.expert_steps.
 defaults:
-  - sac_schema
+  - /schema/expert/sac@_here_
   - _self_
 total_steps: ${env.expert_steps}
 buffer_size: ${env.expert_steps}   # keep every transition

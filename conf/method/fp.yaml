@@ -1,6 +1,6 @@
 # Full-precision BC policy (Eq. 1), evaluated as trained.
 defaults:
-  - schema
+  - /schema/method/schema@_here_
   - /method_defaults@_here_
   - _self_
 name: fp

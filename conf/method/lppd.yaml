@@ -1,6 +1,6 @@
 # LPPD: uniform distillation from the FP policy into the low-bit policy.
 defaults:
-  - schema
+  - /schema/method/schema@_here_
   - /method_defaults@_here_
   - _self_
 name: lppd

@@ -1,6 +1,6 @@
 # Post-training quantization of the FP policy, no fine-tuning.
 defaults:
-  - schema
+  - /schema/method/schema@_here_
   - /method_defaults@_here_
   - _self_
 name: ptq

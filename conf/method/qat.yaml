@@ -1,6 +1,6 @@
 # QAT (Eq. 3): the BC loss on the quantized policy.
 defaults:
-  - schema
+  - /schema/method/schema@_here_
   - /method_defaults@_here_
   - _self_
 name: qat

@@ -1,6 +1,6 @@
 # QRD alone (Eq. 6): SIS-weighted distillation toward the FP policy, no BC term.
 defaults:
-  - schema
+  - /schema/method/schema@_here_
   - /method_defaults@_here_
   - _self_
 name: qrd

@@ -1,6 +1,6 @@
 # SQIL (Eq. 7): QAT + QRD.
 defaults:
-  - schema
+  - /schema/method/schema@_here_
   - /method_defaults@_here_
   - _self_
 name: sqil

@@ -1,6 +1,6 @@
 # The paper's physics policy: a 3-layer MLP with a Gaussian action head.
 defaults:
-  - mlp_schema
+  - /schema/policy/mlp@_here_
   - _self_
 hidden: [256, 256]
 log_std_min: -5.0

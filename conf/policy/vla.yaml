@@ -2,7 +2,7 @@
 # (RMSNorm, RoPE, SwiGLU) emitting 7 action tokens (256 bins over dataset quantiles). Sizes in
 # sqil_exp/policies/vla.py: default (= small, 6.7M params, trains on a CPU), base, deploy (~300 MB decoder).
 defaults:
-  - vla_schema
+  - /schema/policy/vla@_here_
   - _self_
 size: default
 cameras: [agentview_rgb, eye_in_hand_rgb]

@@ -1,6 +1,6 @@
 # RTN PTQ (tensor-wise, weights and activations), LSQ fake quantization for fine-tuning.
 defaults:
-  - schema
+  - rtn_lsq_schema
   - _self_
 name: rtn_lsq
 weight_bits: 2

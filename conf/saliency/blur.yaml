@@ -1,6 +1,6 @@
 # SIS on images: an N x N patch grid, each patch perturbed in turn (blur), every k-th frame.
 defaults:
-  - schema
+  - /schema/saliency/schema@_here_
   - _self_
 perturbation: blur
 grid: 8

@@ -1,6 +1,6 @@
 # SIS (Eqs. 4-5) for state vectors: gaussian noise on one state dimension at a time.
 defaults:
-  - schema
+  - /schema/saliency/schema@_here_
   - _self_
 perturbation: gaussian
 noise_scale: 1.0

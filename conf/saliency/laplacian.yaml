@@ -1,6 +1,6 @@
 # SIS (Eqs. 4-5) for state vectors: laplacian noise on one state dimension at a time.
 defaults:
-  - schema
+  - /schema/saliency/schema@_here_
   - _self_
 perturbation: laplacian
 noise_scale: 1.0

@@ -1,6 +1,6 @@
 # SIS (Eqs. 4-5) for state vectors: uniform noise on one state dimension at a time.
 defaults:
-  - schema
+  - /schema/saliency/schema@_here_
   - _self_
 perturbation: uniform
 noise_scale: 1.0

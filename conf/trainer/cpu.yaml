@@ -1,6 +1,6 @@
 # Lightning trainer. CPU by default; trainer=gpu or trainer=ddp for accelerators.
 defaults:
-  - schema
+  - /schema/trainer/schema@_here_
   - _self_
 fp:
   steps: 20000

@@ -1,5 +1,5 @@
 defaults:
-  - /env/dmc_schema@_here_
+  - /schema/env/dmc@_here_
   - _self_
 name: humanoid_stand
 dmc_domain: humanoid

@@ -4,7 +4,7 @@
 # and two new ones: looks of the rendered frame (RGB-to-grey weights, contrast, brightness, sensor
 # noise); an episode plays weather (seed mod count), so the demos and every evaluation cycle through them. Traffic: 30 vehicles at 1.5x highway-env's density.
 defaults:
-  - /env/highway_schema@_here_
+  - /schema/env/highway@_here_
   - _self_
 name: highway
 vehicles: 30
