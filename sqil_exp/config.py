@@ -243,7 +243,7 @@ class QuantizerConfig:
     quantize_last: bool = True
     step_init: str = "ptq"         # LSQ steps start from the PTQ scales (ptq) or LSQ's 2 mean|x|/sqrt(Qp)
     learn_steps: bool = True
-    # weight-only PTQ of the VLA (name: awq | quarot) and its QLoRA fine-tuning
+    # weight-only PTQ of the VLA (AwqConfig, QuaRotConfig) and its QLoRA fine-tuning
     group_size: int = field(default=128, metadata=KEYED_IF_SET)      # weights per scale; -1: one per output channel
     parts: str = field(default="decoder", metadata=KEYED_IF_SET)     # decoder | vision | both
     clip_search: bool = field(default=False, metadata=KEYED_IF_SET)  # AWQ's clipping search
@@ -253,21 +253,73 @@ class QuantizerConfig:
     lora_alpha: float = field(default=16.0, metadata=KEYED_IF_SET)
 
     def check(self, key: str) -> None:
+        from .quant.registry import handler   # noqa: PLC0415
+
+        try:
+            handler(self.name)
+        except KeyError as e:
+            raise ConfigError(f"{key}.name: got {self.name!r}; {e.args[0]}") from None
+        own = type(self).__dataclass_fields__["name"].default
+        _require(self.name == own, f"{key}.name",
+                 f"got {self.name!r} on the {type(self).__name__} schema, which is {own!r}'s "
+                 f"(name the {self.name}_schema in the option's defaults list)")
         _require(2 <= self.weight_bits <= 16, f"{key}.weight_bits",
                  f"got {self.weight_bits}; bits must lie in 2..16 (the paper studies 3, 4, 8)")
         if self.act_bits is not None:
             _require(2 <= self.act_bits <= 16, f"{key}.act_bits",
                      f"got {self.act_bits}; bits must lie in 2..16, or null for weight-only")
+        _require(self.calib_samples >= 1, f"{key}.calib_samples", "must be >= 1")
+
+
+@dataclass
+class RtnLsqConfig(QuantizerConfig):
+    """RTN PTQ of weights and activations (MLP/CNN), LSQ fake quantization for fine-tuning."""
+    name: str = "rtn_lsq"
+
+    def check(self, key: str) -> None:
+        super().check(key)
         _require(self.granularity in ("tensor", "channel"), f"{key}.granularity", "tensor | channel")
         _require(self.act_range in ("max", "percentile"), f"{key}.act_range", "max | percentile")
         _require(0 < self.act_percentile <= 100, f"{key}.act_percentile", "must lie in (0, 100]")
         _require(self.step_init in ("ptq", "lsq"), f"{key}.step_init", "ptq | lsq")
-        _require(self.calib_samples >= 1, f"{key}.calib_samples", "must be >= 1")
-        _require(self.name in ("rtn_lsq", "awq", "quarot"), f"{key}.name",
-                 f"got {self.name!r}; rtn_lsq (MLP/CNN: RTN PTQ, LSQ fine-tuning) | awq | quarot (VLA, weight-only)")
+
+
+@dataclass
+class _WeightOnlyConfig(QuantizerConfig):
+    """Weight-only group-wise PTQ of the policy's ``quant_spec`` linears; QLoRA fine-tuning."""
+
+    def check(self, key: str) -> None:
+        super().check(key)
         _require(self.parts in ("decoder", "vision", "both"), f"{key}.parts", "decoder | vision | both")
         _require(self.group_size == -1 or self.group_size >= 8, f"{key}.group_size", "-1 (per channel) or >= 8")
-        _require(self.lora_rank >= 1 and self.alpha_grid >= 2, key, "lora_rank >= 1 and alpha_grid >= 2")
+        _require(self.lora_rank >= 1, f"{key}.lora_rank", f"got {self.lora_rank}; must be >= 1")
+
+
+@dataclass
+class AwqConfig(_WeightOnlyConfig):
+    """AWQ: activation-aware scales (``alpha_grid``), optional clipping search (``clip_search``)."""
+    name: str = "awq"
+
+    def check(self, key: str) -> None:
+        super().check(key)
+        _require(self.alpha_grid >= 2, f"{key}.alpha_grid", f"got {self.alpha_grid}; must be >= 2")
+
+
+@dataclass
+class QuaRotConfig(_WeightOnlyConfig):
+    """QuaRot: the rotated residual stream (``rotation_seed``), then ``rounding``: rtn, or gptq on the first
+    ``gptq_samples`` calibration states (null: all ``calib_samples``) with damping ``gptq_damp``."""
+    name: str = "quarot"
+    rounding: str = field(default="rtn", metadata=KEYED_IF_SET)              # rtn | gptq
+    gptq_samples: Optional[int] = field(default=None, metadata=KEYED_IF_SET)
+    gptq_damp: float = field(default=0.01, metadata=KEYED_IF_SET)             # x mean diag(H), added to H
+
+    def check(self, key: str) -> None:
+        super().check(key)
+        _require(self.rounding in ("rtn", "gptq"), f"{key}.rounding", f"got {self.rounding!r}; rtn | gptq")
+        _require(self.gptq_samples is None or self.gptq_samples >= 1, f"{key}.gptq_samples",
+                 f"got {self.gptq_samples}; >= 1, or null for all calib_samples")
+        _require(self.gptq_damp > 0, f"{key}.gptq_damp", f"got {self.gptq_damp}; must be > 0")
 
 
 # ---------------------------------------------------------------- method (objective)
@@ -424,6 +476,9 @@ _SCHEMAS = {
     ("policy", "mlp_schema"): MlpPolicyConfig,
     ("demos", "schema"): DemosConfig,
     ("quantizer", "schema"): QuantizerConfig,
+    ("quantizer", "rtn_lsq_schema"): RtnLsqConfig,
+    ("quantizer", "awq_schema"): AwqConfig,
+    ("quantizer", "quarot_schema"): QuaRotConfig,
     ("method", "schema"): MethodConfig,
     ("saliency", "schema"): SaliencyConfig,
     ("trainer", "schema"): TrainerConfig,

@@ -85,7 +85,7 @@ def saliency(cache: Cache, cfg: Config, demo_stage: Stage, fp_stage: Stage) -> S
 
 
 def quantize(cache: Cache, cfg: Config, demo_stage: Stage, fp_stage: Stage) -> Stage:
-    from .training import ptq
+    from .quant.stage import ptq
 
     def compute(out: Path) -> dict:
         return ptq(cfg, demo_source(demo_stage), fp_stage.path, out)

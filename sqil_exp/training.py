@@ -8,7 +8,6 @@ only, SIS weights. SQIL (Eq. 7): both. LPPD: distillation only, uniform weights.
 from __future__ import annotations
 
 import copy
-import json
 import math
 import warnings
 from dataclasses import dataclass
@@ -292,39 +291,10 @@ def action_errors(policy: nn.Module, d, reference: nn.Module | None = None, max_
     return out
 
 
-def ptq(cfg: Any, demo_file: Path, fp_dir: Path, out: Path) -> dict:
-    """RTN post-training quantization of the FP policy, activations calibrated on demo states.
-
-    BatchNorm is folded into the convs first: the quantized network is the one a deployment runs.
-    """
-    from .quant import fold_batchnorm_, quantize_
-
-    d = load_demos(demo_file)
-    fp = torch.load(fp_dir / "policy.pt", weights_only=False).eval()
-    policy = copy.deepcopy(fp)
-    q = cfg.quantizer
-    rng = np.random.default_rng(cfg.seed)
-    idx = np.sort(rng.choice(len(d), min(q.calib_samples, len(d)), replace=False))
-    calib = to_tensor(take(d.obs, idx))
-    extra: dict = {}
-    if q.name == "rtn_lsq":
-        quantize_(fold_batchnorm_(policy), q, calib)
-    elif q.name == "awq":     # weight-only, activation-aware scales folded into the preceding norms / linears
-        from .quant.awq import awq_quantize_
-        awq_quantize_(policy, (calib, torch.as_tensor(d.actions[idx])), q.weight_bits, q.group_size, q.parts,
-                      clip=q.clip_search, n_grid=q.alpha_grid, report=extra)
-    elif q.name == "quarot":  # weight-only, Hadamard-rotated residual stream, then RTN
-        from .quant.quarot import quarot_quantize_
-        quarot_quantize_(policy, q.weight_bits, q.group_size, q.parts, seed=q.rotation_seed)
-    torch.save(policy, out / "policy.pt")
-    if extra:   # AWQ: the chosen alpha and block-output MSE of every scaled layer group
-        (out / "awq_search.json").write_text(json.dumps(extra, indent=1, default=float))
-    return action_errors(policy, d, fp)
-
-
 def train_quantized(cfg: Any, demo_file: Path, fp_dir: Path, ptq_dir: Path, sis_dir: Path | None,
                     out: Path) -> dict:
-    """Fine-tune the PTQ policy (LSQ: weights and steps train) under the method's objective."""
+    """Fine-tune the PTQ policy, made trainable by its quantizer's handler, under the method's objective."""
+    from .quant.registry import handler
     from .saliency import load_sis, state_weights, top_p_mask
 
     L.seed_everything(cfg.seed, workers=True, verbose=False)
@@ -332,11 +302,7 @@ def train_quantized(cfg: Any, demo_file: Path, fp_dir: Path, ptq_dir: Path, sis_
     d = load_demos(demo_file)
     teacher = torch.load(fp_dir / "policy.pt", weights_only=False)
     student = torch.load(ptq_dir / "policy.pt", weights_only=False)
-    if cfg.quantizer.name in ("awq", "quarot"):   # QLoRA: the quantized base stays frozen, adapters train
-        from .quant.awq import WeightOnlyQuantLinear
-        from .quant.lora import add_lora_
-        targets = [n for n, m in student.named_modules() if isinstance(m, WeightOnlyQuantLinear)]
-        add_lora_(student, cfg.quantizer.lora_rank, cfg.quantizer.lora_alpha, targets=targets)
+    student = handler(cfg.quantizer.name).prepare_finetune(student, cfg.quantizer)   # e.g. LSQ as is, or QLoRA
     sis = load_sis(sis_dir) if sis_dir is not None else None
     weights = state_weights(sis, len(d), m.weighting if m.distill_weight > 0 else "uniform", m.beta, m.p)
     module = ImitationModule(student, Objective(m.bc_weight, m.distill_weight, m.distance),

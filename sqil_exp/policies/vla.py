@@ -291,6 +291,14 @@ class ActionTokenHead(nn.Module):
         return self.tokenizer.decode(logits.argmax(-1))
 
 
+def _decoder_real_tokens(args: tuple, kwargs: dict) -> torch.Tensor | None:
+    """A decoder block call's real tokens (B, S) from its attention mask: the last query sees every real key."""
+    mask = args[3] if len(args) > 3 else kwargs.get("mask")
+    if mask is None or mask.dtype != torch.bool:
+        return None
+    return mask[:, 0, -1, :].expand(args[0].shape[0], -1)
+
+
 # ----------------------------------------------------------------------------- the policy
 class CompactVLA(nn.Module):
     export_kind = "vla_ort"    # sqil_exp.deploy: three ORT graphs, MatMulNBits from the codes
@@ -392,6 +400,51 @@ class CompactVLA(nn.Module):
         if parts == "both":
             return self.vision_linears() + self.decoder_linears()
         raise ValueError(f"quantizer.parts: {parts!r} is not one of decoder, vision, both")
+
+    def quant_spec(self, parts: str = "decoder"):
+        """What a quantizer may touch (``sqil_exp.quant.spec``): the ``parts`` linears; AWQ's scale groups
+        (the ViT's GELU through ``ScaledActivation``; up -> down only while down's input is not rotated
+        online); QuaRot's rotation points of the decoder's residual stream (None for ``parts=vision``:
+        the ViT's LayerNorm subtracts the mean, it is not rotation-invariant)."""
+        from ..quant.spec import Block, HeadRotation, OnlineRotation, QuantSpec, Rotation, ScaleGroup
+
+        linears = self.quant_targets(parts)
+        blocks, groups, no_clip = [], [], set()
+        for i, blk in enumerate(self.vision.blocks):
+            b = f"vision.blocks.{i}"
+            blocks.append(Block(b))
+            groups += [ScaleGroup(f"{b}.norm1", "norm", (f"{b}.attn.qkv",), b),
+                       ScaleGroup(f"{b}.attn.qkv", "rows", (f"{b}.attn.proj",), b, start=2 * blk.attn.proj.in_features),
+                       ScaleGroup(f"{b}.norm2", "norm", (f"{b}.mlp.fc1",), b),
+                       ScaleGroup(f"{b}.mlp.act", "activation", (f"{b}.mlp.fc2",), b)]
+            no_clip.add(f"{b}.attn.qkv")
+        norms, readers, writers, heads, online = [], [], [], [], []
+        for i, blk in enumerate(self.decoder.layers):
+            b = f"decoder.layers.{i}"
+            at, mlp = blk.self_attn, blk.mlp
+            qkv = tuple(f"{b}.self_attn.{m}_proj" for m in "qkv")
+            gate_up = (f"{b}.mlp.gate_proj", f"{b}.mlp.up_proj")
+            blocks.append(Block(b, _decoder_real_tokens))
+            groups.append(ScaleGroup(f"{b}.input_layernorm", "norm", qkv, b))
+            if at.v_proj.out_features == at.o_proj.in_features:
+                groups.append(ScaleGroup(f"{b}.self_attn.v_proj", "rows", (f"{b}.self_attn.o_proj",), b))
+            groups.append(ScaleGroup(f"{b}.post_attention_layernorm", "norm", gate_up, b))
+            if mlp.online_rotation is None:                       # a rotated input cannot take the scale
+                groups.append(ScaleGroup(f"{b}.mlp.up_proj", "rows", (f"{b}.mlp.down_proj",), b))
+            no_clip.update(qkv[:2])
+            norms += [(f"{b}.input_layernorm", qkv), (f"{b}.post_attention_layernorm", gate_up)]
+            readers += [*qkv, *gate_up]
+            writers += [f"{b}.self_attn.o_proj", f"{b}.mlp.down_proj"]
+            heads.append(HeadRotation(qkv[2], f"{b}.self_attn.o_proj", at.heads, at.head_dim))
+            online.append(OnlineRotation(f"{b}.mlp", f"{b}.mlp.down_proj"))
+        rotation = None
+        if parts != "vision":
+            prefix = [f"{p}.fc2" for p, m in (("projector", self.projector), ("proprio_projector", self.proprio_projector))
+                      if m is not None]                       # the prefix tokens' writers
+            rotation = Rotation(self.lm_head.in_features, tuple(norms) + (("decoder.norm", ("lm_head",)),),
+                                ("embed_tokens", "action_embed"), tuple(prefix + writers),
+                                tuple(readers) + ("lm_head",), tuple(heads), tuple(online))
+        return QuantSpec(linears, blocks, groups, frozenset(no_clip), rotation)
 
     def param_counts(self) -> dict[str, int]:
         n = lambda m: sum(p.numel() for p in m.parameters())   # noqa: E731

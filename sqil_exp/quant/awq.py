@@ -35,6 +35,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .registry import register_quantizer
+from .spec import Block, QuantSpec, ScaleGroup, spec_of
+
 
 # ----------------------------------------------------------------------------- the storage format
 def _grouped(w: torch.Tensor, group_size: int) -> tuple[torch.Tensor, int]:
@@ -135,11 +138,7 @@ def set_module(model: nn.Module, name: str, new: nn.Module) -> None:
 
 
 def _targets(model: nn.Module, parts: str, names: list[str] | None) -> list[str]:
-    if names is not None:
-        return list(names)
-    if hasattr(model, "quant_targets"):
-        return model.quant_targets(parts)
-    return [n for n, m in model.named_modules() if isinstance(m, nn.Linear)]
+    return list(names) if names is not None else spec_of(model, parts).linears
 
 
 @torch.no_grad()
@@ -189,44 +188,30 @@ def _fold_rows(layer: nn.Linear, start: int = 0):
     return fold
 
 
-def _fold_activation(mlp: nn.Module):
+def _fold_activation(model: nn.Module, name: str):
     def fold(s):
-        act = mlp.act
+        act = model.get_submodule(name)
         if isinstance(act, ScaledActivation):
             act.scales.mul_(s)
         else:
-            mlp.act = ScaledActivation(act, s)
+            set_module(model, name, ScaledActivation(act, s))
     return fold
 
 
-def _block_groups(block: nn.Module) -> list[_Group]:
-    from ..policies.vla import LlamaBlock, ViTBlock
-    if isinstance(block, LlamaBlock):
-        at, mlp = block.self_attn, block.mlp
-        groups = [_Group([at.q_proj, at.k_proj, at.v_proj], _fold_norm(block.input_layernorm))]
-        if at.v_proj.out_features == at.o_proj.in_features:
-            groups.append(_Group([at.o_proj], _fold_rows(at.v_proj)))
-        groups.append(_Group([mlp.gate_proj, mlp.up_proj], _fold_norm(block.post_attention_layernorm)))
-        if mlp.online_rotation is None:                       # a rotated input cannot take the scale
-            groups.append(_Group([mlp.down_proj], _fold_rows(mlp.up_proj)))
-        return groups
-    if isinstance(block, ViTBlock):
-        at, mlp = block.attn, block.mlp
-        d = at.proj.in_features
-        return [_Group([at.qkv], _fold_norm(block.norm1)), _Group([at.proj], _fold_rows(at.qkv, 2 * d)),
-                _Group([mlp.fc1], _fold_norm(block.norm2)), _Group([mlp.fc2], _fold_activation(mlp))]
-    raise TypeError(f"awq: no scale groups known for {type(block).__name__}")
+def _group(model: nn.Module, g: ScaleGroup) -> _Group:
+    layers = [model.get_submodule(n) for n in g.layers]
+    if g.kind == "norm":
+        return _Group(layers, _fold_norm(model.get_submodule(g.prev)))
+    if g.kind == "rows":
+        return _Group(layers, _fold_rows(model.get_submodule(g.prev), g.start))
+    if g.kind == "activation":
+        return _Group(layers, _fold_activation(model, g.prev))
+    raise ValueError(f"awq: unknown scale-group kind {g.kind!r} (norm | rows | activation)")
 
 
-def _blocks_of(model: nn.Module, targets: set[str]) -> list[tuple[str, nn.Module]]:
-    """The transformer blocks that hold at least one target linear, in module order."""
-    from ..policies.vla import LlamaBlock, ViTBlock
-    out = []
-    for name, m in model.named_modules():
-        if isinstance(m, (LlamaBlock, ViTBlock)):
-            if any(t.startswith(name + ".") for t in targets):
-                out.append((name, m))
-    return out
+def _blocks_of(spec: QuantSpec, targets: set[str]) -> list[Block]:
+    """The spec's blocks that hold at least one target linear, in module order."""
+    return [b for b in spec.blocks if any(t.startswith(b.name + ".") for t in targets)]
 
 
 @torch.no_grad()
@@ -245,37 +230,31 @@ def _capture_block_inputs(model: nn.Module, blocks: list[nn.Module], calib: tupl
     return seen
 
 
-def _token_rows(block: nn.Module, args: tuple, kwargs: dict) -> torch.Tensor | None:
-    """Which tokens of a call are real (B, S) bool, or None for all: the decoder's padding positions
-    (never attended to) stay out of the calibration statistics and the search losses."""
-    from ..policies.vla import LlamaBlock
-    if not isinstance(block, LlamaBlock):
-        return None
-    mask = args[3] if len(args) > 3 else kwargs.get("mask")
-    if mask is None or mask.dtype != torch.bool:
-        return None
-    return mask[:, 0, -1, :].expand(args[0].shape[0], -1)     # the last query sees every real key
+def _token_rows(block: Block, args: tuple, kwargs: dict) -> torch.Tensor | None:
+    """Which tokens of a call are real (B, S) bool, or None for all: padding positions (never attended
+    to) stay out of the calibration statistics and the search losses."""
+    return None if block.real_tokens is None else block.real_tokens(args, kwargs)
 
 
 def _rows(t: torch.Tensor, keep: torch.Tensor | None) -> torch.Tensor:
     return t.reshape(-1, t.shape[-1]) if keep is None else t[keep]
 
 
-def _run_block(block: nn.Module, calls: list) -> torch.Tensor:
+def _run_block(block: nn.Module, calls: list, spec: Block | None = None) -> torch.Tensor:
     outs = []
     for args, kwargs in calls:
         o = block(*args, **kwargs)
-        outs.append(_rows(o[0] if isinstance(o, tuple) else o, _token_rows(block, args, kwargs)))
+        outs.append(_rows(o[0] if isinstance(o, tuple) else o, None if spec is None else _token_rows(spec, args, kwargs)))
     return torch.cat(outs)
 
 
-def _layer_inputs(block: nn.Module, calls: list, layers: list[nn.Module]) -> dict[int, torch.Tensor]:
+def _layer_inputs(block: nn.Module, calls: list, layers: list[nn.Module], spec: Block | None = None) -> dict[int, torch.Tensor]:
     got: dict[int, list] = {id(m): [] for m in layers}
     keep: list = [None]
     hs = [m.register_forward_pre_hook(lambda mod, args: got[id(mod)].append(_rows(args[0], keep[0]))) for m in layers]
     try:
         for args, kwargs in calls:
-            keep[0] = _token_rows(block, args, kwargs)
+            keep[0] = None if spec is None else _token_rows(spec, args, kwargs)
             block(*args, **kwargs)
     finally:
         for h in hs:
@@ -285,9 +264,10 @@ def _layer_inputs(block: nn.Module, calls: list, layers: list[nn.Module]) -> dic
 
 @torch.no_grad()
 def search_scale(block: nn.Module, calls: list, quantized: list[nn.Linear], x: torch.Tensor,
-                 bits: int, group_size: int, sym: bool, n_grid: int = 20, fp_out: torch.Tensor | None = None):
+                 bits: int, group_size: int, sym: bool, n_grid: int = 20, fp_out: torch.Tensor | None = None,
+                 spec: Block | None = None):
     """AWQ's grid search: (best s (in,), best alpha, {alpha: block-output MSE})."""
-    fp_out = _run_block(block, calls) if fp_out is None else fp_out
+    fp_out = _run_block(block, calls, spec) if fp_out is None else fp_out
     x_mean = x.abs().float().mean(0)
     originals = [m.weight.detach().clone() for m in quantized]
     losses, best = {}, (float("inf"), None, None)
@@ -298,7 +278,7 @@ def search_scale(block: nn.Module, calls: list, quantized: list[nn.Linear], x: t
             s = s / (s.max() * s.min()).sqrt()
             for m, w in zip(quantized, originals):
                 m.weight.copy_(fake_quantize_groups(w * s, bits, group_size, sym) / s)
-            loss = (_run_block(block, calls) - fp_out).float().pow(2).mean().item()
+            loss = (_run_block(block, calls, spec) - fp_out).float().pow(2).mean().item()
             losses[alpha] = loss
             if loss < best[0]:
                 best = (loss, s.clone(), alpha)
@@ -344,30 +324,32 @@ def awq_scale_(model: nn.Module, calib: tuple, bits: int = 4, group_size: int = 
     from tqdm.auto import tqdm
 
     model.eval()
-    targets = _targets(model, parts, names)
+    spec = spec_of(model, parts)
+    targets = list(names) if names is not None else spec.linears
     tset = set(targets)
-    blocks = _blocks_of(model, tset)
-    calls = _capture_block_inputs(model, [b for _, b in blocks], calib)
-    name_of = {id(m): n for n, m in model.named_modules()}
-    for bname, block in tqdm(blocks, desc="AWQ search", unit="block", leave=False):
-        bc = calls[id(block)]
-        fp_out = _run_block(block, bc)
-        groups = [g for g in _block_groups(block) if any(name_of[id(m)] in tset for m in g.layers)]
-        inputs = _layer_inputs(block, bc, [g.layers[0] for g in groups])
-        for g in groups:
-            quantized = [m for m in g.layers if name_of[id(m)] in tset]
+    blocks = _blocks_of(spec, tset)
+    modules = [model.get_submodule(b.name) for b in blocks]
+    calls = _capture_block_inputs(model, modules, calib)
+    for bspec, block in tqdm(list(zip(blocks, modules)), desc="AWQ search", unit="block", leave=False):
+        bname, bc = bspec.name, calls[id(block)]
+        fp_out = _run_block(block, bc, bspec)
+        specs = [g for g in spec.groups if g.block == bname and any(n in tset for n in g.layers)]
+        groups = [_group(model, g) for g in specs]
+        inputs = _layer_inputs(block, bc, [g.layers[0] for g in groups], bspec)
+        for gs, g in zip(specs, groups):
+            quantized = [m for n, m in zip(gs.layers, g.layers) if n in tset]
             s, alpha, losses = search_scale(block, bc, quantized, inputs[id(g.layers[0])], bits, group_size, sym,
-                                            n_grid, fp_out)
+                                            n_grid, fp_out, bspec)
             g.fold(s)
             for m in g.layers:
                 m.weight.mul_(s[None, :])
             if report is not None:
-                report[f"{bname}:{'+'.join(name_of[id(m)].rsplit('.', 1)[-1] for m in g.layers)}"] = {
+                report[f"{bname}:{'+'.join(n.rsplit('.', 1)[-1] for n in gs.layers)}"] = {
                     "alpha": alpha, "mse": losses[alpha], "mse_alpha0": losses[0.0]}
         if clip:
             qlayers = [m for n, m in block.named_modules() if f"{bname}.{n}" in tset
-                       and not n.endswith(("q_proj", "k_proj", "attn.qkv"))]
-            inputs = _layer_inputs(block, bc, qlayers)
+                       and f"{bname}.{n}" not in spec.no_clip]
+            inputs = _layer_inputs(block, bc, qlayers, bspec)
             for m in qlayers:
                 mx = search_clip(m.weight, inputs[id(m)], bits, group_size, sym, n_grid)
                 wg, _ = _grouped(m.weight, group_size)
@@ -384,3 +366,21 @@ def awq_quantize_(model: nn.Module, calib: tuple, bits: int = 4, group_size: int
     for n in targets:
         set_module(model, n, WeightOnlyQuantLinear.from_linear(model.get_submodule(n), bits, group_size, sym))
     return model.requires_grad_(False)
+
+
+@register_quantizer("awq")
+class Awq:
+    """``quantizer=awq_w4``: AWQ on the policy's scale groups, activations from the calibration batch; the
+    fine-tune trains LoRA adapters on the frozen quantized base (QLoRA)."""
+
+    report_file = "awq_search.json"     # the chosen alpha and block-output MSE of every scale group
+
+    @staticmethod
+    def ptq(policy: nn.Module, cfg: Any, calib: Any, report: dict) -> nn.Module:
+        return awq_quantize_(policy, calib.args(policy), cfg.weight_bits, cfg.group_size, cfg.parts,
+                             clip=cfg.clip_search, n_grid=cfg.alpha_grid, report=report)
+
+    @staticmethod
+    def prepare_finetune(student: nn.Module, cfg: Any) -> nn.Module:
+        from .lora import qlora_
+        return qlora_(student, cfg)

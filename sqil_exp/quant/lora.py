@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import copy
 import math
+from typing import Any
 
 import torch
 from torch import nn
 
 from .awq import WeightOnlyQuantLinear, set_module
+from .spec import spec_of
 
 
 class LoraLinear(nn.Module):
@@ -48,9 +50,9 @@ class LoraLinear(nn.Module):
 
 
 def default_targets(model: nn.Module) -> list[str]:
-    """The policy's decoder linears if it names them, else every quantized linear."""
-    if hasattr(model, "decoder_linears"):
-        return model.decoder_linears()
+    """The linears of the policy's ``quant_spec()`` (its default parts) if it has one, else every quantized linear."""
+    if hasattr(model, "quant_spec"):
+        return spec_of(model).linears
     return [n for n, m in model.named_modules() if isinstance(m, WeightOnlyQuantLinear)]
 
 
@@ -65,6 +67,13 @@ def add_lora_(model: nn.Module, r: int = 32, alpha: float = 16.0, dropout: float
             raise ValueError(f"lora: {n} already has an adapter")
         set_module(model, n, LoraLinear(m, r, alpha, dropout))
     return model
+
+
+def qlora_(student: nn.Module, cfg: Any) -> nn.Module:
+    """The fine-tune of a weight-only quantized policy: adapters (``cfg.lora_rank``, ``cfg.lora_alpha``) on
+    every quantized linear, the base frozen."""
+    targets = [n for n, m in student.named_modules() if isinstance(m, WeightOnlyQuantLinear)]
+    return add_lora_(student, cfg.lora_rank, cfg.lora_alpha, targets=targets)
 
 
 def lora_parameters(model: nn.Module) -> list[nn.Parameter]:

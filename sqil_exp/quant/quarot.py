@@ -28,11 +28,14 @@ with ``parts="vision"|"both"`` its linears get the same quantizer unrotated.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 from torch import nn
 
-from .awq import WeightOnlyQuantLinear, _grouped, _targets, group_qparams, set_module
+from .awq import WeightOnlyQuantLinear, _grouped, _rows, _token_rows, group_qparams, set_module
+from .registry import register_quantizer
+from .spec import QuantSpec, spec_of
 
 
 # ----------------------------------------------------------------------------- Hadamard matrices
@@ -115,56 +118,48 @@ def _apply(m: nn.Module, fn) -> None:
 
 
 @torch.no_grad()
-def rotate_(policy: nn.Module, seed: int = 0) -> nn.Module:
-    """Fold the decoder's norms and rotate its residual stream (in place; same function). See the module doc."""
+def rotate_(policy: nn.Module, seed: int = 0, spec: QuantSpec | None = None) -> nn.Module:
+    """Fold the norms and rotate the residual stream at the rotation points of ``spec`` (default: the
+    policy's own spec), in place; the same function. See the module doc."""
     g = torch.Generator().manual_seed(seed)
-    dec = policy.decoder
-    layers = list(dec.layers)
-    dim = policy.lm_head.in_features
-    # 1. fold RMSNorm weights into the readers
-    for blk in layers:
-        for norm, readers in ((blk.input_layernorm, (blk.self_attn.q_proj, blk.self_attn.k_proj, blk.self_attn.v_proj)),
-                              (blk.post_attention_layernorm, (blk.mlp.gate_proj, blk.mlp.up_proj))):
-            gw = norm.weight.data.double()
-            for r in readers:
-                _apply(r, lambda w: w * gw[None, :])
-            norm.weight.data.fill_(1.0)
-    gw = dec.norm.weight.data.double()
-    _apply(policy.lm_head, lambda w: w * gw[None, :])
-    dec.norm.weight.data.fill_(1.0)
+    rot = (spec or spec_of(policy)).rotation
+    if rot is None:
+        raise ValueError(f"quarot: {type(policy).__name__}'s quant_spec names no rotation points")
+    m = policy.get_submodule
+    # 1. fold the norm weights into their readers
+    for norm_name, readers in rot.norms:
+        norm = m(norm_name)
+        gw = norm.weight.data.double()
+        for r in readers:
+            _apply(m(r), lambda w: w * gw[None, :])
+        norm.weight.data.fill_(1.0)
     # 2. the residual rotation
-    q = random_rotation(dim, g)
-    for emb in (policy.embed_tokens, policy.action_embed):
-        _apply(emb, lambda w: w @ q)
-    for projector in (policy.projector, policy.proprio_projector):   # the prefix tokens' writers
-        if projector is None:
-            continue
-        fc2 = projector.fc2
-        _apply(fc2, lambda w: q.T @ w)
-        if fc2.bias is not None:
-            fc2.bias.data = (fc2.bias.data.double() @ q).to(fc2.bias.dtype)
-    for blk in layers:
-        at, mlp = blk.self_attn, blk.mlp
-        for r in (at.q_proj, at.k_proj, at.v_proj, mlp.gate_proj, mlp.up_proj):
-            _apply(r, lambda w: w @ q)
-        for wr in (at.o_proj, mlp.down_proj):
-            _apply(wr, lambda w: q.T @ w)
-    _apply(policy.lm_head, lambda w: w @ q)
-    # 3. per-head Hadamard fused into v_proj (output) and o_proj (input)
-    hd = layers[0].self_attn.head_dim
-    for blk in layers:
-        at = blk.self_attn
-        hh = torch.block_diag(*[random_rotation(hd, g)] * at.heads)
-        _apply(at.v_proj, lambda w: hh.T @ w)
-        _apply(at.o_proj, lambda w: w @ hh)
-    # 4. the online Hadamard before down_proj
-    hidden = layers[0].mlp.down_proj.in_features
-    for blk in layers:
-        hf = random_rotation(hidden, g)
-        _apply(blk.mlp.down_proj, lambda w: w @ hf)
-        blk.mlp.online_rotation = hf.to(blk.mlp.down_proj.weight.dtype)
-    policy.quarot = {"seed": seed, "residual": rotation_kind(dim), "head": rotation_kind(hd),
-                     "ffn": rotation_kind(hidden)}
+    q = random_rotation(rot.dim, g)
+    for emb in rot.embeddings:
+        _apply(m(emb), lambda w: w @ q)
+    for wr in rot.writers:
+        layer = m(wr)
+        _apply(layer, lambda w: q.T @ w)
+        if getattr(layer, "bias", None) is not None:
+            layer.bias.data = (layer.bias.data.double() @ q).to(layer.bias.dtype)
+    for r in rot.readers:
+        _apply(m(r), lambda w: w @ q)
+    # 3. per-head rotations fused into the value projection (output) and the output projection (input)
+    for h in rot.heads:
+        hh = torch.block_diag(*[random_rotation(h.head_dim, g)] * h.heads)
+        _apply(m(h.value), lambda w: hh.T @ w)
+        _apply(m(h.output), lambda w: w @ hh)
+    # 4. the online rotations
+    for o in rot.online:
+        reader = m(o.reader)
+        hf = random_rotation(reader.in_features, g)
+        _apply(reader, lambda w: w @ hf)
+        m(o.module).online_rotation = hf.to(reader.weight.dtype)
+    policy.quarot = {"seed": seed, "residual": rotation_kind(rot.dim)}
+    if rot.heads:
+        policy.quarot["head"] = rotation_kind(rot.heads[0].head_dim)
+    if rot.online:
+        policy.quarot["ffn"] = rotation_kind(m(rot.online[0].reader).in_features)
     return policy
 
 
@@ -208,18 +203,24 @@ def gptq_codes(w: torch.Tensor, h: torch.Tensor, bits: int, group_size: int, sym
 
 
 @torch.no_grad()
-def _gptq_quantize_(model: nn.Module, names: list[str], calib: tuple, bits: int, group_size: int, sym: bool) -> None:
-    """Sequential: the layers of one block at a time, their inputs taken with the earlier blocks already quantized."""
+def _gptq_quantize_(model: nn.Module, names: list[str], calib: tuple, bits: int, group_size: int, sym: bool,
+                    spec: QuantSpec | None = None, percdamp: float = 0.01) -> None:
+    """Sequential: the layers of one block at a time (the spec's blocks), their inputs taken with the earlier
+    blocks already quantized."""
+    spec = spec or spec_of(model)
     by_block: dict[str, list[str]] = {}
     for n in names:
-        by_block.setdefault(n.rsplit(".", 2)[0], []).append(n)
-    from .awq import _rows, _token_rows
+        owner = spec.block_of(n)
+        if owner is None:
+            raise ValueError(f"gptq: {n} is in no block of the policy's quant_spec")
+        by_block.setdefault(owner.name, []).append(n)
     for bname, group in by_block.items():
+        bspec = spec.block(bname)
         stats: dict[str, list] = {n: [None, 0] for n in group}
         keep: list = [None]
 
-        def block_hook(mod, args, kwargs):
-            keep[0] = _token_rows(mod, args, kwargs)            # padding tokens stay out of X^T X
+        def block_hook(mod, args, kwargs, bspec=bspec):
+            keep[0] = _token_rows(bspec, args, kwargs)          # padding tokens stay out of X^T X
 
         def hook(mod, args, n):
             x = _rows(args[0], keep[0]).double()
@@ -236,26 +237,46 @@ def _gptq_quantize_(model: nn.Module, names: list[str], calib: tuple, bits: int,
                 h.remove()
         for n in group:
             layer = model.get_submodule(n)
-            codes, scales, zeros = gptq_codes(layer.weight, stats[n][0] / stats[n][1], bits, group_size, sym)
+            codes, scales, zeros = gptq_codes(layer.weight, stats[n][0] / stats[n][1], bits, group_size, sym,
+                                              percdamp)
             set_module(model, n, WeightOnlyQuantLinear(codes, scales, zeros, bits, group_size, layer.bias))
 
 
 @torch.no_grad()
 def quarot_quantize_(policy: nn.Module, bits: int = 4, group_size: int = 128, parts: str = "decoder",
                      method: str = "rtn", calib: tuple | None = None, seed: int = 0, sym: bool = False,
-                     rotate: bool = True) -> nn.Module:
-    """QuaRot: ``rotate_`` (decoder), then RTN or GPTQ weight-only quantization of the target linears."""
+                     rotate: bool = True, percdamp: float = 0.01) -> nn.Module:
+    """QuaRot: ``rotate_`` (where the spec of ``parts`` names rotation points), then RTN or GPTQ
+    weight-only quantization of the spec's linears. ``calib``: the arguments of one forward (GPTQ)."""
     policy.eval()
-    if rotate and parts in ("decoder", "both"):
-        rotate_(policy, seed)
-    names = _targets(policy, parts, None)
+    spec = spec_of(policy, parts)
+    if rotate and spec.rotation is not None:
+        rotate_(policy, seed, spec)
+    names = spec.linears
     if method == "rtn":
         for n in names:
             set_module(policy, n, WeightOnlyQuantLinear.from_linear(policy.get_submodule(n), bits, group_size, sym))
     elif method == "gptq":
         if calib is None:
             raise ValueError("quarot: method=gptq needs a calibration batch (obs, actions)")
-        _gptq_quantize_(policy, names, calib, bits, group_size, sym)
+        _gptq_quantize_(policy, names, calib, bits, group_size, sym, spec, percdamp)
     else:
-        raise ValueError(f"quantizer.method: {method!r} is not one of rtn, gptq")
+        raise ValueError(f"quantizer.rounding: {method!r} is not one of rtn, gptq")
     return policy.requires_grad_(False)
+
+
+@register_quantizer("quarot")
+class QuaRot:
+    """``quantizer=quarot_w4``: rotate, then round (``quantizer.rounding``: rtn, or gptq calibrated on the
+    first ``gptq_samples`` demo states with damping ``gptq_damp``); the fine-tune is QLoRA."""
+
+    @staticmethod
+    def ptq(policy: nn.Module, cfg: Any, calib: Any, report: dict) -> nn.Module:
+        args = calib.head(cfg.gptq_samples).args(policy) if cfg.rounding == "gptq" else None
+        return quarot_quantize_(policy, cfg.weight_bits, cfg.group_size, cfg.parts, method=cfg.rounding, calib=args,
+                                seed=cfg.rotation_seed, percdamp=cfg.gptq_damp)
+
+    @staticmethod
+    def prepare_finetune(student: nn.Module, cfg: Any) -> nn.Module:
+        from .lora import qlora_
+        return qlora_(student, cfg)

@@ -1,0 +1,24 @@
+"""``quantizer=w4a4`` (and the other w*a* options): RTN PTQ of weights and activations, LSQ fine-tuning."""
+from __future__ import annotations
+
+from typing import Any
+
+from torch import nn
+
+from .fake import fold_batchnorm_, quantize_
+from .registry import register_quantizer
+
+
+@register_quantizer("rtn_lsq")
+class RtnLsq:
+    """PTQ: BatchNorm folded into the convs (the network a deployment runs), then RTN fake quantization,
+    activation ranges from the calibration states. Fine-tune: the LSQ fake-quantized layers train as they are
+    (weights, and the steps with ``learn_steps``)."""
+
+    @staticmethod
+    def ptq(policy: nn.Module, cfg: Any, calib: Any, report: dict) -> nn.Module:
+        return quantize_(fold_batchnorm_(policy), cfg, calib.obs)
+
+    @staticmethod
+    def prepare_finetune(student: nn.Module, cfg: Any) -> nn.Module:
+        return student
