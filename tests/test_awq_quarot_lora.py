@@ -221,3 +221,69 @@ def test_lora_wraps_plain_linears_too():
     assert sum(p.requires_grad for p in policy.parameters()) == 2 * 4
     with pytest.raises(ValueError, match="already"):
         add_lora_(policy, targets=policy.vision_linears()[:1])
+
+
+# ----------------------------------------------------------------------------- GPTQ as QuaRot's rounding
+def _layer_inputs_of(model: nn.Module, names: list[str], batch) -> dict[str, torch.Tensor]:
+    got: dict[str, list] = {n: [] for n in names}
+    hs = [model.get_submodule(n).register_forward_pre_hook(lambda m, a, n=n: got[n].append(a[0].reshape(-1, a[0].shape[-1])))
+          for n in names]
+    with torch.no_grad():
+        model(*batch)
+    for h in hs:
+        h.remove()
+    return {n: torch.cat(v) for n, v in got.items()}
+
+
+def test_gptq_rounding_of_the_rotated_weights_has_no_more_layer_output_error_than_rtn():
+    """On the calibration inputs of each rotated linear, GPTQ's output error is at most RTN's (GPTQ minimises
+    exactly that, column by column, up to its damping); per layer and summed."""
+    from sqil_exp.quant.awq import dequantize_groups, fake_quantize_groups
+    from sqil_exp.quant.quarot import gptq_codes
+
+    rotated = rotate_(with_weight_outliers(tiny_vla()), seed=0)
+    batch = calib(rotated, b=8)
+    names = rotated.decoder_linears()
+    xs = _layer_inputs_of(rotated, names, batch)
+    err = {"rtn": 0.0, "gptq": 0.0}
+    for n in names:
+        w, x = rotated.get_submodule(n).weight.detach(), xs[n].double()
+        ref = x @ w.double().T
+        rtn = (x @ fake_quantize_groups(w, 4, GROUP).double().T - ref).pow(2).mean().item()
+        gptq = (x @ dequantize_groups(*gptq_codes(w, x.T @ x / len(x), 4, GROUP)).double().T - ref).pow(2).mean().item()
+        assert gptq <= rtn, n
+        err["rtn"] += rtn
+        err["gptq"] += gptq
+    assert err["gptq"] < 0.8 * err["rtn"]
+
+
+def test_the_ptq_stage_runs_quarot_with_gptq_rounding_through_the_registry(tmp_path):
+    """``quantizer=quarot_gptq_w4``: the stage calibrates GPTQ on demo states; the output differs from RTN's."""
+    import json
+    import types
+
+    from sqil_exp.config import compose, to_typed
+    from sqil_exp.demos import Episode, write_hdf5
+    from sqil_exp.quant.registry import handler
+    from sqil_exp.quant.stage import ptq
+
+    policy = with_weight_outliers(tiny_vla())
+    torch.save(policy, tmp_path / "policy.pt")
+    g = np.random.default_rng(0)
+    eps = [Episode({c: g.integers(0, 256, (12, 32, 32, 3), dtype=np.uint8) for c in CAMERAS},
+                   g.normal(size=(12, 7)).astype(np.float32), np.zeros(12, np.float32)) for _ in range(2)]
+    write_hdf5(tmp_path / "demos.hdf5", eps, {}, {"problem_info": json.dumps({"language_instruction": TEXTS[0]})})
+    out = {}
+    for rounding in ("rtn", "gptq"):
+        q = to_typed(compose(["quantizer=quarot_w4", f"quantizer.rounding={rounding}", f"quantizer.group_size={GROUP}",
+                              "quantizer.calib_samples=16", "quantizer.gptq_samples=12"])).quantizer
+        (tmp_path / rounding).mkdir()
+        metrics = ptq(types.SimpleNamespace(seed=0, quantizer=q), tmp_path / "demos.hdf5", tmp_path, tmp_path / rounding)
+        assert {"action_mse", "action_mse_to_fp"} <= set(metrics)
+        out[rounding] = torch.load(tmp_path / rounding / "policy.pt", weights_only=False)
+        assert all(isinstance(out[rounding].get_submodule(n), WeightOnlyQuantLinear) for n in policy.decoder_linears())
+    name = policy.decoder_linears()[0]
+    assert not torch.equal(out["rtn"].get_submodule(name).codes, out["gptq"].get_submodule(name).codes)
+    student = handler("quarot").prepare_finetune(out["gptq"], q)
+    assert isinstance(student.get_submodule(name), LoraLinear)
+    assert to_typed(compose(["quantizer=quarot_gptq_w4"])).quantizer.rounding == "gptq"     # the option
