@@ -263,12 +263,7 @@ def train_fp(cfg: Any, demo_file: Path, out: Path) -> dict:
     d = load_demos(demo_file)
     shape = {k: v.shape[1:] for k, v in d.obs.items()} if isinstance(d.obs, dict) else d.obs.shape[-1]
     policy = make_policy(cfg.policy, shape, d.actions.shape[-1])
-    if hasattr(policy, "set_normalizer"):
-        policy.set_normalizer(torch.as_tensor(d.obs), cfg.policy.obs_std_min)
-    if hasattr(policy, "set_tokenizers"):   # the VLA: action quantiles and the suite's instruction vocabulary
-        from .demos import decode_instruction
-        rows = np.unique(np.asarray(d.obs["instruction"]), axis=0)
-        policy.set_tokenizers(d.actions, [decode_instruction(r) for r in rows], d.obs)
+    policy.fit_data_stats(d, cfg.policy)   # normaliser, tokenizers: whatever the policy reads off the demos
     module = ImitationModule(policy, Objective(bc_weight=1.0), cfg.trainer.fp.lr, cfg.trainer.fp.weight_decay,
                              schedule=schedule(cfg.trainer.fp), ema_decay=cfg.trainer.fp.ema_decay)
     meta = fit(module, _loader(d.obs, d.actions, np.ones(len(d), np.float32), cfg.trainer.fp, cfg.seed),

@@ -94,6 +94,9 @@ class CilrsPolicy(nn.Module):
         """The last layer of every action branch (what ``quantizer.quantize_last`` refers to)."""
         return [f"branches.{i}.{len(b) - 1}" for i, b in enumerate(self.branches)]
 
+    def fit_data_stats(self, demos, policy_cfg) -> None:
+        """Nothing to fit: images are scaled by 1/255 and the speed by ``policy.speed_scale``."""
+
     def forward(self, obs: dict) -> torch.Tensor:
         x = obs["image"].float() / 255.0
         speed = obs["speed"].float().reshape(-1, 1) / self.speed_scale

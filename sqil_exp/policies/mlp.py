@@ -45,6 +45,10 @@ class GaussianMlpPolicy(nn.Module):
         self.obs_mean.copy_(obs.mean(0))
         self.obs_std.copy_(obs.std(0).clamp_min(std_min))
 
+    def fit_data_stats(self, demos, policy_cfg) -> None:
+        """The observation normaliser: the demo states' mean and std (at least ``policy.obs_std_min``)."""
+        self.set_normalizer(torch.as_tensor(demos.obs), policy_cfg.obs_std_min)
+
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """The distribution's parameters ``[mean, log_std]`` (what the head and distillation read)."""
         out = self.net((obs - self.obs_mean) / self.obs_std)

@@ -361,6 +361,14 @@ class CompactVLA(nn.Module):
             self.proprio_mean.copy_(x.mean(0))
             self.proprio_std.copy_(x.std(0).clamp_min(1e-3))
 
+    def fit_data_stats(self, demos, policy_cfg) -> None:
+        """:meth:`set_tokenizers` on the demos: their actions, the instructions of their ``instruction``
+        column (one row of UTF-8 bytes per step) and their observations."""
+        from ..demos import decode_instruction
+
+        rows = np.unique(np.asarray(demos.obs["instruction"]), axis=0)
+        self.set_tokenizers(demos.actions, [decode_instruction(r) for r in rows], demos.obs)
+
     def _proprio_raw(self, obs: dict) -> torch.Tensor:
         return torch.cat([torch.as_tensor(np.asarray(obs[k]), dtype=torch.float32).reshape(len(obs[k]), -1)
                           for k in self.proprio_keys], -1).to(self.proprio_mean.device)
