@@ -55,15 +55,8 @@ def main(argv: list[str] | None = None, conf: str | Path | None = None) -> None:
 
     given = list(sys.argv[1:] if argv is None else argv)
     args = [a[1:] if a.startswith("+experiment=") else a for a in given]     # the defaults list has the slot
-    from .sweep import CONF_ENV
-    from .table import CONF
-
-    bad = unknown_option(args, Path(conf or os.environ.get(CONF_ENV) or CONF))
-    if bad:
-        print(bad, file=sys.stderr)
-        raise SystemExit(2)
     try:
-        spec = _table(args)
+        spec = _table(args)          # first: a table's name need not be an experiment's (experiment=mujoco)
     except SpecError as e:
         exit_with(e)
     if spec is not None:
@@ -78,6 +71,10 @@ def main(argv: list[str] | None = None, conf: str | Path | None = None) -> None:
     from .table import CONF
 
     conf = Path(conf or os.environ.get(CONF_ENV) or CONF).resolve()
+    bad = unknown_option(args, conf)
+    if bad:
+        print(bad, file=sys.stderr)
+        raise SystemExit(2)
     if {"-m", "--multirun", "hydra.mode=MULTIRUN"} & set(args):
         conf = snapshot_conf(conf)
     sys.argv = [sys.argv[0], *args]

@@ -550,7 +550,7 @@ def to_typed(cfg: DictConfig) -> Config:
         _require(getattr(obj.policy, "kind", None) == "vla", "method.distance",
                  f"logits_mse needs a token policy (policy=vla), not {getattr(obj.policy, 'kind', '?')}; "
                  "use method.distance=l2 or kl")
-    if isinstance(obj.env, LiberoEnvConfig):   # episode i starts from the suite's fixed initial state i
-        _require(obj.eval.episodes <= obj.env.init_states, "eval.episodes",
-                 f"got {obj.eval.episodes}; a LIBERO task has {obj.env.init_states} fixed initial states")
+    from .domains import check
+
+    check(obj)   # the domain's own cross-checks (LIBERO: no more episodes than fixed initial states)
     return obj

@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import h5py
 import numpy as np
@@ -197,20 +197,17 @@ def demo_files(path: str | Path) -> list[Path]:
     return files
 
 
-def _instruction(f: h5py.File) -> str | None:
-    info = f["data"].attrs.get("problem_info")
-    if info is None:
-        return None
-    return json.loads(info).get("language_instruction")
-
-
-def load_demos(path: str | Path, obs_keys: list[str] | None = None, in_memory_bytes: int = 2 ** 30) -> Demos:
+def load_demos(path: str | Path, obs_keys: list[str] | None = None, in_memory_bytes: int = 2 ** 30,
+               instruction: Callable[[Any], str | None] | None = None) -> Demos:
     """Every step of every demo: ``obs_keys`` picks observation keys (default: all).
 
-    A key whose data exceed ``in_memory_bytes`` (camera images of a LIBERO suite) stays on disk as a
-    :class:`DiskColumn`; the rest is read into memory and checked. A file whose ``data`` carries
-    LIBERO's ``problem_info`` gets an ``instruction`` column (UTF-8 bytes per step).
+    A key whose data exceed ``in_memory_bytes`` (camera images of a suite) stays on disk as a
+    :class:`DiskColumn`; the rest is read into memory and checked. A file for which ``instruction(data
+    attributes)`` gives a text (default: the domain adapters' :func:`~.domains.file_instruction`) gets an
+    ``instruction`` column (UTF-8 bytes per step).
     """
+    if instruction is None:
+        from .domains import file_instruction as instruction
     obs: dict[str, list] = {}
     disk: dict[str, list] = {}
     act, ep_idx, t_idx, rets = [], [], [], []
@@ -226,7 +223,7 @@ def load_demos(path: str | Path, obs_keys: list[str] | None = None, in_memory_by
             names = _demo_names(f["data"])
             if not names:
                 raise DemoFileError(f"{path}: 'data' holds no demo_i groups")
-            text = _instruction(f)
+            text = instruction(f["data"].attrs)
             first = f["data"][names[0]]
             stored = sorted(first["obs"].keys()) if "obs" in first else []
             if keys is None:

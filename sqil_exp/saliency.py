@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any, Callable, Protocol
+from typing import TYPE_CHECKING, Any, Callable, Protocol
 
 import numpy as np
 import torch
@@ -19,6 +19,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from .obs import Obs, flatten_positions, length, take, to_tensor
+
+if TYPE_CHECKING:
+    from .domains.base import ObsSpec
 
 
 class Perturbation(Protocol):
@@ -117,18 +120,17 @@ class PatchPerturbation:
         return pert
 
 
-def make_perturbation(cfg: Any, obs: Any) -> Perturbation:
-    """Patches of the image (``image``, or the first camera ``*_rgb``, the agent view) or state dimensions."""
-    cams = sorted(k for k in obs if k.endswith("_rgb")) if isinstance(obs, dict) else []
-    if isinstance(obs, dict) and ("image" in obs or cams):
-        key = "image" if "image" in obs else cams[0]
-        return PatchPerturbation(cfg.perturbation, cfg.grid, key, cfg.blur_sigma, cfg.noise_scale,
-                                 float(np.asarray(obs[key][:256]).std()), channels_last=key != "image")
+def make_perturbation(cfg: Any, obs: Any, spec: ObsSpec | None = None) -> Perturbation:
+    """Patches of the first image of ``spec`` (the domain's observation spec), or state dimensions."""
+    if isinstance(obs, dict) and spec is not None and spec.images:
+        image = spec.images[0]
+        return PatchPerturbation(cfg.perturbation, cfg.grid, image.key, cfg.blur_sigma, cfg.noise_scale,
+                                 float(np.asarray(obs[image.key][:256]).std()), channels_last=image.channels_last)
     if not isinstance(obs, dict) and obs.ndim == 2:
         return DimensionNoise(cfg.perturbation, torch.as_tensor(obs.std(0)).clamp_min(1e-6), cfg.noise_scale)
     shape = {k: v.shape[1:] for k, v in obs.items()} if isinstance(obs, dict) else obs.shape[1:]
     raise ValueError(f"saliency: no perturbation for observations of shape {shape} "
-                     "(state vectors (T, D), or a dict with an 'image' key)")
+                     "(state vectors (T, D), or a dict with an image key of the domain's obs_spec)")
 
 
 @torch.no_grad()
@@ -201,10 +203,11 @@ def compute_sis_table(cfg: Any, demo_file: Path, fp_dir: Path, out: Path) -> dic
     from tqdm.auto import tqdm
 
     from .demos import load_demos
+    from .domains import obs_spec
 
     d = load_demos(demo_file)
     policy = torch.load(fp_dir / "policy.pt", weights_only=False).eval()
-    perturb = make_perturbation(cfg.saliency, d.obs)
+    perturb = make_perturbation(cfg.saliency, d.obs, obs_spec(cfg.env, list(d.obs) if isinstance(d.obs, dict) else []))
     gen = torch.Generator().manual_seed(cfg.saliency.seed)
     scored = d.t % cfg.saliency.every_k == 0   # every k-th frame of each episode
     idx = np.flatnonzero(scored)

@@ -7,7 +7,7 @@ import torch
 
 from sqil_exp.config import to_typed
 from sqil_exp.demos import encode_instruction
-from sqil_exp.domains import make_env
+from sqil_exp.domains import ImageSpec, ObsSpec, make_env
 from sqil_exp.policies import make_policy
 from sqil_exp.quant import QuantLinear, quantize_
 from sqil_exp.saliency import make_perturbation, position_scores
@@ -97,11 +97,12 @@ def test_every_saliency_option_scores_states(option):
         pi = make_policy(cfg.policy, {"image": (4, 128, 64)}, 2).eval()
         positions = cfg.saliency.grid ** 2
         data = {k: v.numpy() for k, v in obs.items()}
+        spec = ObsSpec((ImageSpec("image"),))          # stacked frames (C, H, W), as the driving domain's
     else:
         cfg = _compose(f"saliency={option}")
         data = np.random.default_rng(0).normal(size=(32, 5)).astype(np.float32)
-        obs, pi, positions = torch.as_tensor(data), make_policy(cfg.policy, 5, 2), 5
-    s = position_scores(pi.act, obs, make_perturbation(cfg.saliency, data), torch.Generator().manual_seed(0))
+        obs, pi, positions, spec = torch.as_tensor(data), make_policy(cfg.policy, 5, 2), 5, None
+    s = position_scores(pi.act, obs, make_perturbation(cfg.saliency, data, spec), torch.Generator().manual_seed(0))
     assert s.shape == (len(s), positions) and torch.all(s >= 0) and s.sum() > 0
 
 

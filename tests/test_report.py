@@ -160,6 +160,19 @@ def test_the_libero_headline_command_is_its_tables_run(table, monkeypatch):
                        f"hydra.sweep.dir=multirun/{table}"]       # folders multirun/<table>/<suite>/method=...
 
 
+def test_a_table_named_otherwise_than_its_experiment_runs_by_its_name(monkeypatch):
+    """``python -m sqil_exp experiment=mujoco`` is ``python -m sqil_exp.sweep mujoco`` (experiment dmc_w4a4)."""
+    from sqil_exp import __main__ as entry, sweep
+
+    calls = []
+    monkeypatch.setattr(sweep, "run", lambda spec, **kw: calls.append(spec.name) or 0)
+    for argv in (["experiment=mujoco"], ["+experiment=cilrs_main", "seed=0"]):
+        with pytest.raises(SystemExit) as e:
+            entry.main(argv)
+        assert e.value.code == 0
+    assert calls == ["mujoco", "cilrs_main"]
+
+
 def test_an_experiment_that_is_no_table_and_a_hand_made_multirun_go_to_hydra():
     from sqil_exp.__main__ import _table
 

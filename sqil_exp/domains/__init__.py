@@ -1,85 +1,67 @@
-"""Domains plug in here: an env factory and an expert factory keyed by ``env.domain`` / ``expert.kind``."""
+"""Domains plug in here: each module registers its :class:`~.base.Domain` adapter (``env.domain``) and
+its :class:`~.base.Expert` (``expert.kind``); these functions dispatch to them by name."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
-import numpy as np
+from . import sac_expert, dmc, highway, libero_suite  # noqa: F401,I001  (each registers its adapter)
+from .base import DOMAINS, EXPERTS, Domain, Expert, ImageSpec, ObsSpec, domain_of, expert_of  # noqa: F401
 
 
 def make_env(env_cfg: Any, seed: int | None = None, condition: str | None = None, eval_cfg: Any = None):
     """The env of a config; ``condition`` is one of :func:`conditions` (default: the demo condition);
     ``eval_cfg`` carries evaluation-only changes (image brightness, instruction paraphrase)."""
-    brightness = getattr(eval_cfg, "brightness", 1.0)
-    verb = getattr(eval_cfg, "paraphrase", None)
-    if env_cfg.domain != "libero" and (brightness != 1.0 or verb is not None):
-        raise ValueError(f"eval.brightness / eval.paraphrase: only the LIBERO domain has them (env.domain="
-                         f"{env_cfg.domain})")
-    if env_cfg.domain == "libero":
-        from .libero_suite import LiberoTask
-        return LiberoTask(env_cfg, int(condition if condition is not None else env_cfg.tasks[0]),
-                          brightness=brightness, verb=verb)
-    if env_cfg.domain == "dmc":
-        from .dmc import DmcEnv
-        return DmcEnv(env_cfg.dmc_domain, env_cfg.dmc_task, env_cfg.episode_length, seed=seed)
-    if env_cfg.domain == "highway":
-        from .highway import HighwayDriving
-        return HighwayDriving(env_cfg, condition or env_cfg.demo_condition, seed=seed)
-    raise ValueError(f"env.domain: unknown domain {env_cfg.domain!r} (known: dmc, highway, libero)")
+    domain = domain_of(env_cfg)
+    changed = {"brightness": getattr(eval_cfg, "brightness", 1.0) != 1.0,
+               "paraphrase": getattr(eval_cfg, "paraphrase", None) is not None}
+    if any(v for k, v in changed.items() if k not in domain.eval_options):
+        having = [name for name, d in DOMAINS.items() if set(changed) <= set(d.eval_options)]
+        raise ValueError(f"eval.brightness / eval.paraphrase: only the {', '.join(having)} domain has them "
+                         f"(env.domain={env_cfg.domain})")
+    return domain.make_env(env_cfg, seed, condition, eval_cfg)
 
 
 def conditions(env_cfg: Any) -> list:
     """The evaluation conditions: NoCrash's town x weather, LIBERO's tasks, or ``[None]`` (the env as is)."""
-    if env_cfg.domain == "libero":
-        return [str(t) for t in env_cfg.tasks]
-    return list(getattr(env_cfg, "conditions", None) or [None])
+    return domain_of(env_cfg).conditions(env_cfg)
 
 
 def reset_options(env_cfg: Any, job: dict) -> dict | None:
-    """LIBERO's protocol: episode i of a task starts from the suite's fixed initial state i."""
-    if env_cfg.domain == "libero":
-        return {"init_state": job["episode"] % 50}
-    return None
+    """The env's reset options of one evaluation episode (LIBERO: the suite's fixed initial state)."""
+    return domain_of(env_cfg).reset_options(env_cfg, job)
 
 
 def train_expert(cfg: Any, out: Path) -> dict:
     """Make the expert into its stage folder (train it, or just measure a scripted one); return its meta."""
-    if cfg.expert.kind == "sac":
-        from .sac_expert import train_sac
-        return train_sac(lambda seed: make_env(cfg.env, seed), cfg.expert, out, threads=cfg.trainer.threads)
-    if cfg.expert.kind == "idm":
-        from .highway import measure_idm
-        return measure_idm(cfg.env, episodes=cfg.expert.eval_episodes)
-    if cfg.expert.kind == "scripted":
-        from .libero_suite import measure_expert
-        return measure_expert(cfg.env, episodes=cfg.expert.eval_episodes)
-    raise ValueError(f"expert.kind: unknown expert {cfg.expert.kind!r} (known: sac, idm, scripted)")
+    return domain_of(cfg.env).train_expert(cfg, out)
 
 
 def load_expert(cfg: Any, path: Path, env) -> Callable:
     """``act(obs) -> action`` of the expert in its stage folder, driving ``env``."""
-    if cfg.expert.kind == "sac":
-        from .sac_expert import load_sac
-        return load_sac(path).act
-    if cfg.expert.kind == "idm":
-        from .highway import IdmExpert
-        return IdmExpert(env).act
-    raise ValueError(f"expert.kind: {cfg.expert.kind!r} records its demos itself (see record_demos)")
+    return domain_of(cfg.env).load_expert(cfg, path, env)
 
 
 def record_demos(cfg: Any, expert_path: Path, out: Path) -> dict:
     """The expert's demonstrations into ``out`` (``demos.hdf5``, or a ``demos/`` folder of task files)."""
-    from dataclasses import asdict
+    return domain_of(cfg.env).record_demos(cfg, expert_path, out)
 
-    from .. import demos as D
 
-    if cfg.env.domain == "libero":
-        from .libero_suite import record_suite
-        return record_suite(cfg, out / "demos")
-    env = make_env(cfg.env, seed=None)
-    eps = D.record(env, load_expert(cfg, expert_path, env), cfg.demos.episodes, cfg.demos.seed,
-                   noise=list(cfg.demos.action_noise) or None, noise_correlation=cfg.demos.noise_correlation)
-    D.write_hdf5(out / "demos.hdf5", eps, {"env": asdict(cfg.env)})
-    rets = [float(e.rewards.sum()) for e in eps]
-    return {"episodes": len(eps), "steps": int(sum(len(e) for e in eps)),
-            "demo_return_mean": float(np.mean(rets)), "demo_return_std": float(np.std(rets))}
+def obs_spec(env_cfg: Any, keys: list[str]) -> ObsSpec:
+    """Which of the observation ``keys`` are images, and their layout."""
+    return domain_of(env_cfg).obs_spec(env_cfg, keys)
+
+
+def file_instruction(data_attrs: Mapping) -> str | None:
+    """The instruction a demo file carries, as the first domain that knows its attributes reads it."""
+    for domain in DOMAINS.values():
+        text = domain.instruction(data_attrs)
+        if text is not None:
+            return text
+    return None
+
+
+def check(cfg: Any) -> None:
+    """The domain's cross-checks of a typed config (an unknown ``env.domain`` fails where its env is made)."""
+    if cfg.env.domain in DOMAINS:
+        DOMAINS[cfg.env.domain].check(cfg)

@@ -42,3 +42,14 @@ class DmcEnv(gym.Env):
 
     def render(self):
         return self._env.physics.render(height=84, width=84, camera_id=0)
+
+
+from .base import Domain, register_domain  # noqa: E402
+
+
+@register_domain("dmc")
+class Dmc(Domain):
+    """State vectors, one condition (the task as it is), an expert trained on the env (SAC)."""
+
+    def make_env(self, env_cfg, seed=None, condition=None, eval_cfg=None):
+        return DmcEnv(env_cfg.dmc_domain, env_cfg.dmc_task, env_cfg.episode_length, seed=seed)

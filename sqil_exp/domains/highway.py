@@ -238,3 +238,28 @@ def measure_idm(env_cfg: Any, episodes: int, seed: int = 10_000) -> dict:
     return {"expert_return_mean": float(np.mean(rets)), "expert_return_std": float(np.std(rets)),
             "expert_success_rate": float(np.mean(succ)), "expert_driving_score": float(np.mean(ds)),
             "expert_episodes": episodes}
+
+
+from .base import Domain, Expert, ImageSpec, ObsSpec, register_domain, register_expert  # noqa: E402
+
+
+@register_domain("highway")
+class Highway(Domain):
+    """NoCrash's town x weather conditions; stacked grey frames ``image`` (C, H, W), speed and command."""
+
+    def make_env(self, env_cfg, seed=None, condition=None, eval_cfg=None):
+        return HighwayDriving(env_cfg, condition or env_cfg.demo_condition, seed=seed)
+
+    def obs_spec(self, env_cfg, keys) -> ObsSpec:
+        return ObsSpec((ImageSpec("image", channels_last=False),) if "image" in keys else ())
+
+
+@register_expert("idm")
+class Idm(Expert):
+    """The navigator's own action; nothing to train, its record measured on the demo condition."""
+
+    def train(self, cfg, domain, out) -> dict:
+        return measure_idm(cfg.env, episodes=cfg.expert.eval_episodes)
+
+    def load(self, cfg, path, env):
+        return IdmExpert(env).act

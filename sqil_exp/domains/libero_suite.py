@@ -204,3 +204,49 @@ def measure_expert(env_cfg: Any, episodes: int, seed: int = 50_000) -> dict:
                            f"env.tasks=[{','.join(map(str, keep))}], or point demos.path at recorded demos")
     return {"expert_success_rate": float(np.mean(list(per_task.values()))), "expert_episodes": episodes * len(per_task),
             "expert_success_per_task": per_task}
+
+
+from .base import Domain, Expert, ImageSpec, ObsSpec, register_domain, register_expert  # noqa: E402
+
+
+@register_domain("libero")
+class Libero(Domain):
+    """One condition per task; episode i starts from the suite's fixed initial state i; camera frames
+    ``*_rgb`` (H, W, 3), proprioception and the task's instruction (``data.attrs['problem_info']``)."""
+
+    eval_options = ("brightness", "paraphrase")
+
+    def make_env(self, env_cfg, seed=None, condition=None, eval_cfg=None):
+        return LiberoTask(env_cfg, int(condition if condition is not None else env_cfg.tasks[0]),
+                          brightness=getattr(eval_cfg, "brightness", 1.0), verb=getattr(eval_cfg, "paraphrase", None))
+
+    def conditions(self, env_cfg) -> list:
+        return [str(t) for t in env_cfg.tasks]
+
+    def reset_options(self, env_cfg, job: dict) -> dict:
+        return {"init_state": job["episode"] % env_cfg.init_states}
+
+    def record_demos(self, cfg, expert_path, out) -> dict:
+        return record_suite(cfg, out / "demos")
+
+    def obs_spec(self, env_cfg, keys) -> ObsSpec:
+        """The cameras in key order (the agent view first)."""
+        return ObsSpec(tuple(ImageSpec(k, channels_last=True) for k in sorted(k for k in keys if k.endswith("_rgb"))))
+
+    def instruction(self, data_attrs) -> str | None:
+        info = data_attrs.get("problem_info")
+        return None if info is None else json.loads(info).get("language_instruction")
+
+    def check(self, cfg) -> None:
+        from ..config import _require
+
+        _require(cfg.eval.episodes <= cfg.env.init_states, "eval.episodes",   # episode i starts from state i
+                 f"got {cfg.eval.episodes}; a LIBERO task has {cfg.env.init_states} fixed initial states")
+
+
+@register_expert("scripted")
+class Scripted(Expert):
+    """The scripted expert on privileged simulator state: measured per task, it records its own demos."""
+
+    def train(self, cfg, domain, out) -> dict:
+        return measure_expert(cfg.env, episodes=cfg.expert.eval_episodes)

@@ -81,3 +81,17 @@ def train_sac(env_factory, cfg: Any, out: Path, threads: int = 1) -> dict:
 def load_sac(path: Path) -> SacExpert:
     from stable_baselines3 import SAC
     return SacExpert(SAC.load(path / "expert.zip", device="cpu"))
+
+
+from .base import Expert, register_expert  # noqa: E402
+
+
+@register_expert("sac")
+class Sac(Expert):
+    """SAC trained on the domain's env (state vectors), resumable in its stage folder."""
+
+    def train(self, cfg, domain, out: Path) -> dict:
+        return train_sac(lambda seed: domain.make_env(cfg.env, seed), cfg.expert, out, threads=cfg.trainer.threads)
+
+    def load(self, cfg, path: Path, env):
+        return load_sac(path).act
