@@ -232,7 +232,10 @@ class VlaPolicyConfig:
 # ---------------------------------------------------------------- quantizer
 @dataclass
 class QuantizerConfig:
-    name: str = "rtn_lsq"          # PTQ by round-to-nearest, fine-tune steps by LSQ
+    """The fields every quantizer's config shares; one subclass per algorithm (``RtnLsqConfig``, ``AwqConfig``,
+    ``QuaRotConfig``), ``name`` the handler in ``sqil_exp/quant/<name>.py``. Every field here enters the
+    quantize stage key as it always did; a subclass's own fields are keyed only when set (KEYED_IF_SET)."""
+    name: str = "rtn_lsq"          # the registered quantizer (sqil_exp.quant.registry)
     weight_bits: int = 4
     act_bits: Optional[int] = 4    # null: weight-only
     granularity: str = "tensor"    # tensor | channel
@@ -499,12 +502,6 @@ def register() -> None:
         cs.store(group=f"schema/{group}", name=name.removesuffix("_schema"), node=node)
         if group == "quantizer":   # still named in its group too: conf/quantizer/*.yaml read it as `- schema`
             cs.store(group=group, name=name, node=node)
-
-
-def schema_path(group: str, name: str) -> str:
-    """Where a group's schema lives: ``schema/<group>/<name>``, out of the group's own options, so that
-    ``env=...`` lists the tasks and ``method=schema`` is no option."""
-    return f"/schema/{group}/{name.removesuffix('_schema')}"
 
 
 CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
