@@ -265,7 +265,7 @@ class QuantizerConfig:
         own = type(self).__dataclass_fields__["name"].default
         _require(self.name == own, f"{key}.name",
                  f"got {self.name!r} on the {type(self).__name__} schema, which is {own!r}'s "
-                 f"(name the {self.name}_schema in the option's defaults list)")
+                 f"(name /schema/quantizer/{self.name}@_here_ in the option's defaults list)")
         _require(2 <= self.weight_bits <= 16, f"{key}.weight_bits",
                  f"got {self.weight_bits}; bits must lie in 2..16 (the paper studies 3, 4, 8)")
         if self.act_bits is not None:
@@ -500,8 +500,6 @@ def register() -> None:
     cs.store(name="base_config", node=Config)
     for (group, name), node in _SCHEMAS.items():
         cs.store(group=f"schema/{group}", name=name.removesuffix("_schema"), node=node)
-        if group == "quantizer":   # still named in its group too: conf/quantizer/*.yaml read it as `- schema`
-            cs.store(group=group, name=name, node=node)
 
 
 CONF_DIR = Path(__file__).resolve().parents[1] / "conf"

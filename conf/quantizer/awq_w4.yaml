@@ -1,7 +1,7 @@
 # AWQ INT4 weight-only, group-wise: activation-aware scale search (20-point alpha grid), scales folded into the preceding norms / linears.
 # Fine-tuning is QLoRA: the quantized base stays frozen, LoRA adapters (r=32, alpha 16) train.
 defaults:
-  - awq_schema
+  - /schema/quantizer/awq@_here_
   - _self_
 name: awq
 weight_bits: 4

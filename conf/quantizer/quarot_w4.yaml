@@ -1,7 +1,7 @@
 # QuaRot INT4 weight-only: norms folded, residual stream rotated by a random Hadamard matrix (online before down_proj), then RTN.
 # Fine-tuning is QLoRA: the quantized base stays frozen, LoRA adapters (r=32, alpha 16) train.
 defaults:
-  - quarot_schema
+  - /schema/quantizer/quarot@_here_
   - _self_
 name: quarot
 weight_bits: 4

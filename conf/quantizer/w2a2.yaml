@@ -1,6 +1,6 @@
 # RTN PTQ (tensor-wise, weights and activations), LSQ fake quantization for fine-tuning.
 defaults:
-  - rtn_lsq_schema
+  - /schema/quantizer/rtn_lsq@_here_
   - _self_
 name: rtn_lsq
 weight_bits: 2
