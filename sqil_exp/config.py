@@ -15,16 +15,12 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from .cache import KEYED_IF_SET, NOT_KEYED
-from .errors import UserError
+from .errors import ConfigError, require as _require
+from .policies.cilrs.config import CilrsPolicyConfig
+from .policies.mlp.config import MlpPolicyConfig
+from .policies.vla.config import VlaPolicyConfig
 
-
-class ConfigError(UserError):
-    """A config value that cannot work; the message names the key and how to fix it."""
-
-
-def _require(cond: bool, key: str, msg: str) -> None:
-    if not cond:
-        raise ConfigError(f"{key}: {msg}")
+__all__ = ["ConfigError", "Config", "compose", "to_typed", "CilrsPolicyConfig", "MlpPolicyConfig", "VlaPolicyConfig"]
 
 
 # ---------------------------------------------------------------- environments
@@ -181,54 +177,7 @@ class DemosConfig:
                  "action_noise stds >= 0 and noise_correlation in [0, 1)")
 
 
-# ---------------------------------------------------------------- policies
-@dataclass
-class MlpPolicyConfig:
-    kind: str = "mlp"
-    hidden: List[int] = field(default_factory=lambda: [256, 256])
-    log_std_min: float = -5.0
-    log_std_max: float = 2.0
-    std: str = "fixed"          # fixed (unit) | learned (one per action dim) | state (predicted per state)
-    obs_std_min: float = 1e-3   # floor of the observation normaliser's per-dimension std
-
-    def check(self, key: str) -> None:
-        _require(self.obs_std_min > 0, f"{key}.obs_std_min", "must be > 0")
-        _require(self.std in ("fixed", "learned", "state"), f"{key}.std",
-                 f"got {self.std!r}; fixed | learned | state")
-        _require(len(self.hidden) >= 1 and min(self.hidden) >= 1, f"{key}.hidden", "needs positive widths")
-
-
-@dataclass
-class CilrsPolicyConfig:
-    kind: str = "cilrs"
-    blocks: List[int] = field(default_factory=lambda: [2, 2, 2, 2])   # ResNet-18 layout; [3, 4, 6, 3]: ResNet-34
-    width: int = 16               # channels of the first stage (torchvision's ResNets: 64)
-    hidden: int = 256             # width of the measurement, join and branch MLPs
-    speed_scale: float = 30.0     # m/s -> the speed input and target, divided by this
-    speed_loss_weight: float = 0.05   # CILRS's speed-prediction term
-    dropout: float = 0.0
-
-    def check(self, key: str) -> None:
-        _require(len(self.blocks) == 4 and min(self.blocks) >= 1, f"{key}.blocks", "four positive block counts")
-        _require(self.width >= 4 and self.hidden >= 8, key, "width >= 4 and hidden >= 8")
-
-
-@dataclass
-class VlaPolicyConfig:
-    kind: str = "vla"
-    size: str = "default"         # tiny | small (= default) | small_p16 | base | base_p16 | deploy (policies/vla.py SIZES)
-    cameras: List[str] = field(default_factory=lambda: ["agentview_rgb", "eye_in_hand_rgb"])
-    max_instr_len: int = 24
-    proprio: List[str] = field(default_factory=list, metadata=KEYED_IF_SET)   # e.g. [ee_pos, ee_ori, gripper_states]
-    label_sigma: float = field(default=0.0, metadata=KEYED_IF_SET)   # BC target: one-hot bin (0) or HL-Gauss of this std in bins
-
-    def check(self, key: str) -> None:
-        from .policies.vla import SIZES   # noqa: PLC0415 (torch-free module import is cheap)
-        _require(self.size in SIZES, f"{key}.size", f"got {self.size!r}; one of {', '.join(SIZES)}")
-        _require(len(self.cameras) >= 1, f"{key}.cameras", "needs at least one camera key")
-        _require(self.label_sigma >= 0, f"{key}.label_sigma", f"got {self.label_sigma}; a std in bins, >= 0 (0: one-hot)")
-
-
+# ---------------------------------------------------------------- policies: sqil_exp/policies/<kind>/config.py
 # ---------------------------------------------------------------- quantizer
 @dataclass
 class QuantizerConfig:
@@ -537,14 +486,13 @@ def to_typed(cfg: DictConfig) -> Config:
                               f"(add e.g. '- {f.name}_schema' is missing in its defaults list)")
     if obj.stop_after is not None:
         _require(obj.stop_after in STAGES, "stop_after", f"got {obj.stop_after!r}; one of {', '.join(STAGES)}")
-    if obj.saliency.score == "mean_action":
-        _require(getattr(obj.policy, "kind", None) == "vla", "saliency.score",
-                 f"mean_action needs a token policy (policy=vla), not {getattr(obj.policy, 'kind', '?')}; "
-                 "use saliency.score=action")
-    if obj.method.distance == "logits_mse":
-        _require(getattr(obj.policy, "kind", None) == "vla", "method.distance",
-                 f"logits_mse needs a token policy (policy=vla), not {getattr(obj.policy, 'kind', '?')}; "
-                 "use method.distance=l2 or kl")
+    offers = type(obj.policy)
+    _require(obj.saliency.score in offers.saliency_scores, "saliency.score",
+             f"got {obj.saliency.score!r}; policy={obj.policy.kind} offers {', '.join(offers.saliency_scores)}"
+             + (" (mean_action needs a token policy, e.g. policy=vla)" if obj.saliency.score == "mean_action" else ""))
+    _require(obj.method.distance in offers.distances, "method.distance",
+             f"got {obj.method.distance!r}; policy={obj.policy.kind} offers {', '.join(offers.distances)}"
+             + (" (logits_mse needs a token policy, e.g. policy=vla)" if obj.method.distance == "logits_mse" else ""))
     from .domains import check
 
     check(obj)   # the domain's own cross-checks (LIBERO: no more episodes than fixed initial states)

@@ -11,3 +11,13 @@ class UserError(ValueError):
 
 def full_error() -> bool:
     return any(os.environ.get(k, "") not in ("", "0") for k in ("SQIL_FULL_ERROR", "HYDRA_FULL_ERROR"))
+
+
+class ConfigError(UserError):
+    """A config value that cannot work; the message names the key and how to fix it."""
+
+
+def require(cond: bool, key: str, msg: str) -> None:
+    """A config check: raise :class:`ConfigError` ``"<key>: <msg>"`` unless ``cond``."""
+    if not cond:
+        raise ConfigError(f"{key}: {msg}")

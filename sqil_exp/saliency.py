@@ -147,19 +147,6 @@ def position_scores(act: Callable[[torch.Tensor], torch.Tensor], obs: torch.Tens
     return total / samples
 
 
-def mean_action(policy: nn.Module, obs: Obs) -> Callable[[Obs], torch.Tensor]:
-    """``act`` for :func:`position_scores` on a token policy (the VLA): the expected action of each token's
-    distribution, teacher-forced on the greedy tokens of the unperturbed ``obs``. It takes ``obs`` itself or
-    its perturbed copies (K per state, state-major as :func:`flatten_positions` lays them out), so each copy
-    is forced on its own state's tokens. A greedy decode is piecewise constant in the input: most
-    perturbations change no token, and their score would be exactly 0."""
-    greedy = policy.act(obs)
-
-    def act(x: Obs) -> torch.Tensor:
-        return policy.expected_action(x, greedy.repeat_interleave(length(x) // len(greedy), 0))
-    return act
-
-
 def fill_forward(scores: np.ndarray, scored: np.ndarray, episode: np.ndarray) -> np.ndarray:
     """Frames that were not scored take the score of the last scored frame of their episode."""
     out = scores.copy()
@@ -217,7 +204,7 @@ def compute_sis_table(cfg: Any, demo_file: Path, fp_dir: Path, out: Path) -> dic
     for i in tqdm(range(0, len(idx), bs), desc="saliency", unit="batch"):
         j = idx[i:i + bs]
         obs = to_tensor(take(d.obs, j))
-        act = mean_action(policy, obs) if cfg.saliency.score == "mean_action" else policy.act
+        act = policy.saliency_output(obs, cfg.saliency.score)
         s = position_scores(act, obs, perturb, gen, cfg.saliency.samples)
         raw[j] = s.mean(1).numpy()
         pos_sum = s.sum(0) if pos_sum is None else pos_sum + s.sum(0)

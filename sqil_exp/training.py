@@ -81,8 +81,9 @@ class ImitationModule(L.LightningModule):
         if self.objective.bc_weight > 0:
             terms["bc"] = head.nll(out, action).mean()
             loss = loss + self.objective.bc_weight * terms["bc"]
-            if hasattr(head, "aux_loss"):   # e.g. CILRS's speed prediction, part of its imitation loss
-                terms["aux"] = head.aux_loss(out).mean()
+            aux = self.student.aux_loss(out)   # e.g. CILRS's speed prediction, part of its imitation loss
+            if aux is not None:
+                terms["aux"] = aux.mean()
                 loss = loss + self.objective.bc_weight * terms["aux"]
         if self.objective.distill_weight > 0:
             with torch.no_grad():

@@ -203,7 +203,7 @@ def test_the_expected_action_sis_moves_with_every_patch_where_the_greedy_one_is_
     """saliency.score=mean_action: the greedy decode of a token policy is piecewise constant, so most
     perturbations change no token and score exactly 0; each token's expected action moves with any change
     of its distribution, teacher-forced on the greedy tokens of the unperturbed state."""
-    from sqil_exp.saliency import PatchPerturbation, mean_action, position_scores
+    from sqil_exp.saliency import PatchPerturbation, position_scores
 
     policy = tiny_vla()
     obs, _ = batch(policy, b=3)
@@ -211,9 +211,9 @@ def test_the_expected_action_sis_moves_with_every_patch_where_the_greedy_one_is_
     expected = policy.expected_action(obs, greedy)
     lo, hi = policy.action_tokenizer.q_low, policy.action_tokenizer.q_high
     assert expected.shape == greedy.shape and bool(((expected >= lo) & (expected <= hi)).all())
-    assert torch.equal(mean_action(policy, obs)(obs), expected)
+    assert torch.equal(policy.saliency_output(obs, "mean_action")(obs), expected)
     blur = PatchPerturbation("blur", 2, CAMERAS[0], blur_sigma=3.0, channels_last=True)
-    scores = position_scores(mean_action(policy, obs), obs, blur, torch.Generator().manual_seed(0))
+    scores = position_scores(policy.saliency_output(obs, "mean_action"), obs, blur, torch.Generator().manual_seed(0))
     assert scores.shape == (3, 4) and bool((scores > 0).all())
     same = PatchPerturbation("noise", 2, CAMERAS[0], noise_scale=1e-9, channels_last=True)   # uint8: no change
-    assert torch.equal(position_scores(mean_action(policy, obs), obs, same, torch.Generator()), torch.zeros(3, 4))
+    assert torch.equal(position_scores(policy.saliency_output(obs, "mean_action"), obs, same, torch.Generator()), torch.zeros(3, 4))

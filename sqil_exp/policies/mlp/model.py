@@ -4,10 +4,12 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .distribution import GaussianHead
+from ..base import Policy, register_policy
+from ..distribution import GaussianHead
 
 
-class GaussianMlpPolicy(nn.Module):
+@register_policy("mlp")
+class GaussianMlpPolicy(Policy):
     """How the Gaussian's std is made (``policy.std``):
 
     - ``fixed``: unit std, so the BC likelihood (Eq. 1) is 0.5 ||mu - a||^2 + const and sits on the
@@ -44,6 +46,11 @@ class GaussianMlpPolicy(nn.Module):
     def set_normalizer(self, obs: torch.Tensor, std_min: float) -> None:
         self.obs_mean.copy_(obs.mean(0))
         self.obs_std.copy_(obs.std(0).clamp_min(std_min))
+
+    @classmethod
+    def from_config(cls, policy_cfg, obs_shape, act_dim: int) -> "GaussianMlpPolicy":
+        return cls(obs_shape, act_dim, list(policy_cfg.hidden), policy_cfg.log_std_min, policy_cfg.log_std_max,
+                   policy_cfg.std)
 
     def fit_data_stats(self, demos, policy_cfg) -> None:
         """The observation normaliser: the demo states' mean and std (at least ``policy.obs_std_min``)."""

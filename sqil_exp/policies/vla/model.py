@@ -29,7 +29,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .tokenizers import ActionTokenizer, InstructionTokenizer
+from ...obs import length
+from ..base import Policy, register_policy
+from ..tokenizers import ActionTokenizer, InstructionTokenizer
 
 # Size presets (``make_compact_vla(size, cameras)``). ``default`` (= ``small``) is the one recommended for
 # training on a CPU; ``deploy`` (FP32 decoder weights ~300 MB) is for the deployment benchmark only.
@@ -300,7 +302,8 @@ def _decoder_real_tokens(args: tuple, kwargs: dict) -> torch.Tensor | None:
 
 
 # ----------------------------------------------------------------------------- the policy
-class CompactVLA(nn.Module):
+@register_policy("vla")
+class CompactVLA(Policy):
     export_kind = "vla_ort"    # sqil_exp.deploy: three ORT graphs, MatMulNBits from the codes
     teacher_forced = True      # forward(obs, actions): the training loop passes the ground-truth actions
 
@@ -361,10 +364,36 @@ class CompactVLA(nn.Module):
             self.proprio_mean.copy_(x.mean(0))
             self.proprio_std.copy_(x.std(0).clamp_min(1e-3))
 
+    @classmethod
+    def from_config(cls, policy_cfg, obs_shape, act_dim: int) -> "CompactVLA":
+        missing = [k for k in policy_cfg.proprio if k not in (obs_shape or {})]
+        if missing:
+            raise ValueError(f"policy.proprio: {missing} not in the demos' observations (they have: "
+                             f"{', '.join(sorted(obs_shape or {}))})")
+        return make_compact_vla(policy_cfg.size, list(policy_cfg.cameras), action_dim=act_dim,
+                                max_instr_len=policy_cfg.max_instr_len, label_sigma=policy_cfg.label_sigma,
+                                proprio={k: int(np.prod(obs_shape[k])) for k in policy_cfg.proprio})
+
+    def saliency_output(self, obs: dict, score: str = "action"):
+        """``action``: the greedy action. ``mean_action``: the expected action of each token's distribution,
+        teacher-forced on the greedy tokens of the unperturbed ``obs``. The returned function takes ``obs``
+        itself or its perturbed copies (K per state, state-major as ``saliency.flatten_positions`` lays them
+        out), so each copy is forced on its own state's tokens. A greedy decode is piecewise constant in the
+        input: most perturbations change no token, and their score would be exactly 0."""
+        if score == "action":
+            return self.act
+        if score != "mean_action":
+            raise ValueError(f"saliency.score={score}: the VLA offers action or mean_action")
+        greedy = self.act(obs)
+
+        def expected(x: dict) -> torch.Tensor:
+            return self.expected_action(x, greedy.repeat_interleave(length(x) // len(greedy), 0))
+        return expected
+
     def fit_data_stats(self, demos, policy_cfg) -> None:
         """:meth:`set_tokenizers` on the demos: their actions, the instructions of their ``instruction``
         column (one row of UTF-8 bytes per step) and their observations."""
-        from ..demos import decode_instruction
+        from ...demos import decode_instruction
 
         rows = np.unique(np.asarray(demos.obs["instruction"]), axis=0)
         self.set_tokenizers(demos.actions, [decode_instruction(r) for r in rows], demos.obs)
@@ -414,7 +443,7 @@ class CompactVLA(nn.Module):
         (the ViT's GELU through ``ScaledActivation``; up -> down only while down's input is not rotated
         online); QuaRot's rotation points of the decoder's residual stream (None for ``parts=vision``:
         the ViT's LayerNorm subtracts the mean, it is not rotation-invariant)."""
-        from ..quant.spec import Block, HeadRotation, OnlineRotation, QuantSpec, Rotation, ScaleGroup
+        from ...quant.spec import Block, HeadRotation, OnlineRotation, QuantSpec, Rotation, ScaleGroup
 
         linears = self.quant_targets(parts)
         blocks, groups, no_clip = [], [], set()
@@ -481,7 +510,7 @@ class CompactVLA(nn.Module):
 
     def _instruction_ids(self, obs: dict) -> torch.Tensor:
         """Token ids from ids, strings, or the pipeline's per-step UTF-8 bytes (uint8, ``INSTRUCTION_BYTES``)."""
-        from ..demos import INSTRUCTION_BYTES, decode_instruction
+        from ...demos import INSTRUCTION_BYTES, decode_instruction
 
         ins = obs["instruction"]
         if isinstance(ins, (list, tuple)) or (isinstance(ins, np.ndarray) and ins.dtype.kind in "OUS"):

@@ -10,7 +10,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .distribution import GaussianHead
+from ..base import Policy, register_policy
+from ..distribution import GaussianHead
 
 
 def conv_bn(cin: int, cout: int, k: int, stride: int) -> nn.Sequential:
@@ -73,7 +74,8 @@ class CilrsHead(GaussianHead):
         return self.speed_loss_weight * (out[..., -2] - out[..., -1]).abs()
 
 
-class CilrsPolicy(nn.Module):
+@register_policy("cilrs")
+class CilrsPolicy(Policy):
     export_kind = "onnx_int8"   # sqil_exp.deploy: the QDQ / integer-op ONNX graph of its LSQ layers
 
     def __init__(self, in_channels: int, act_dim: int, blocks: list[int], width: int, hidden: int,
@@ -93,6 +95,15 @@ class CilrsPolicy(nn.Module):
     def output_layers(self) -> list[str]:
         """The last layer of every action branch (what ``quantizer.quantize_last`` refers to)."""
         return [f"branches.{i}.{len(b) - 1}" for i, b in enumerate(self.branches)]
+
+    @classmethod
+    def from_config(cls, policy_cfg, obs_shape, act_dim: int) -> "CilrsPolicy":
+        return cls(obs_shape["image"][0], act_dim, list(policy_cfg.blocks), policy_cfg.width, policy_cfg.hidden,
+                   policy_cfg.speed_scale, policy_cfg.speed_loss_weight, dropout=policy_cfg.dropout)
+
+    def aux_loss(self, out) -> torch.Tensor:
+        """CILRS's speed prediction, part of its imitation loss."""
+        return self.head.aux_loss(out)
 
     def fit_data_stats(self, demos, policy_cfg) -> None:
         """Nothing to fit: images are scaled by 1/255 and the speed by ``policy.speed_scale``."""
