@@ -16,11 +16,8 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 
 from .cache import KEYED_IF_SET, NOT_KEYED
 from .errors import ConfigError, require as _require
-from .policies.cilrs.config import CilrsPolicyConfig
-from .policies.mlp.config import MlpPolicyConfig
-from .policies.vla.config import VlaPolicyConfig
 
-__all__ = ["ConfigError", "Config", "compose", "to_typed", "CilrsPolicyConfig", "MlpPolicyConfig", "VlaPolicyConfig"]
+__all__ = ["ConfigError", "Config", "compose", "to_typed"]
 
 
 # ---------------------------------------------------------------- environments
@@ -422,10 +419,7 @@ _SCHEMAS = {
     ("env", "libero_schema"): LiberoEnvConfig,
     ("expert", "scripted_schema"): ScriptedExpertConfig,
     ("expert", "idm_schema"): IdmExpertConfig,
-    ("policy", "cilrs_schema"): CilrsPolicyConfig,
-    ("policy", "vla_schema"): VlaPolicyConfig,
     ("expert", "sac_schema"): SacExpertConfig,
-    ("policy", "mlp_schema"): MlpPolicyConfig,
     ("demos", "schema"): DemosConfig,
     ("quantizer", "schema"): QuantizerConfig,
     ("quantizer", "rtn_lsq_schema"): RtnLsqConfig,
@@ -438,6 +432,21 @@ _SCHEMAS = {
 }
 
 
+def _policy_schemas() -> dict[tuple[str, str], type]:
+    """Each policy package's settings class (the dataclass of ``sqil_exp/policies/<kind>/config.py`` whose
+    ``kind`` is its package's name): a new policy package needs no line here."""
+    import importlib
+
+    from .policies import known_kinds
+
+    out = {}
+    for kind in known_kinds():
+        module = importlib.import_module(f"sqil_exp.policies.{kind}.config")
+        out.update({("policy", kind): obj for obj in vars(module).values()
+                    if isinstance(obj, type) and is_dataclass(obj) and getattr(obj, "kind", None) == kind})
+    return out
+
+
 def register() -> None:
     """Register the schemas with Hydra's ConfigStore, and the ``pid`` resolver that makes a run folder's
     name unique among the runs going at once (idempotent)."""
@@ -447,7 +456,7 @@ def register() -> None:
         OmegaConf.register_new_resolver("pid", os.getpid, use_cache=True)
     cs = ConfigStore.instance()
     cs.store(name="base_config", node=Config)
-    for (group, name), node in _SCHEMAS.items():
+    for (group, name), node in {**_SCHEMAS, **_policy_schemas()}.items():
         cs.store(group=f"schema/{group}", name=name.removesuffix("_schema"), node=node)
 
 

@@ -9,3 +9,11 @@ def make_policy(policy_cfg: Any, obs_shape: Any, act_dim: int):
     ``obs_shape``: the state dimension (vectors) or a dict of per-key shapes (dict observations)."""
     from .base import policy_class
     return policy_class(policy_cfg.kind).from_config(policy_cfg, obs_shape, act_dim)
+
+
+def known_kinds() -> list[str]:
+    """The policy kinds: the packages under ``sqil_exp/policies/`` (torch-free)."""
+    import pkgutil
+    from pathlib import Path
+
+    return sorted(m.name for m in pkgutil.iter_modules([str(Path(__file__).parent)]) if m.ispkg)

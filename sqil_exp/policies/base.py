@@ -25,6 +25,8 @@ from typing import Callable
 
 from torch import nn
 
+from . import known_kinds
+
 POLICIES: dict[str, type["Policy"]] = {}
 
 
@@ -47,13 +49,6 @@ def policy_class(kind: str) -> type["Policy"]:
                 raise ValueError(f"policy.kind: unknown policy {kind!r} (known: {', '.join(known_kinds())})") from None
             raise
     return POLICIES[kind]
-
-
-def known_kinds() -> list[str]:
-    import pkgutil
-
-    from .. import policies
-    return sorted(m.name for m in pkgutil.iter_modules(policies.__path__) if m.ispkg)
 
 
 class Policy(nn.Module):
