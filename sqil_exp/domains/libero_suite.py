@@ -224,7 +224,8 @@ class Libero(Domain):
         return [str(t) for t in env_cfg.tasks]
 
     def reset_options(self, env_cfg, job: dict) -> dict:
-        return {"init_state": job["episode"] % env_cfg.init_states}
+        # a run folder's config from before env.init_states existed: the suites' 50
+        return {"init_state": job["episode"] % getattr(env_cfg, "init_states", 50)}
 
     def record_demos(self, cfg, expert_path, out) -> dict:
         return record_suite(cfg, out / "demos")
