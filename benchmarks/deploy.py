@@ -398,7 +398,7 @@ def stream_bandwidth(threads: int, reps: int = 5) -> dict:
 
     src = np.ones(512 * 2 ** 20 // 4, np.float32)
     dst = np.empty_like(src)
-    copy_gbps = 2 * src.nbytes / seconds(lambda: np.copyto(dst, src)) / 1e9
+    copy_gbps = 2 * src.nbytes / seconds(lambda: np.copyto(dst, src)) / 1e9  # noqa: F821 (timed before the del)
     del src, dst
     w = torch.ones(16384, 10240)
     x = torch.ones(10240)

@@ -442,8 +442,12 @@ def _policy_schemas() -> dict[tuple[str, str], type]:
     out = {}
     for kind in known_kinds():
         module = importlib.import_module(f"sqil_exp.policies.{kind}.config")
-        out.update({("policy", kind): obj for obj in vars(module).values()
-                    if isinstance(obj, type) and is_dataclass(obj) and getattr(obj, "kind", None) == kind})
+        found = [obj for obj in vars(module).values()
+                 if isinstance(obj, type) and is_dataclass(obj) and getattr(obj, "kind", None) == kind]
+        if len(found) != 1:
+            raise ConfigError(f"sqil_exp/policies/{kind}/config.py: needs one settings dataclass with "
+                              f"kind = {kind!r}, found {len(found)}")
+        out[("policy", kind)] = found[0]
     return out
 
 

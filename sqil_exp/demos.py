@@ -212,11 +212,11 @@ def load_demos(path: str | Path, obs_keys: list[str] | None = None, in_memory_by
     disk: dict[str, list] = {}
     act, ep_idx, t_idx, rets = [], [], [], []
     keys: list[str] | None = None
-    for path in demo_files(path):
+    for file in demo_files(path):
         try:
-            f = h5py.File(path, "r")
+            f = h5py.File(file, "r")
         except OSError as e:
-            raise DemoFileError(f"{path}: not a readable HDF5 file ({e}); it may be truncated, re-record it") from e
+            raise DemoFileError(f"{file}: not a readable HDF5 file ({e}); it may be truncated, re-record it") from e
         with f:
             if "data" not in f:
                 raise DemoFileError(f"{path}: no 'data' group (expected data/demo_i/{{obs,actions,rewards,dones}})")

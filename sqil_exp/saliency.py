@@ -16,9 +16,8 @@ from typing import TYPE_CHECKING, Any, Callable, Protocol
 import numpy as np
 import torch
 import torch.nn.functional as F
-from torch import nn
 
-from .obs import Obs, flatten_positions, length, take, to_tensor
+from .obs import flatten_positions, take, to_tensor
 
 if TYPE_CHECKING:
     from .domains.base import ObsSpec

@@ -102,7 +102,7 @@ def test_step_contract_and_truncation(state_env):
     env.reset(seed=1)
     budget, env.max_steps = env.max_steps, 3
     try:
-        for t in range(3):
+        for _ in range(3):
             obs, reward, terminated, truncated, info = env.step(np.zeros(7))
             assert reward == 0.0 and not terminated and info["success"] is False
         assert truncated and info["steps"] == 3

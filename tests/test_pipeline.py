@@ -222,7 +222,7 @@ def test_raising_a_step_budget_continues_the_shorter_run(tiny, tmp_path):
     cfg.cache_dir = str(fresh)
     once = pipeline.run(cfg, tmp_path / "once")
     assert once["computed"] == ["finetune"] and once["finetune.action_mse"] == long["finetune.action_mse"]
-    other_seed = pipeline.run(tiny("method=qat", "seed=5", "stop_after=finetune"), tmp_path / "other")
+    pipeline.run(tiny("method=qat", "seed=5", "stop_after=finetune"), tmp_path / "other")
     assert "continued_from" not in json.loads(
         ((tmp_path / "other" / "stages" / "finetune").resolve() / "_done.json").read_text())
 

@@ -65,7 +65,7 @@ def push(ex, src: str, target):
     start = p["eef_pos"]
     high = max(start[2], float(P[:, 2].max()) + 0.08)
     yield from ex.move(np.r_[start[:2], high], None, CLOSE, tol=0.02, max_steps=30, settle=0.02)
-    for dip in range(3):
+    for _ in range(3):      # at most three dips
         p = ex.p()
         c = p["objects"][src]["pos"][:2]
         if np.linalg.norm(goal - c) < tol:
