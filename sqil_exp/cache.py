@@ -5,10 +5,11 @@ the stage and of its inputs' keys. A folder counts as done once ``_done.json`` e
 may hold partial work (checkpoints) that the stage resumes from. A file lock lets parallel runs that
 share a stage compute it once: the second waits, then reads the result.
 
-A training stage names its step budget (``budget="train.steps"``): raising the budget continues
-from the checkpoint of the same stage at a smaller budget (same config and inputs otherwise) rather
-than training again from step 0. The pipeline names the budget only for a constant learning rate, where
-the longer run is the shorter one trained on (a cosine rate depends on the budget).
+A training stage names its step budget (a :class:`Budget`: ``train.steps``, or the expert's
+``expert.total_steps``): raising the budget continues from the resumable state of the same stage at a
+smaller budget (same config and inputs otherwise) rather than training again from step 0. The pipeline
+names the budget of BC training only for a constant learning rate, where the longer run is the shorter
+one trained on (a cosine rate depends on the budget).
 
 ``_done.json`` records the size and SHA-256 of every output file (not the resumable state: checkpoints,
 replay buffers, logs, videos). A stage read from the cache is checked against it: sizes every time,
@@ -119,6 +120,16 @@ def _fix(folder: Path) -> str:
 
 
 @dataclasses.dataclass(frozen=True)
+class Budget:
+    """A stage's step budget: the dotted config paths that hold it (the first is the budget; all are set
+    aside when configs are compared, e.g. ``env.expert_steps`` that ``expert.total_steps`` reads), and the
+    resumable state a continuation copies from the shorter run (the first entry must exist there)."""
+
+    paths: tuple[str, ...]
+    state: tuple[str, ...] = (CHECKPOINT, "logs")
+
+
+@dataclasses.dataclass(frozen=True)
 class Stage:
     """A finished stage output: where it lives and its key (for downstream keys)."""
 
@@ -168,17 +179,19 @@ class Cache:
         self.hits.append(stage)
         return Stage(stage, key, out)
 
-    def shorter_budget(self, stage: str, cfg: Any, inputs: tuple["Stage", ...], budget: str) -> Path | None:
-        """The folder of ``stage`` whose config and inputs equal these except a smaller value at the
-        dotted path ``budget`` (the largest such), and that holds a checkpoint; None if there is none."""
-        *parents, leaf = budget.split(".")
-
-        def split(c: dict) -> tuple[dict, Any]:     # (c without the budget, the budget)
+    def shorter_budget(self, stage: str, cfg: Any, inputs: tuple["Stage", ...], budget: Budget) -> Path | None:
+        """The folder of ``stage`` whose config and inputs equal these except a smaller budget (the largest
+        such), and that holds the budget's resumable state; None if there is none."""
+        def split(c: dict) -> tuple[dict, Any]:     # (c without the budget paths, the budget)
             c = copy.deepcopy(c)
-            node = c["cfg"]
-            for part in parents:
-                node = node.get(part, {}) if isinstance(node, dict) else {}
-            return c, node.pop(leaf, None) if isinstance(node, dict) else None
+            values = []
+            for path in budget.paths:
+                *parents, leaf = path.split(".")
+                node = c["cfg"]
+                for part in parents:
+                    node = node.get(part, {}) if isinstance(node, dict) else {}
+                values.append(node.pop(leaf, None) if isinstance(node, dict) else None)
+            return c, values[0]
 
         rest, steps = split(json.loads(json.dumps({"cfg": _plain(cfg), "inputs": {s.name: s.key for s in inputs}})))
         best, best_steps = None, -1
@@ -186,14 +199,14 @@ class Cache:
             c = json.loads(f.read_text())
             other_rest, other = split({"cfg": c["cfg"], "inputs": c["inputs"]})
             if (isinstance(other, int) and best_steps < other < steps and other_rest == rest
-                    and (f.parent / CHECKPOINT).exists()):
+                    and (f.parent / budget.state[0]).exists()):
                 best, best_steps = f.parent, other
         return best
 
     def run(self, stage: str, cfg: Any, inputs: tuple["Stage", ...], compute: Callable[[Path], dict],
-            budget: str | None = None) -> Stage:
+            budget: Budget | None = None) -> Stage:
         """Return the stage output, computing it with ``compute(folder) -> meta`` if absent (with
-        ``budget``, starting from a shorter run's checkpoint when there is one: see the module doc)."""
+        ``budget``, starting from a shorter run's resumable state when there is one: see the module doc)."""
         key = stage_key(stage, cfg, tuple(s.key for s in inputs))
         out = self.root / stage / key
         done = out / DONE
@@ -206,13 +219,16 @@ class Cache:
             (out / "config.json").write_text(json.dumps(
                 {"stage": stage, "cfg": _plain(cfg), "inputs": {s.name: s.key for s in inputs}}, indent=2))
             continued = {}
-            if budget and not (out / CHECKPOINT).exists():
+            if budget and not (out / budget.state[0]).exists():
                 shorter = self.shorter_budget(stage, cfg, inputs, budget)
                 if shorter is not None:
-                    (out / CHECKPOINT).parent.mkdir(parents=True, exist_ok=True)
-                    shutil.copy2(shorter / CHECKPOINT, out / CHECKPOINT)
-                    if (shorter / "logs").is_dir():        # its learning curve, continued by this run
-                        shutil.copytree(shorter / "logs", out / "logs", dirs_exist_ok=True)
+                    for name in budget.state:     # its resumable state and learning curve, continued here
+                        src, dst = shorter / name, out / name
+                        if src.is_dir():
+                            shutil.copytree(src, dst, dirs_exist_ok=True)
+                        elif src.exists():
+                            dst.parent.mkdir(parents=True, exist_ok=True)
+                            shutil.copy2(src, dst)
                     continued = {"continued_from": shorter.name}
             t0 = time.time()
             meta = compute(out) or {}
@@ -233,7 +249,7 @@ class PlanCache(Cache):
         pass
 
     def run(self, stage: str, cfg: Any, inputs: tuple["Stage", ...], compute: Callable[[Path], dict],
-            budget: str | None = None) -> Stage:
+            budget: Budget | None = None) -> Stage:
         key = stage_key(stage, cfg, tuple(s.key for s in inputs))
         return Stage(stage, key, self.root / stage / key)
 

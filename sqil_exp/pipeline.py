@@ -12,7 +12,7 @@ import os
 from pathlib import Path
 
 
-from .cache import Cache, PlanCache, Stage
+from .cache import Budget, Cache, PlanCache, Stage
 from .config import STAGES, Config
 
 log = logging.getLogger("sqil_exp")
@@ -25,7 +25,11 @@ def expert(cache: Cache, cfg: Config) -> Stage:
     def compute(out: Path) -> dict:
         return train_expert(cfg, out)
 
-    return cache.run("expert", {"env": cfg.env, "expert": cfg.expert}, (), compute)
+    # a raised budget continues a shorter expert from its final checkpoint and replay buffer
+    budget = Budget(("expert.total_steps", "env.expert_steps", "expert.buffer_size"),
+                    state=("ckpt.zip", "replay.pkl")) \
+        if hasattr(cfg.expert, "total_steps") else None
+    return cache.run("expert", {"env": cfg.env, "expert": cfg.expert}, (), compute, budget=budget)
 
 
 def demos(cache: Cache, cfg: Config, expert_stage: Stage | None) -> Stage:
@@ -59,10 +63,10 @@ def demo_source(stage: Stage) -> Path:
     return stage.path / "demos" if (stage.path / "demos").is_dir() else stage.path / "demos.hdf5"
 
 
-def _budget(train_cfg) -> str | None:
+def _budget(train_cfg) -> Budget | None:
     """The step budget a training stage may continue at (see cache.py): only under a constant rate, where the
     longer run is the shorter one trained on. A cosine rate decays to 0 at the budget, so it trains afresh."""
-    return "train.steps" if train_cfg.lr_schedule == "constant" else None
+    return Budget(("train.steps",)) if train_cfg.lr_schedule == "constant" else None
 
 
 def fp_policy(cache: Cache, cfg: Config, demo_stage: Stage) -> Stage:

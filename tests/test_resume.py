@@ -85,3 +85,32 @@ def test_a_raised_fp_budget_continues_to_the_policy_of_one_longer_run(tiny, tmp_
     reference = pipeline.run(ref, tmp_path / "ref_run")
     assert _equal(_weights(tmp_path / "long", "fp"), _weights(tmp_path / "ref_run", "fp"))
     assert continued["fp.final_loss"] == reference["fp.final_loss"]
+
+
+def test_a_raised_expert_budget_continues_its_checkpoint_and_replay_buffer(tiny, tmp_path):
+    """env.expert_steps=1600 after the 1200-step expert: SAC resumes at step 1200 from the shorter run's final
+    checkpoint and replay buffer (a new stage, since the budget is in its key) instead of training from 0."""
+    short = pipeline.run(tiny("stop_after=expert"), tmp_path / "short")
+    longer = pipeline.run(tiny("stop_after=expert", "env.expert_steps=1600"), tmp_path / "long")
+    assert longer["computed"] == ["expert"]
+    assert longer["expert.started_at_step"] == 1200 and longer["expert.steps"] == 1600
+    assert longer["expert.continued_from"] == (tmp_path / "short" / "stages" / "expert").resolve().name
+    assert short["expert.steps"] == 1200
+
+
+@pytest.mark.parametrize("full", [False, True])
+def test_a_grown_replay_buffer_keeps_its_transitions_in_order(full):
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from sqil_exp.domains.sac_expert import _grow_buffer
+    obs = np.arange(4, dtype=np.float32)[:, None, None] * np.ones((4, 1, 2), np.float32)
+    if full:
+        obs = np.roll(obs, 1, 0)          # a wrapped ring [3 0 1 2], pos 1: written 0 1 2 then 3 over the oldest
+    rb = SimpleNamespace(buffer_size=4, pos=1 if full else 3, full=full, observations=obs.copy(),
+                         rewards=obs[:, :, 0].copy())
+    _grow_buffer(rb, 6)
+    written = [0.0, 1.0, 2.0, 3.0] if full else [0.0, 1.0, 2.0]     # in the order they were written
+    assert rb.buffer_size == 6 and rb.pos == len(written) and not rb.full
+    assert rb.observations[:, 0, 0].tolist() == written + [0.0] * (6 - len(written))
