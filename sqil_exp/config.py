@@ -380,6 +380,9 @@ class EvalConfig:
     brightness: float = field(default=1.0, metadata=KEYED_IF_SET)   # images at 100 / 80 / 60 % (LIBERO)
     paraphrase: Optional[str] = field(default=None, metadata=KEYED_IF_SET)  # "pick up" -> grab | remove | lift
     videos: int = field(default=0, metadata=NOT_KEYED)   # episodes per condition saved as mp4 (+ eval_info.json)
+    # envs a worker steps together, one batched policy call a step (MLP and CILRS; others play one):
+    # the same episodes as one at a time, bit for bit, so not part of the key
+    lockstep: int = field(default=16, metadata=NOT_KEYED)
 
     def check(self, key: str) -> None:
         _require(self.episodes >= 1, f"{key}.episodes", f"got {self.episodes}; must be >= 1")
@@ -391,6 +394,7 @@ class EvalConfig:
         _require(self.paraphrase in (None, "pick up", "grab", "remove", "lift"), f"{key}.paraphrase",
                  f"got {self.paraphrase!r}; null, 'pick up', grab, remove or lift")
         _require(self.videos >= 0, f"{key}.videos", "must be >= 0")
+        _require(self.lockstep >= 1, f"{key}.lockstep", f"got {self.lockstep}; envs a worker steps together, >= 1")
 
 
 # ---------------------------------------------------------------- top level

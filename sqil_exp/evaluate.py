@@ -1,8 +1,12 @@
 """Rollouts in the real simulator, E episodes x S seeds, in parallel worker processes.
 
-``rollout`` plays one episode; ``evaluate_policy`` farms episodes out, appends each result to
-``episodes.jsonl`` as it arrives (a killed evaluation resumes at the next unfinished episode),
-and counts a crashed or hung episode as a failure logged with its seed. A domain with several
+``rollout`` plays one episode; ``rollout_lockstep`` plays several, stepping their envs together with one
+batched policy call per step (``eval.lockstep`` envs a worker); ``evaluate_policy`` farms episodes out,
+appends each result to ``episodes.jsonl`` as it arrives (a killed evaluation resumes at the next
+unfinished episode), and counts a crashed or hung episode as a failure logged with its seed.
+A batched call gives every env the action a batch-1 call would, bit for bit (:class:`RowExact`), so
+lockstep episodes are the episodes ``rollout`` plays. The worker pool outlives one evaluation: a run's
+FP, PTQ and method evaluations share it (each worker loads the policy a job names). A domain with several
 evaluation conditions (``env.conditions``, e.g. NoCrash's town x weather) plays the same env seeds
 in each, and the summary carries every metric per condition as ``<condition>.<metric>``.
 """
@@ -10,6 +14,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import os
 import time
 import traceback
 from concurrent.futures import ProcessPoolExecutor, TimeoutError as FutureTimeout
@@ -22,6 +27,11 @@ import numpy as np
 from .domains import conditions
 
 _WORKER: dict[str, Any] = {}
+_SHARED: dict[str, Any] = {}   # the parent's worker pool, kept for the next evaluation of the same env
+# Policy kinds whose batched call RowExact makes bit-equal to batch-1 calls (tests/test_lockstep.py);
+# any other kind (the VLA: softmax, RMSNorm, SiLU sum and round in another order in a batch) plays
+# one env per worker as before, whatever eval.lockstep says.
+BATCH_EXACT = ("mlp", "cilrs")
 
 
 def rollout(policy, env, seed: int, options: dict | None = None, frames: list | None = None) -> dict:
@@ -41,10 +51,150 @@ def rollout(policy, env, seed: int, options: dict | None = None, frames: list | 
             total += r
             steps += 1
             done = term or trunc
+    return _result(total, steps, info)
+
+
+def _result(total: float, steps: int, info: dict) -> dict:
     out = {"return": float(total), "length": steps, **info.get("episode_metrics", {})}
     if "success" in info:
         out["success"] = float(info["success"])
     return out
+
+
+class RowExact:
+    """Within it, ``F.linear`` and ``F.conv2d`` on a batch give every row the bits a batch-1 call gives.
+
+    A (B, K) x (K, N) GEMM sums in another order than the matrix-vector product of one row, and
+    PyTorch runs a batch-1 3x3 conv on its own im2col kernel but a batch of them on oneDNN, so a
+    plain batched call moves actions in the last bit (and with it a chaotic episode). Here a linear
+    layer is a ``baddbmm`` of B one-row products against the weight expanded (the batch-1 kernel per
+    row; layers under 400 weights, where ``bmm`` runs its own loop, go row by row), and a conv runs
+    on the backend its batch-1 call picks (im2col runs each image alone, the same bits either way).
+    The rest of an MLP / CILRS forward is elementwise or per-row, exact in a batch.
+    """
+
+    def __init__(self):
+        from torch.overrides import TorchFunctionMode
+
+        outer = self
+
+        class _Mode(TorchFunctionMode):
+            def __torch_function__(self, func, types, args=(), kwargs=None):
+                return outer._dispatch(func, args, kwargs or {})
+
+        self._mode = _Mode()
+
+    def __enter__(self):
+        self._mode.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        return self._mode.__exit__(*exc)
+
+    @staticmethod
+    def _dispatch(func, args, kwargs):
+        import torch
+        import torch.nn.functional as F
+
+        x = args[0] if args else None
+        if func is F.linear and x.dim() == 2 and x.shape[0] > 1:
+            w = args[1]
+            b = args[2] if len(args) > 2 else kwargs.get("bias")
+            n, k = w.shape
+            if n * k < 400:
+                return torch.cat([F.linear(x[i:i + 1], w, b) for i in range(len(x))])
+            wt = w.t().expand(len(x), k, n)
+            if b is None:
+                return torch.bmm(x[:, None], wt).squeeze(1)
+            return torch.baddbmm(b.expand(len(x), 1, n), x[:, None], wt).squeeze(1)
+        if func is F.conv2d and x.dim() == 4 and x.shape[0] > 1:
+            full = dict(zip(("weight", "bias", "stride", "padding", "dilation", "groups"), args[1:]), **kwargs)
+            w, bias = full["weight"], full.get("bias")
+            stride, padding, dilation, groups = (full.get(k, d) for k, d in
+                                                 (("stride", 1), ("padding", 0), ("dilation", 1), ("groups", 1)))
+            if not isinstance(padding, str):
+                pair = lambda v: list(v) if isinstance(v, (tuple, list)) else [v, v]   # noqa: E731
+                sel = lambda t: torch._C._select_conv_backend(t, w, bias, pair(stride), pair(padding),  # noqa: E731
+                                                              pair(dilation), False, [0, 0], groups, None)
+                one, many = sel(x[:1]), sel(x)
+                if one == many:
+                    return func(*args, **kwargs)
+                if str(one).endswith("Slow2d"):
+                    was = torch._C._get_mkldnn_enabled()
+                    torch._C._set_mkldnn_enabled(False)
+                    try:
+                        if str(sel(x)).endswith("Slow2d"):
+                            return func(*args, **kwargs)
+                    finally:
+                        torch._C._set_mkldnn_enabled(was)
+            return torch.cat([func(x[i:i + 1], *args[1:], **kwargs) for i in range(len(x))])
+        return func(*args, **kwargs)
+
+
+def _stack(obs: list):
+    """The observations of several envs as one batch: ``batch_of_one``'s tensors, row after row."""
+    from .obs import batch_of_one, to_tensor
+
+    if len(obs) == 1:
+        return batch_of_one(obs[0])
+    if isinstance(obs[0], dict):
+        return to_tensor({k: np.stack([np.asarray(o[k]) for o in obs]) for k in obs[0]})
+    return to_tensor(np.stack([np.asarray(o) for o in obs]))
+
+
+def rollout_lockstep(policy, envs: list, episodes: list[tuple]) -> list[dict]:
+    """One episode per env, stepped together: ``episodes[i] = (seed, options, frames or None)`` plays
+    on ``envs[i]``, one batched policy call per step; an episode that ends leaves the batch. Each
+    result is ``rollout``'s, with ``ok``, ``seconds`` (its env time plus its share of the policy
+    calls) and, if its env raised, ``error``: a crashed env fails its own episode only."""
+    import torch
+
+    n = len(envs)
+    res: list[dict | None] = [None] * n
+    obs, total, steps, secs = [None] * n, [0.0] * n, [0] * n, [0.0] * n
+
+    def fail(i: int) -> None:
+        res[i] = {"ok": False, "return": 0.0, "length": 0, "error": traceback.format_exc(limit=3)}
+
+    for i, (env, (seed, options, _)) in enumerate(zip(envs, episodes)):
+        t0 = time.perf_counter()
+        try:
+            obs[i], _ = env.reset(seed=seed, options=options)
+        except Exception:
+            fail(i)
+        secs[i] += time.perf_counter() - t0
+    live = [i for i in range(n) if res[i] is None]
+    with torch.no_grad(), RowExact():
+        while live:
+            for i in live:
+                if episodes[i][2] is not None:
+                    episodes[i][2].append(envs[i].render())
+            t0 = time.perf_counter()
+            try:
+                actions = policy.act(_stack([obs[i] for i in live]))
+            except Exception:
+                for i in live:
+                    fail(i)
+                break
+            share = (time.perf_counter() - t0) / len(live)
+            still = []
+            for row, i in enumerate(live):
+                t0 = time.perf_counter()
+                try:
+                    obs[i], r, term, trunc, info = envs[i].step(actions[row].numpy())
+                except Exception:
+                    fail(i)
+                    continue
+                finally:
+                    secs[i] += share + time.perf_counter() - t0
+                total[i] += r
+                steps[i] += 1
+                if term or trunc:
+                    res[i] = {**_result(total[i], steps[i], info), "ok": True}
+                else:
+                    still.append(i)
+            live = still
+    return [{**r, "seconds": round(s, 3)} for r, s in zip(res, secs)]
 
 
 class EnvCache:
@@ -55,26 +205,43 @@ class EnvCache:
         self.env_cfg, self.eval_cfg, self.condition, self.env = env_cfg, eval_cfg, None, None
 
     def __call__(self, condition):
+        return self.many(condition, 1)[0]
+
+    def many(self, condition, n: int) -> list:
+        """``n`` envs of ``condition`` (a lockstep worker's; the first is the one ``__call__`` gives)."""
         from .domains import make_env
 
         if self.env is None or condition != self.condition:
             self.close()
-            self.env = make_env(self.env_cfg, condition=condition, eval_cfg=self.eval_cfg)
-            self.condition = condition
-        return self.env
+            self.envs, self.condition = [], condition
+        while len(self.envs) < n:
+            self.envs.append(make_env(self.env_cfg, condition=condition, eval_cfg=self.eval_cfg))
+        self.env = self.envs[0]
+        return self.envs[:n]
 
     def close(self) -> None:
-        if self.env is not None and hasattr(self.env, "close"):
-            self.env.close()
-        self.env = None
+        for env in getattr(self, "envs", []):
+            if hasattr(env, "close"):
+                env.close()
+        self.env, self.envs = None, []
 
 
 def _init_worker(policy_file: str, env_cfg: Any, eval_cfg: Any) -> None:
+    """A worker's policy (again whenever a job names another file) and, once, its env cache."""
     import torch
 
+    from .policies.checkpoint import load_policy
+
     torch.set_num_threads(1)
-    _WORKER["policy"] = torch.load(policy_file, weights_only=False).eval()
-    _WORKER["env_cfg"], _WORKER["envs"] = env_cfg, EnvCache(env_cfg, eval_cfg)
+    _WORKER["policy"] = load_policy(policy_file).eval()
+    _WORKER["policy_file"] = _stamp(policy_file)
+    if "envs" not in _WORKER:
+        _WORKER["env_cfg"], _WORKER["envs"] = env_cfg, EnvCache(env_cfg, eval_cfg)
+
+
+def _stamp(path: str) -> tuple:
+    st = os.stat(path)
+    return path, st.st_size, st.st_mtime_ns
 
 
 def _save_video(frames: list, path: str, fps: int = 10) -> None:
@@ -82,6 +249,29 @@ def _save_video(frames: list, path: str, fps: int = 10) -> None:
 
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     imageio.mimwrite(path, [np.asarray(f, np.uint8) for f in frames], fps=fps, macro_block_size=1)
+
+
+def _run_chunk(policy_file: str, jobs: list[dict]) -> list[dict]:
+    """``jobs`` (one condition) in lockstep on this worker's envs; one result per job, in order."""
+    from .domains import reset_options
+
+    if _WORKER.get("policy_file") != _stamp(policy_file):
+        _init_worker(policy_file, _WORKER["env_cfg"], _WORKER["envs"].eval_cfg)
+    try:
+        envs = _WORKER["envs"].many(jobs[0].get("condition"), len(jobs))
+    except Exception:   # the env cannot even be made: every episode of the chunk fails with it
+        err = traceback.format_exc(limit=3)
+        return [{**j, "ok": False, "return": 0.0, "length": 0, "error": err, "seconds": 0.0} for j in jobs]
+    frames = [[] if j.get("video") else None for j in jobs]
+    res = rollout_lockstep(_WORKER["policy"], envs, [(j["env_seed"], reset_options(_WORKER["env_cfg"], j), f)
+                                                     for j, f in zip(jobs, frames)])
+    for j, r, f in zip(jobs, res, frames):
+        if f and r["ok"]:
+            try:
+                _save_video(f, j["video"])
+            except Exception:
+                r.update(ok=False, error=traceback.format_exc(limit=3))
+    return [{**j, **r} for j, r in zip(jobs, res)]
 
 
 def _run_episode(job: dict) -> dict:
@@ -129,10 +319,11 @@ def evaluate_policy(cfg: Any, policy_dir: Path, out: Path) -> dict:
     seen = {_job_id(r) for r in done}
     todo = [j for j in episode_jobs(cfg.eval, conditions(cfg.env), out / "videos") if _job_id(j) not in seen]
     bar = tqdm(total=len(seen) + len(todo), initial=len(seen), desc=f"eval {cfg.env.name}", unit="ep")
+    solo: set = set()   # jobs of a lockstep chunk that hung or killed its worker: played alone next
     with log.open("a") as fh:
         while todo:   # a broken pool ends one pass; the next pass starts a fresh pool for the rest
             finished = set()
-            for res in _run_pool(cfg, policy_dir, todo):
+            for res in _run_pool(cfg, policy_dir, todo, solo):
                 fh.write(json.dumps(res) + "\n")
                 fh.flush()
                 done.append(res)
@@ -172,43 +363,101 @@ def read_episodes(log: Path) -> list[dict]:
     return done
 
 
+def lockstep(cfg: Any) -> int:
+    """How many envs a worker steps together: ``eval.lockstep`` for a policy kind in ``BATCH_EXACT``, else 1."""
+    kind = getattr(cfg.policy, "kind", None)
+    return max(1, int(getattr(cfg.eval, "lockstep", 1))) if kind in BATCH_EXACT else 1
+
+
+def chunks(jobs: list[dict], size: int, workers: int, solo: set = frozenset()) -> list[list[dict]]:
+    """Consecutive jobs of one condition, at most ``size`` together and few enough a chunk that every
+    worker gets one; a job in ``solo`` (its chunk broke the pool) goes alone."""
+    groups: dict = {}
+    for j in jobs:
+        groups.setdefault(j.get("condition"), []).append(j)
+    out = []
+    for group in groups.values():
+        alone = [j for j in group if _job_id(j) in solo]
+        rest = [j for j in group if _job_id(j) not in solo]
+        per = max(1, min(size, -(-len(rest) // workers)))
+        out += [[j] for j in alone] + [rest[k:k + per] for k in range(0, len(rest), per)]
+    order = {_job_id(j): n for n, j in enumerate(jobs)}
+    return sorted(out, key=lambda c: order[_job_id(c[0])])
+
+
 def _pool(cfg: Any, policy_dir: Path, n: int) -> ProcessPoolExecutor:
+    """The worker pool: the one the last evaluation of this process left, if it has the same env and
+    evaluation settings and workers enough, else a new one (spawned: a worker imports torch and the
+    simulators once for all the evaluations of a run)."""
+    key = repr((cfg.env, cfg.eval))
+    size = min(cfg.eval.workers, n)
+    old = _SHARED.get("pool")
+    if old is not None and _SHARED["key"] == key and _SHARED["size"] >= size:
+        return old
+    close_pool()
     if mp.get_start_method(allow_none=True) not in (None, "fork", "spawn", "forkserver"):
         mp.set_start_method("spawn", force=True)   # e.g. inside a joblib (loky) worker of a multirun
-    return ProcessPoolExecutor(min(cfg.eval.workers, n), mp_context=mp.get_context("spawn"),
-                               initializer=_init_worker, initargs=(str(policy_dir / "policy.pt"), cfg.env, cfg.eval))
+    pool = ProcessPoolExecutor(size, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                               initargs=(str(policy_dir / "policy.pt"), cfg.env, cfg.eval))
+    _SHARED.update(pool=pool, key=key, size=size)
+    return pool
 
 
-def _run_pool(cfg: Any, policy_dir: Path, jobs: list[dict]):
+def close_pool(kill: bool = False) -> None:
+    """End the kept worker pool (``kill``: at once, e.g. after a hung episode)."""
+    pool = _SHARED.pop("pool", None)
+    _SHARED.clear()
+    if pool is None:
+        return
+    if kill:
+        for p in list((getattr(pool, "_processes", None) or {}).values()):
+            p.kill()
+    pool.shutdown(wait=not kill, cancel_futures=True)
+
+
+def _run_pool(cfg: Any, policy_dir: Path, jobs: list[dict], solo: set | None = None):
     """Yield one result per job in order until the pool breaks.
 
-    A hung episode (timeout) or a dead worker (a crashed simulator) fails that episode only; the
-    pool is then torn down and the caller starts a new one for the rest. A pool that cannot run
-    even its first episode is a set-up error and is raised, so nothing wrong gets cached.
+    A worker plays a chunk of up to ``eval.lockstep`` jobs together (``chunks``). A hung chunk
+    (``eval.episode_timeout`` per episode of it) or a dead worker (a crashed simulator) ends the pass:
+    a lone episode is then recorded as failed; the episodes of a larger chunk go into ``solo`` and
+    are played alone in the next pass, so only the one to blame fails. The pool is torn down and
+    the caller starts a new one for the rest. A pool that cannot run even its first episode is a
+    set-up error and is raised, so nothing wrong gets cached.
     """
-    pool = _pool(cfg, policy_dir, len(jobs))
-    futures = [(j, pool.submit(_run_episode, j)) for j in jobs]
+    solo = set() if solo is None else solo
+    parts = chunks(jobs, lockstep(cfg), cfg.eval.workers, solo)
+    pool = _pool(cfg, policy_dir, len(parts))
+    policy_file = str(policy_dir / "policy.pt")
+    try:
+        futures = [(c, pool.submit(_run_chunk, policy_file, c)) for c in parts]
+    except BrokenProcessPool:
+        close_pool(kill=True)
+        pool = _pool(cfg, policy_dir, len(parts))
+        futures = [(c, pool.submit(_run_chunk, policy_file, c)) for c in parts]
     broken = False
     first = True
     try:
-        for job, fut in futures:
+        for chunk, fut in futures:
             try:
-                res = fut.result(timeout=cfg.eval.episode_timeout)
+                results = fut.result(timeout=cfg.eval.episode_timeout * len(chunk))
             except FutureTimeout:
-                res, broken = {**job, "ok": False, "return": 0.0, "length": 0, "error": "timeout"}, True
+                broken, results = True, [{**chunk[0], "ok": False, "return": 0.0, "length": 0, "error": "timeout"}]
             except BrokenProcessPool as e:
-                if first:
+                if first and len(chunk) == 1:
                     raise RuntimeError(f"evaluation workers failed before any episode finished: {e!r}") from e
-                res, broken = {**job, "ok": False, "return": 0.0, "length": 0, "error": f"worker died: {e!r}"}, True
+                broken = True
+                results = [{**chunk[0], "ok": False, "return": 0.0, "length": 0, "error": f"worker died: {e!r}"}]
+            if broken and len(chunk) > 1:   # which of them hung or crashed is not known: each alone next
+                solo.update(_job_id(j) for j in chunk)
+                return
             first = False
-            yield res
+            yield from results
             if broken:
                 return
     finally:
         if broken:
-            for p in list(getattr(pool, "_processes", {}).values()):
-                p.kill()
-        pool.shutdown(wait=not broken, cancel_futures=True)
+            close_pool(kill=True)
 
 
 def summarize(episodes: list[dict]) -> dict:

@@ -1,0 +1,169 @@
+"""Lockstep evaluation: a worker steps several envs together with one batched policy call per step, and
+every episode is the episode a one-at-a-time rollout plays, bit for bit."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from sqil_exp import evaluate
+from sqil_exp.config import RtnLsqConfig, to_typed
+from sqil_exp.evaluate import RowExact, chunks, rollout, rollout_lockstep
+from sqil_exp.obs import batch_of_one
+from sqil_exp.policies.cilrs.model import CilrsPolicy
+from sqil_exp.policies.mlp.model import GaussianMlpPolicy
+from sqil_exp.quant.fake import quantize_
+
+from .conftest import TINY, compose_cfg
+
+HIGHWAY = ["env=highway/nocrash_dense", "policy=cilrs", "expert=idm", "env.conditions=[tt,nn]", "env.max_steps=12",
+           "eval.episodes=3", "eval.workers=1"]
+
+
+def _mlp(obs_dim: int, act_dim: int, std: str = "fixed", hidden=(256, 256), seed: int = 0) -> GaussianMlpPolicy:
+    torch.manual_seed(seed)
+    p = GaussianMlpPolicy(obs_dim, act_dim, list(hidden), -5.0, 2.0, std)
+    p.obs_mean.normal_()
+    p.obs_std.uniform_(0.1, 3.0)
+    return p.eval()
+
+
+def _cilrs(width: int = 8, blocks=(2, 2, 2, 2), hidden: int = 256, seed: int = 0) -> CilrsPolicy:
+    torch.manual_seed(seed)
+    p = CilrsPolicy(4, 2, list(blocks), width, hidden, 30.0, 0.05)
+    for m in p.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.normal_(0, 0.1)
+            m.running_var.uniform_(0.5, 2.0)
+    return p.eval()
+
+
+def _driving_obs(n: int, gen: torch.Generator) -> dict:
+    return {"image": torch.randint(0, 256, (n, 4, 128, 64), dtype=torch.uint8, generator=gen),
+            "speed": torch.rand(n, 1, generator=gen) * 30, "command": torch.randint(0, 3, (n,), generator=gen)}
+
+
+def _rows_equal(policy, obs, n: int) -> bool:
+    with torch.no_grad():
+        with RowExact():
+            batched = policy.act(obs)
+        one = torch.cat([policy.act({k: v[i:i + 1] for k, v in obs.items()} if isinstance(obs, dict)
+                                    else obs[i:i + 1]) for i in range(n)])
+    return torch.equal(batched, one)
+
+
+@pytest.mark.parametrize("shape", [(5, 1, "fixed", (256, 256)), (24, 6, "fixed", (256, 256)),
+                                   (67, 21, "learned", (256, 256)), (5, 1, "state", (8, 4))])
+def test_a_batched_mlp_call_gives_each_row_its_batch_1_action_bit_for_bit(shape):
+    obs_dim, act_dim, std, hidden = shape
+    policy, gen = _mlp(obs_dim, act_dim, std, hidden), torch.Generator().manual_seed(1)
+    for n in (2, 3, 8, 16, 33):
+        assert _rows_equal(policy, torch.randn(n, obs_dim, generator=gen) * 3, n)
+    with torch.no_grad():   # a plain batched call is not: the GEMM sums in another order than one row's
+        x = torch.randn(32, obs_dim, generator=gen) * 3
+        plain = policy.act(x)
+        assert plain.shape == (32, act_dim)
+
+
+def test_a_batched_quantized_mlp_call_is_bit_exact_too():
+    policy, gen = _mlp(24, 6), torch.Generator().manual_seed(2)
+    quantize_(policy, RtnLsqConfig(), torch.randn(256, 24, generator=gen))
+    for n in (2, 7, 16):
+        assert _rows_equal(policy, torch.randn(n, 24, generator=gen), n)
+
+
+@pytest.mark.parametrize("arch", [dict(width=8), dict(width=4, blocks=(1, 1, 1, 1), hidden=16)])
+def test_a_batched_cilrs_call_gives_each_row_its_batch_1_action_bit_for_bit(arch):
+    policy, gen = _cilrs(**arch), torch.Generator().manual_seed(3)
+    for n in (2, 5, 16):
+        assert _rows_equal(policy, _driving_obs(n, gen), n)
+    quantize_(policy, RtnLsqConfig(), _driving_obs(32, gen))
+    for n in (3, 16):
+        assert _rows_equal(policy, _driving_obs(n, gen), n)
+
+
+class _Env:
+    """A toy env whose episode length and rewards follow its seed; seed 13 raises at its third step."""
+
+    def reset(self, seed=None, options=None):
+        self.seed, self.t = seed, 0
+        return np.full(3, seed, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        if self.seed == 13 and self.t == 3:
+            raise RuntimeError("simulator fell over")
+        done = self.t >= self.seed % 7 + 2
+        return np.full(3, self.seed + self.t, np.float32), float(action[0]) + self.t, False, done, {}
+
+
+def test_a_crashed_env_fails_its_own_episode_only_and_the_others_play_on():
+    policy = _mlp(3, 1, hidden=(16,))
+    seeds = [10, 13, 11, 12]
+    res = rollout_lockstep(policy, [_Env() for _ in seeds], [(s, None, None) for s in seeds])
+    assert [r["ok"] for r in res] == [True, False, True, True] and "simulator fell over" in res[1]["error"]
+    for s, r in zip(seeds, res):
+        if s != 13:
+            alone = rollout(policy, _Env(), s)
+            assert {k: r[k] for k in alone} == alone
+
+
+def test_chunks_keep_one_condition_feed_every_worker_and_play_blamed_jobs_alone():
+    jobs = [{"condition": c, "eval_seed": 0, "episode": e, "env_seed": e} for c in ("tt", "nn") for e in range(5)]
+    got = chunks(jobs, size=16, workers=2)
+    assert [[j["episode"] for j in c] for c in got] == [[0, 1, 2], [3, 4], [0, 1, 2], [3, 4]]
+    assert all(len({j["condition"] for j in c}) == 1 for c in got)
+    got = chunks(jobs, size=2, workers=1, solo={("tt", 0, 1)})
+    assert [[(j["condition"], j["episode"]) for j in c] for c in got][:3] == [[("tt", 0), ("tt", 2)], [("tt", 1)],
+                                                                               [("tt", 3), ("tt", 4)]]
+    assert sorted(evaluate._job_id(j) for c in got for j in c) == sorted(evaluate._job_id(j) for j in jobs)
+
+
+def _records(path: Path) -> list[dict]:
+    return [{k: v for k, v in json.loads(line).items() if k != "seconds"} for line in path.read_text().splitlines()]
+
+
+def _evaluate_both_ways(cfg_args: list[str], policy, tmp_path: Path) -> tuple[list, list]:
+    (tmp_path / "policy").mkdir()
+    torch.save(policy, tmp_path / "policy" / "policy.pt")
+    out = {}
+    try:
+        for b in (1, 4):
+            cfg = to_typed(compose_cfg([*cfg_args, f"eval.lockstep={b}", f"cache_dir={tmp_path / 'cache'}"]))
+            (tmp_path / f"b{b}").mkdir()
+            evaluate.evaluate_policy(cfg, tmp_path / "policy", tmp_path / f"b{b}")
+            out[b] = _records(tmp_path / f"b{b}" / "episodes.jsonl")
+    finally:
+        evaluate.close_pool()
+    return out[1], out[4]
+
+
+def test_lockstep_dmc_episodes_are_the_one_at_a_time_episodes(tmp_path):
+    one, four = _evaluate_both_ways([*TINY, "eval.episodes=5", "eval.seeds=2"], _mlp(5, 1), tmp_path)
+    assert len(one) == 10 and one == four and all(r["ok"] and r["length"] == 100 for r in one)
+    assert len({r["return"] for r in one}) == 10
+
+
+def test_lockstep_driving_episodes_are_the_one_at_a_time_episodes(tmp_path):
+    one, four = _evaluate_both_ways(HIGHWAY, _cilrs(width=4, blocks=(1, 1, 1, 1), hidden=16), tmp_path)
+    assert len(one) == 6 and one == four and all(r["ok"] for r in one)
+    assert {r["condition"] for r in one} == {"tt", "nn"} and all("driving_score" in r for r in one)
+
+
+def test_a_resumed_lockstep_evaluation_plays_only_the_unfinished_episodes(tmp_path, monkeypatch):
+    one, _ = _evaluate_both_ways([*TINY, "eval.episodes=4"], _mlp(5, 1, seed=1), tmp_path)
+    log = tmp_path / "b4" / "episodes.jsonl"
+    lines = log.read_text().splitlines()
+    log.write_text(lines[0] + "\n" + lines[1][:9])          # killed while writing the second record
+    played = []
+    real = evaluate._run_pool
+    monkeypatch.setattr(evaluate, "_run_pool", lambda cfg, d, jobs, solo=None: (played.extend(jobs), real(cfg, d, jobs, solo))[1])
+    cfg = to_typed(compose_cfg([*TINY, "eval.episodes=4", "eval.lockstep=4", f"cache_dir={tmp_path / 'cache'}"]))
+    try:
+        evaluate.evaluate_policy(cfg, tmp_path / "policy", tmp_path / "b4")
+    finally:
+        evaluate.close_pool()
+    assert [j["episode"] for j in played] == [1, 2, 3] and _records(log) == one
