@@ -17,3 +17,16 @@ def known_kinds() -> list[str]:
     from pathlib import Path
 
     return sorted(m.name for m in pkgutil.iter_modules([str(Path(__file__).parent)]) if m.ispkg)
+
+
+def lazy_model(package: str):
+    """A policy package's module ``__getattr__``: its model's names, imported on first use, so that the
+    config schema imports ``<kind>/config.py`` without torch, and policies pickled when the kind was one
+    module (``sqil_exp.policies.<kind>.<Class>``) load."""
+    def __getattr__(name: str):
+        import importlib
+
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(importlib.import_module(f"{package}.model"), name)
+    return __getattr__

@@ -1,13 +1,4 @@
-"""``policy=cilrs``: the driving policy in CILRS's shape. ``config.py`` holds its settings, ``model.py`` the network.
+"""``policy=cilrs``: the driving policy in CILRS's shape; ``config.py`` holds its settings, ``model.py`` the network."""
+from .. import lazy_model
 
-The package resolves the model's names lazily (``from sqil_exp.policies.cilrs import X``), so the config
-schema can import ``config.py`` without torch, and policies pickled when the model was one module load.
-"""
-
-
-def __getattr__(name: str):
-    import importlib
-
-    if name.startswith("__"):
-        raise AttributeError(name)
-    return getattr(importlib.import_module(f"{__name__}.model"), name)
+__getattr__ = lazy_model(__name__)

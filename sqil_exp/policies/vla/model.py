@@ -13,7 +13,8 @@ Choices:
 - The action vocabulary is a separate 256-way head (``lm_head``) and a separate input embedding
   (``action_embed``, 256 bins + START), not the last 256 ids of a text vocabulary as in OpenVLA.
 - Actions are tokenized by ``ActionTokenizer`` (quantile-normalised, 256 uniform bins); the
-  tokenizers live in the module, so ``torch.save(policy)`` carries them.
+  tokenizers live in the module: the action quantiles are buffers, the instruction vocabulary is the
+  module's extra state, so its ``state_dict`` (a checkpoint) carries both.
 - Decoder: Llama (RMSNorm, RoPE, SwiGLU, no bias); vision: a pre-norm ViT with biases and
   LayerNorm (as SigLIP/DINOv2). ``decoder_linears()`` / ``vision_linears()`` name what the weight
   quantizers may touch; the patch embedding, projector, embeddings and ``lm_head`` stay FP.
@@ -363,6 +364,16 @@ class CompactVLA(Policy):
             x = self._proprio_raw(obs)
             self.proprio_mean.copy_(x.mean(0))
             self.proprio_std.copy_(x.std(0).clamp_min(1e-3))
+
+    def get_extra_state(self) -> dict:
+        """The instruction vocabulary (no tensor), so it travels in the ``state_dict``."""
+        tok = self.instruction_tokenizer
+        return {"instruction_vocab": list(tok.itos), "max_vocab": int(tok.max_vocab)}
+
+    def set_extra_state(self, state: dict) -> None:
+        tok = self.instruction_tokenizer
+        tok.max_vocab, tok.itos = int(state["max_vocab"]), list(state["instruction_vocab"])
+        tok.stoi = {w: i for i, w in enumerate(tok.itos)}
 
     @classmethod
     def from_config(cls, policy_cfg, obs_shape, act_dim: int) -> "CompactVLA":
