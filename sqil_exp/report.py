@@ -16,7 +16,10 @@ from pathlib import Path
 
 import pandas as pd
 
+from . import stats
+from .stats import sign_test  # noqa: F401  (the name the tests know)
 from .table import REQUIRED_FOR_REPORT, SpecError, TableSpec, exit_with, load_table, parse
+from .table import pairs as table_pairs
 
 KEYS = ["task", "method", "quantizer", "weight_bits", "act_bits", "beta", "p", "distance", "weighting",
         "every_k", "perturbation"]
@@ -137,7 +140,8 @@ def _footer(spec: TableSpec, failed: list[Path], runs: pd.DataFrame | None = Non
     return lines
 
 
-def render_conditions(spec: TableSpec, runs: pd.DataFrame, failed: list[Path], command: str) -> tuple[pd.DataFrame, str]:
+def render_conditions(spec: TableSpec, runs: pd.DataFrame, failed: list[Path],
+                      command: str) -> tuple[pd.DataFrame, str, pd.DataFrame]:
     """Methods as rows, (condition, metric) pairs as columns: the layout of NoCrash-style tables."""
     table = spec.table
     parts = []
@@ -159,9 +163,11 @@ def render_conditions(spec: TableSpec, runs: pd.DataFrame, failed: list[Path], c
     metrics = ", ".join(f"{m.label or m.name} = {m.doc or m.name}" for m in table.metrics)
     lines = _header(spec, runs, command, f"mean ± std over training seeds; {metrics}")
     lines += [wide.to_markdown(), "", _counts(agg.drop_duplicates(["method", "condition"])), expert]
+    pairs, notes = comparisons(spec, runs)
+    lines += ["", paired_section(spec, pairs, notes)]
     lines += _footer(spec, failed, runs)
     cols = ["task", "method", "quantizer", "bits", "condition", "metric", "mean", "std", "n_episodes", "n_seeds"]
-    return agg[cols], "\n".join(lines) + "\n"
+    return agg[cols], "\n".join(lines) + "\n", pairs
 
 
 def binomial_se(agg: pd.DataFrame, scale: float) -> pd.DataFrame:
@@ -173,7 +179,8 @@ def binomial_se(agg: pd.DataFrame, scale: float) -> pd.DataFrame:
     return agg.assign(std=agg["std"].where(~one, se), error=["binomial s.e." if o else "std over seeds" for o in one])
 
 
-def render(spec: TableSpec, runs: pd.DataFrame, failed: list[Path], command: str) -> tuple[pd.DataFrame, str]:
+def render(spec: TableSpec, runs: pd.DataFrame, failed: list[Path], command: str) -> tuple[pd.DataFrame, str, pd.DataFrame]:
+    """The tidy table, the markdown report and the paired comparisons (:func:`comparisons`)."""
     table = spec.table
     if table.conditions:
         return render_conditions(spec, runs, failed, command)
@@ -206,8 +213,8 @@ def render(spec: TableSpec, runs: pd.DataFrame, failed: list[Path], command: str
     lines += [wide.to_markdown(), "", _counts(agg)]
     if table.per_condition:
         lines += ["", per_condition(runs, metric, scale, order, table.condition_label)]
-    if table.paired:                  # the spec's pairs are two of its methods (checked when it is read)
-        lines += ["", paired(runs, table.paired)]
+    pairs, notes = comparisons(spec, runs)
+    lines += ["", paired_section(spec, pairs, notes)]
     if table.fit:
         lines += ["", policy_fit(runs, order)]
     if table.stage_times:
@@ -215,7 +222,7 @@ def render(spec: TableSpec, runs: pd.DataFrame, failed: list[Path], command: str
     lines += _footer(spec, failed, runs)
     cols_out = ["task", "method", "quantizer", "bits", "weight_bits", "act_bits", "metric", "mean", "std",
                 "n_episodes", "n_seeds", "paper"] + (["error"] if rate else []) + [k for k in KEYS[5:] if k in agg]
-    return agg[cols_out], "\n".join(lines) + "\n"
+    return agg[cols_out], "\n".join(lines) + "\n", pairs
 
 
 def policy_fit(runs: pd.DataFrame, order: list | None) -> str:
@@ -274,52 +281,126 @@ def stage_times(runs: pd.DataFrame) -> str:
             "minutes in all):\n\n" + t.to_markdown(index=False))
 
 
-def _episode_outcomes(run_dir: str) -> dict[tuple, bool]:
-    """A run's own evaluation, episode by episode: (condition, eval seed, episode) -> success."""
-    f = Path(run_dir) / "stages.json"
-    st = json.loads(f.read_text()).get("evaluate") if f.exists() else None
-    log = Path(st["path"]) / "episodes.jsonl" if st else None
-    if log is None or not log.exists():
-        return {}
-    rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
-    return {(r["condition"], r["eval_seed"], r["episode"]): r["success"] > 0 for r in rows}
+def _field(metric: str) -> str:
+    """The episodes.jsonl field behind a table metric: success_rate -> success, return_mean -> return."""
+    return {"success_rate": "success", "return": "return"}.get(metric, metric.removesuffix("_mean"))
 
 
-def sign_test(a: int, b: int) -> float:
-    """Two-sided exact sign test (McNemar's exact test) on ``a`` against ``b`` discordant pairs."""
-    from math import comb
-
-    n = a + b
-    return 1.0 if n == 0 else min(1.0, 2 * sum(comb(n, i) for i in range(min(a, b) + 1)) / 2 ** n)
+def _methods(spec: TableSpec, runs: pd.DataFrame) -> list[str]:
+    present = list(dict.fromkeys(runs["method"]))
+    return [m for m in spec.table.order if m in present] + [m for m in present if m not in spec.table.order]
 
 
-def paired(runs: pd.DataFrame, pairs: list[list[str]]) -> str:
-    """Each pair of methods on the same episodes (same task, training seed and initial state): the episodes
-    both solve, either alone, and the exact sign test on the ones they disagree on. At tens of episodes this
-    says more than two success rates side by side, whose standard errors overlap."""
-    outcomes = {d: _episode_outcomes(d) for d in runs["run_dir"]}     # each run's episodes, read once
-    rows = []
-    for a, b in pairs:
-        both = only_a = only_b = neither = 0
-        for (task, seed), g in runs.groupby(["task", "seed"]):
-            ra, rb = g[g["method"] == a], g[g["method"] == b]
-            if ra.empty or rb.empty or ra["fp_key"].iloc[0] != rb["fp_key"].iloc[0]:
-                continue                    # not run, or fine-tuned from different FP policies (_mixed_fp)
-            ea, eb = outcomes[ra["run_dir"].iloc[0]], outcomes[rb["run_dir"].iloc[0]]
-            for k in ea.keys() & eb.keys():
-                both += ea[k] and eb[k]
-                only_a += ea[k] and not eb[k]
-                only_b += eb[k] and not ea[k]
-                neither += not (ea[k] or eb[k])
-        n = both + only_a + only_b + neither
-        if n:
-            rows.append({"pair": f"{a} vs {b}", "episodes": n, "both": both, "first only": only_a,
-                         "second only": only_b, "neither": neither, "sign-test p": round(sign_test(only_a, only_b), 3)})
-    if not rows:
-        return ""
-    return ("The same episodes, paired (solved by both, by the first method only, by the second only; the "
-            "two-sided exact sign test on the episodes solved by one only):\n\n"
-            + pd.DataFrame(rows).to_markdown(index=False))
+def _same_fp(x, y) -> bool:
+    return x == y or (pd.isna(x) and pd.isna(y))
+
+
+def comparisons(spec: TableSpec, runs: pd.DataFrame) -> tuple[pd.DataFrame, list[str]]:
+    """Every pair of :func:`sqil_exp.table.pairs` on the same episodes (same task, training seed, condition,
+    eval seed and episode; two runs from different FP policies are not paired, see _mixed_fp), for each task
+    (and each condition and metric of a table over conditions): :func:`sqil_exp.stats.compare`. Also the
+    report's notes on what could not be paired."""
+    t = spec.table
+    if t.conditions:
+        cells = [(c, m.label or m.name, _field(m.name), m.scale, m.name == "success_rate",
+                  m.effect if m.effect is not None else t.effect) for m in t.metrics for c in t.conditions]
+    else:
+        cells = [(None, t.metric, _field(t.metric), t.scale, t.rate or t.metric == "success_rate", t.effect)]
+    logs = {d: stats.read_episodes(d) for d in runs["run_dir"]}            # each run's episodes, read once
+    missing = runs[[logs[d] is None for d in runs["run_dir"]]]
+    rows, dropped = [], 0
+    for a, b in table_pairs(_methods(spec, runs), t.paired):
+        for task, g in runs.groupby("task", sort=False):
+            data = {cell[:2]: ([], [], [], []) for cell in cells}         # seed, stratum, a, b
+            for seed, gs in g.groupby("seed"):
+                ra, rb = gs[gs["method"] == a], gs[gs["method"] == b]
+                if ra.empty or rb.empty or not _same_fp(ra["fp_key"].iloc[0], rb["fp_key"].iloc[0]):
+                    continue
+                la, lb = logs[ra["run_dir"].iloc[0]], logs[rb["run_dir"].iloc[0]]
+                if la is None or lb is None:
+                    continue
+                for cond, label, fld, scale, *_ in cells:
+                    ea = stats.episode_values([r for r in la if cond is None or r.get("condition") == cond], fld, scale)
+                    eb = stats.episode_values([r for r in lb if cond is None or r.get("condition") == cond], fld, scale)
+                    both = stats.pair_episodes(ea, eb, f"{task}, seed {seed}, {a} vs {b}")
+                    dropped += len(ea) + len(eb) - 2 * len(both)
+                    cols = data[cond, label]
+                    for key, xa, xb in both:
+                        cols[0].append(seed), cols[1].append(key[0]), cols[2].append(xa), cols[3].append(xb)
+            for cond, label, _, _, rate, effect in cells:
+                seeds, strata, xa, xb = data[cond, label]
+                if not xa:
+                    continue
+                c = stats.compare(seeds, strata, xa, xb, rate=rate)
+                verdict = "resolved" if c.resolved else f"not resolved at n = {c.n} (MDE {c.mde:.1f})"
+                rows.append({"pair": f"{a} vs {b}", "first": a, "second": b, "task": task, "condition": cond,
+                             "metric": label, "seeds": c.seeds, "episodes": c.n, "both": c.both,
+                             "first_only": c.first_only, "second_only": c.second_only, "neither": c.neither,
+                             "sign_p": c.sign_p, "difference": c.difference, "ci_low": c.ci_low,
+                             "ci_high": c.ci_high, "se": c.se, "mde": c.mde, "effect": effect,
+                             "mde_below_effect": None if effect is None else bool(c.mde < effect),
+                             "resolved": c.resolved, "verdict": verdict, "interval": c.method})
+    notes = []
+    if len(missing) == len(runs):
+        notes.append(f"No run of the table has per-episode results (stages/evaluate/episodes.jsonl, written by "
+                     f"evaluations since the episode log), so none of its {len(runs)} runs can be paired.")
+    elif len(missing):
+        shown = ", ".join(f"{r.task}/{r.method}/seed {r.seed}" for r in missing.head(6).itertuples())
+        notes.append(f"{len(missing)} of {len(runs)} runs have no per-episode results "
+                     f"(stages/evaluate/episodes.jsonl): {shown}{', ...' if len(missing) > 6 else ''}; "
+                     "their pairs are left out.")
+    if dropped:
+        notes.append(f"{dropped} episodes that only one run of a pair has were left out of its pair.")
+    return pd.DataFrame(rows, columns=PAIR_COLUMNS), notes
+
+
+PAIR_COLUMNS = ["pair", "first", "second", "task", "condition", "metric", "seeds", "episodes", "both", "first_only",
+                "second_only", "neither", "sign_p", "difference", "ci_low", "ci_high", "se", "mde", "effect",
+                "mde_below_effect", "resolved", "verdict", "interval"]
+
+
+def paired_section(spec: TableSpec, pairs: pd.DataFrame, notes: list[str]) -> str:
+    """The report's "Paired comparisons": each pair's difference, 95 % CI, MDE and verdict (:mod:`sqil_exp.stats`)."""
+    t = spec.table
+    head = "Paired comparisons"
+    if pairs.empty:
+        return "\n\n".join([f"{head}: none (no two methods of the table on the same episodes)."] + notes)
+
+    effects = sorted({e for e in pairs["effect"].dropna()})
+    unit = "points" if (t.scale == 100 or any(m.scale == 100 for m in t.metrics)) else "in the metric's units"
+    meant = (f"; the table is meant to resolve {', '.join(f'{e:g}' for e in effects)} {unit}" if effects
+             else "; the table declares no effect to resolve (table.effect)")
+    rate = pairs["both"].notna().any()
+    text = (f"{head} (first method - second on the same episodes and training seeds; 95 % CI from a "
+            "bootstrap over training seeds, then episodes within each task/condition; MDE = 2.80 s.e., the "
+            "difference seen with 80 % power at alpha 0.05 and this n; resolved = the CI excludes 0"
+            f"{meant}" + ("; for success rates the episodes solved by both, by the first only, by the second "
+                          "only, by neither, and the exact sign test on those solved by one only" if rate else "")
+            + "):")
+    out = pd.DataFrame({"pair": pairs["pair"]})
+    if pairs["task"].nunique() > 1:
+        out["task"] = pairs["task"]
+    if pairs["condition"].notna().any():
+        out["condition"] = pairs["condition"]
+    if pairs["metric"].nunique() > 1:
+        out["metric"] = pairs["metric"]
+    out["seeds"], out["episodes"] = pairs["seeds"], pairs["episodes"]
+    if rate:
+        for c, name in [("both", "both"), ("first_only", "first only"), ("second_only", "second only"),
+                        ("neither", "neither")]:
+            out[name] = [("-" if pd.isna(v) else str(int(v))) for v in pairs[c]]
+        out["sign-test p"] = ["-" if pd.isna(v) else f"{v:.3g}" for v in pairs["sign_p"]]
+    out["difference"] = [f"{v:+.1f}" for v in pairs["difference"]]
+    out["95 % CI"] = [f"[{lo:+.1f}, {hi:+.1f}]" for lo, hi in zip(pairs["ci_low"], pairs["ci_high"])]
+    out["MDE"] = [f"{v:.1f}" for v in pairs["mde"]]
+    out["MDE < effect"] = ["-" if pd.isna(e) else ("yes" if m < e else "no") + f" ({e:g})"
+                           for m, e in zip(pairs["mde"], pairs["effect"])]
+    out["verdict"] = pairs["verdict"]
+    align = ["left" if c in ("pair", "task", "condition", "metric", "verdict") else "right" for c in out]
+    lines = [text, out.to_markdown(index=False, disable_numparse=True, colalign=align)]
+    if (pairs["seeds"] == 1).all():
+        notes = ["One training seed: the intervals are over the evaluation episodes only, not over training runs."] + notes
+    return "\n\n".join(lines + notes)
 
 
 def per_condition(runs: pd.DataFrame, metric: str, scale: float, order: list | None, label: str) -> str:
@@ -405,10 +486,11 @@ def write_report(spec: TableSpec | Mapping, root: Path, out_dir: Path, command: 
     runs, failed = collect(root)
     if runs.empty:
         raise SystemExit(f"no finished run (metrics.json) under {root}: run the sweep first")
-    tidy, md = render(spec, runs, failed, command)
+    tidy, md, pairs = render(spec, runs, failed, command)
     out_dir.mkdir(parents=True, exist_ok=True)
     csv, mdf = out_dir / f"{spec.name}.csv", out_dir / f"{spec.name}.md"
     tidy.to_csv(csv, index=False)
+    pairs.to_csv(out_dir / f"{spec.name}_pairs.csv", index=False)     # the paired comparisons, one row a pair
     if spec.table.plot and "fp" in set(tidy["method"]):
         png = out_dir / f"{spec.name}.png"
         (plot_conditions if spec.table.conditions else plot)(tidy, png, spec.title or spec.name)

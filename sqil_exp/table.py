@@ -50,6 +50,7 @@ class Metric:
     label: str = ""                 # the column's short name (default: name)
     scale: float = 1.0              # e.g. 100 for percent
     doc: str = ""                   # what it means, for the report's legend
+    effect: Optional[float] = None  # the difference to resolve in this metric's units (default: table.effect)
 
 
 @dataclass
@@ -77,7 +78,8 @@ class Layout:
     condition_label: str = "condition"
     conditions: List[str] = field(default_factory=list)   # methods as rows, (condition, metric) as columns
     metrics: List[Metric] = field(default_factory=list)   # the metrics of each condition (with conditions)
-    paired: List[List[str]] = field(default_factory=list)  # [a, b]: the two methods on the same episodes
+    paired: List[List[str]] = field(default_factory=list)  # [a, b]: more pairs than the default ones (pairs())
+    effect: Optional[float] = None  # the difference the table is meant to resolve, in the metric's units
     fit: bool = False               # each policy on the demo states (action MSE, final losses)
     stage_times: bool = False       # the wall time of every stage
     order: List[str] = field(default_factory=list)        # the methods' order in the table
@@ -103,6 +105,19 @@ class TableSpec:
     def swept(self, key: str) -> list[str]:
         """The values a key is swept over ([] when it is not swept)."""
         return str(self.params[key]).split(",") if key in self.params else []
+
+
+def pairs(methods: list[str], extra: list[list[str]] = ()) -> list[tuple[str, str]]:
+    """The pairs a report compares among ``methods``: each method against FP, SQIL against QAT and
+    against PTQ, then the ``table.paired`` ones; a pair once (in either order), both methods present."""
+    out = [(m, "fp") for m in methods if m != "fp"] + [("sqil", "qat"), ("sqil", "ptq")]
+    out += [tuple(p) for p in extra]
+    seen, keep = set(), []
+    for a, b in out:
+        if a in methods and b in methods and frozenset((a, b)) not in seen:
+            seen.add(frozenset((a, b)))
+            keep.append((a, b))
+    return keep
 
 
 REQUIRED_FOR_REPORT = ("name", "table")      # a report needs no experiment, no swept keys
@@ -352,6 +367,14 @@ def _check(spec: TableSpec, file: str, full: bool = True) -> None:
             if m not in (swept or methods):
                 fail(f"table.paired[{i}]", f"{m!r} is not one of the table's methods "
                                            f"({', '.join(swept or methods)}); write e.g. [sqil, fp]")
+        twice = [j for j, q in enumerate(t.paired[:i]) if set(q) == set(pair)]
+        if twice:
+            fail(f"table.paired[{i}]", f"{pair} is table.paired[{twice[0]}] again; name each pair once")
+    effects = [("table.effect", t.effect)] + [(f"table.metrics[{i}].effect", m.effect) for i, m in enumerate(t.metrics)]
+    for key, e in effects:
+        if e is not None and e <= 0:
+            fail(key, f"got {e:g}; the difference the table is meant to resolve, in the metric's units "
+                      f"(> 0), e.g. 3 for 3 points of success rate")
     for m in t.paper:
         if m not in methods:
             fail(f"table.paper.{m}", f"no method {m!r}; the paper's figures go under a method: {', '.join(methods)}")

@@ -16,6 +16,7 @@ table:
   metrics:
     - {name: success_rate, label: SR, scale: 100, doc: "routes completed with no collision or road departure (%)"}
     - {name: driving_score, label: DS, doc: "route completion x infraction penalty (0-100)"}
+  effect: 18                    # points (SR) and driving score: the paper's SQIL - QAT in tt is ~18
   order: [fp, ptq, qat, qrd, sqil]
   plot: true                    # success and driving score per condition, bars per method
 notes: |

@@ -20,6 +20,7 @@ table:
   paired: [[ptq, fp], [qat, fp], [sqil, fp], [sqil, qat]]   # the same episodes, method against method
   fit: true                     # each policy's action error on the demo states, to the demos and to FP
   stage_times: true             # the wall time of every stage
+  effect: 3                     # points: the paper's SQIL - PTQ on LIBERO is 2.4-3.8, SQIL - QAT 1-3
   order: [fp, ptq, qat, sqil]
   paper:                        # the paper's Table "libero_comparison" (OpenVLA, INT4 AWQ)
     fp: {libero_spatial: 84.0, libero_object: 83.9, libero_goal: 76.6, libero_10: 50.7}

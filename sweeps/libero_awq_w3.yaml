@@ -20,6 +20,7 @@ table:
   paired: [[ptq, fp], [qat, fp], [sqil, fp], [sqil, qat], [qat, ptq], [sqil, ptq]]
   fit: true                     # each policy's action error on the demo states, to the demos and to FP
   stage_times: true             # the wall time of every stage
+  effect: 3                     # points, as the INT4 tables
   order: [fp, ptq, qat, sqil]
 notes: |
   Ours is a 6.7M-parameter VLA trained from scratch on scripted demonstrations on a CPU; the paper's

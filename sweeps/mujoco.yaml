@@ -18,6 +18,7 @@ table:
   columns: method
   metric: return
   plot: true                    # bars of each method's return over the FP return, per task
+  effect: 50                    # return: 5 % of DMC's 0-1000 scale
   order: [fp, ptq, qat, lppd, qrd, sqil]
   paper:                        # the paper's Table "mujoco" (FP32 IL, INT4 LPPD, INT4 SQIL)
     fp: {cartpole_balance: 652, walker_stand: 692, hopper_stand: 645, cheetah_run: 567, finger_spin: 684,

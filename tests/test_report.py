@@ -110,8 +110,10 @@ def test_a_libero_table_has_methods_as_rows_suites_as_columns_and_each_tasks_rat
     assert "| fp           |        20 |" in text
     assert "30 minutes in all" in text and "| evaluate ptq |         5 |" in text
     # paired by episode: FP solves 9 of the 15 that PTQ misses and PTQ none that FP misses; the sign test
-    # on 0 against 9 is 2 / 2^9. The pairs with QAT or SQIL have no runs yet and are left out.
-    assert "| ptq vs fp |         15 |      3 |            0 |             9 |         3 |         0.004 |" in text
+    # on 0 against 9 is 2 / 2^9; the difference, -60 points, is resolved (its CI excludes 0) though its MDE
+    # is far above the table's 3 points. The pairs with QAT or SQIL have no runs yet and are left out.
+    assert ("| ptq vs fp |       1 |         15 |      3 |            0 |             9 |         3 |       0.00391 |"
+            "        -60.0 | [-82.4, -30.2] |  38.5 |         no (3) | resolved  |") in text
     assert "qat vs fp" not in text
     assert "do not share one FP policy" not in text
     # each method's own policy offline: FP's trained one, PTQ's quantized one (no fine-tune ran)

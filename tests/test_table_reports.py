@@ -1,6 +1,7 @@
 """Each committed table's report, rebuilt from synthetic run folders, equals the pinned one in
-``tests/data/reports/`` (made from the same folders before the table specs were typed): a change to
-the spec loader or the sweep launcher that moves a figure, a row or a note shows up here."""
+``tests/data/reports/`` (made from the same folders before the table specs were typed; the "Paired
+comparisons" section and ``<name>_pairs.csv`` since the paired statistics): a change to the spec
+loader or the sweep launcher that moves a figure, a row or a note shows up here."""
 from __future__ import annotations
 
 import hashlib
@@ -118,6 +119,11 @@ def build(name: str, workdir: Path) -> tuple[str, str]:
     return _stable((workdir / "reports" / f"{name}.md").read_text()), (workdir / "reports" / f"{name}.csv").read_text()
 
 
+def pairs_csv(name: str, workdir: Path) -> str:
+    """The table's paired comparisons (reports/<name>_pairs.csv) of the last :func:`build`."""
+    return (workdir / "reports" / f"{name}_pairs.csv").read_text()
+
+
 @pytest.mark.parametrize("name", TABLES)
 def test_each_tables_report_rebuilds_as_pinned(name, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
@@ -125,3 +131,4 @@ def test_each_tables_report_rebuilds_as_pinned(name, tmp_path, monkeypatch):
     md, csv = build(name, tmp_path)
     assert md == (PINNED / f"{name}.md").read_text()
     assert csv == (PINNED / f"{name}.csv").read_text()
+    assert pairs_csv(name, tmp_path) == (PINNED / f"{name}_pairs.csv").read_text()

@@ -1,0 +1,166 @@
+"""The paired statistics of every report (sqil_exp/stats.py): the bootstrap CI covers a known difference
+at its stated rate, the MDE is (z_0.975 + z_0.8) s.e., unmatched episodes are dropped with a warning, and
+a table whose runs have no episode log says so."""
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats as st
+
+from sqil_exp import stats
+from sqil_exp.report import load_spec, write_report
+from sqil_exp.table import pairs
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _rate_table(rng, seeds=3, tasks=10, episodes=5, delta=5.0, tau=3.0):
+    """A LIBERO-like success-rate table: per training seed a shift of both methods and of their difference
+    (sd ``tau`` points), per task a base rate, per episode outcomes that agree 60 % of the time."""
+    seed, stratum, a, b = [], [], [], []
+    base = rng.uniform(0.3, 0.8, tasks)
+    for s in range(seeds):
+        ds, shift = (delta + tau * rng.standard_normal()) / 100, 0.05 * rng.standard_normal()
+        for t in range(tasks):
+            u = rng.uniform(size=episodes)
+            v = np.where(rng.uniform(size=episodes) < 0.6, u, rng.uniform(size=episodes))
+            b += list(100.0 * (u < base[t] + shift))
+            a += list(100.0 * (v < base[t] + shift + ds))
+            seed += [s] * episodes
+            stratum += [t] * episodes
+    return seed, stratum, np.array(a), np.array(b)
+
+
+def _return_table(rng, seeds=3, episodes=10, delta=20.0, tau=15.0, sd=60.0):
+    """A DMC-like return table: one stratum, per-seed differences with sd ``tau``, per-episode noise ``sd``."""
+    seed, a, b = [], [], []
+    for s in range(seeds):
+        base, ds = 500 + 100 * rng.standard_normal(), delta + tau * rng.standard_normal()
+        noise = sd * rng.standard_normal(episodes)
+        b += list(base + 30 * rng.standard_normal(episodes))
+        a += list(np.array(b[-episodes:]) + ds + noise)
+        seed += [s] * episodes
+    return seed, [0] * len(seed), np.array(a), np.array(b)
+
+
+# one training seed: the interval is over that run's episodes, so the difference it covers is that run's
+@pytest.mark.parametrize("kind,seeds,make,tau", [("rates", 3, _rate_table, 3.0), ("returns", 3, _return_table, 15.0),
+                                                 ("rates", 1, _rate_table, 0.0)])
+def test_the_bootstrap_ci_covers_a_known_difference_at_its_rate(kind, seeds, make, tau):
+    """200 simulated tables, hierarchical over 3 training seeds (and one of a single seed): at least 93 %
+    of the 95 % intervals cover the difference the data were made with."""
+    rng = np.random.default_rng(7)
+    delta = 5.0 if kind == "rates" else 20.0
+    covered, methods = 0, set()
+    for i in range(200):
+        seed, stratum, a, b = make(rng, seeds=seeds, tau=tau)
+        c = stats.compare(seed, stratum, a, b, rate=kind == "rates", n_resamples=1000, rng_seed=i)
+        covered += c.ci_low <= delta <= c.ci_high
+        methods.add(c.method)
+    print(f"{kind}, {seeds} seeds: {covered / 2:.1f} % of 200 tables cover the true difference")
+    assert covered >= 0.93 * 200, covered
+    assert methods == {"numpy, seeds then episodes by stratum" if seeds > 1 else "scipy.stats.bootstrap, episodes by stratum"}
+
+
+def test_the_mde_is_2_8_standard_errors():
+    assert stats.mde(1.0) == pytest.approx(st.norm.ppf(0.975) + st.norm.ppf(0.8)) == pytest.approx(2.8016, abs=1e-4)
+    assert stats.mde(2.0, alpha=0.05, power=0.5) == pytest.approx(2 * 1.95996, abs=1e-4)
+    # one seed, one stratum, 400 differences of +-1: s.e. sqrt(400/399) / 20 = 0.0501
+    d = np.tile([1.0, -1.0], 200)
+    c = stats.compare([0] * 400, [0] * 400, d, np.zeros(400))
+    assert c.difference == 0 and c.se == pytest.approx(0.0501, rel=0.05)
+    assert c.mde == pytest.approx((stats.Z_ALPHA + stats.Z_POWER) * c.se) and not c.resolved
+
+
+def test_the_sign_test_is_scipys_binomtest():
+    assert stats.sign_test(0, 0) == 1.0 and stats.sign_test(0, 5) == pytest.approx(2 / 32)
+    assert stats.sign_test(8, 5) == pytest.approx(st.binomtest(5, 13).pvalue) == pytest.approx(0.581, abs=1e-3)
+    c = stats.compare([0] * 6, [0] * 6, [100, 100, 100, 0, 0, 100], [0, 0, 100, 100, 0, 100], rate=True)
+    assert (c.both, c.first_only, c.second_only, c.neither) == (2, 2, 1, 1)
+    assert c.sign_p == pytest.approx(1.0) and c.difference == pytest.approx(100 / 6)
+
+
+def test_pairing_drops_unmatched_episodes_and_warns():
+    a = {("0", 0, e): 1.0 for e in range(5)}
+    b = {("0", 0, e): 0.0 for e in range(1, 7)}
+    with pytest.warns(stats.UnpairedEpisodes, match="3 unmatched episodes dropped .1 of the first run's, 2 of"):
+        both = stats.pair_episodes(a, b, "libero_object, seed 0, sqil vs fp")
+    assert [k[2] for k, _, _ in both] == [1, 2, 3, 4]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert len(stats.pair_episodes(a, dict(a))) == 5
+
+
+def test_the_default_pairs_are_each_method_against_fp_and_sqil_against_qat_and_ptq():
+    assert pairs(["fp", "ptq", "qat", "sqil"]) == [("ptq", "fp"), ("qat", "fp"), ("sqil", "fp"), ("sqil", "qat"),
+                                                    ("sqil", "ptq")]
+    assert pairs(["fp", "ptq", "qat", "sqil"], [["qat", "ptq"], ["fp", "sqil"]])[-1] == ("qat", "ptq")
+    assert pairs(["fp", "qat"]) == [("qat", "fp")] and pairs(["sqil"]) == []
+
+
+# ---------------------------------------------------------------- through the report
+def _dmc_run(root: Path, task: str, method: str, seed: int, returns: list[float] | None) -> None:
+    d = root / task / f"method={method},seed={seed}"
+    d.mkdir(parents=True)
+    q = method != "fp"
+    (d / "metrics.json").write_text(json.dumps({
+        "task": task, "method": method, "seed": seed, "quantizer": "rtn_lsq" if q else "none",
+        "weight_bits": 4 if q else 32, "act_bits": 4 if q else 32, "evaluate.episodes": len(returns or [0] * 10),
+        "evaluate.return_mean": float(np.mean(returns)) if returns else 0.0}))
+    if returns is not None:                      # the run folder's stages/evaluate link to its evaluation
+        (d / "stages" / "evaluate").mkdir(parents=True)
+        (d / "stages" / "evaluate" / "episodes.jsonl").write_text("".join(
+            json.dumps({"eval_seed": 0, "episode": e, "env_seed": 1000 + e, "return": r, "ok": True}) + "\n"
+            for e, r in enumerate(returns)))
+
+
+def test_a_return_tables_report_carries_each_pairs_difference_ci_and_mde(tmp_path):
+    rng = np.random.default_rng(0)
+    for seed in (0, 1, 2):
+        fp = 800 + 20 * rng.standard_normal(10)
+        _dmc_run(tmp_path / "runs", "walker_stand", "fp", seed, list(fp))
+        _dmc_run(tmp_path / "runs", "walker_stand", "ptq", seed, list(fp - 300 + 20 * rng.standard_normal(10)))
+        _dmc_run(tmp_path / "runs", "walker_stand", "sqil", seed, list(fp - 5 + 20 * rng.standard_normal(10)))
+    _dmc_run(tmp_path / "runs", "walker_stand", "qat", 0, None)          # no episode log: said, not a crash
+    spec = load_spec(ROOT / "sweeps" / "mujoco.yaml")
+    _, md = write_report(spec, tmp_path / "runs", tmp_path / "reports", command="x")
+    text = md.read_text()
+    df = pd.read_csv(tmp_path / "reports" / "mujoco_pairs.csv").set_index("pair")
+    assert list(df.index) == ["ptq vs fp", "sqil vs fp", "sqil vs ptq"]
+    assert (df["seeds"] == 3).all() and (df["episodes"] == 30).all() and (df["effect"] == 50).all()
+    ptq = df.loc["ptq vs fp"]
+    assert ptq["ci_low"] < -250 and ptq["ci_high"] < 0 and ptq["resolved"] and ptq["verdict"] == "resolved"
+    sqil = df.loc["sqil vs fp"]
+    assert sqil["ci_low"] < 0 < sqil["ci_high"] and not sqil["resolved"]
+    assert sqil["mde"] == pytest.approx(2.8016 * sqil["se"], rel=1e-4) and sqil["mde_below_effect"]
+    assert sqil["verdict"] == f"not resolved at n = 30 (MDE {sqil['mde']:.1f})"
+    assert "Paired comparisons (first method - second" in text and "meant to resolve 50 in the metric's units" in text
+    row = next(line for line in text.splitlines() if line.startswith("| sqil vs fp "))
+    assert [c.strip() for c in row.strip("|").split("|")] == [
+        "sqil vs fp", "3", "30", f"{sqil['difference']:+.1f}", f"[{sqil['ci_low']:+.1f}, {sqil['ci_high']:+.1f}]",
+        f"{sqil['mde']:.1f}", "yes (50)", sqil["verdict"]]
+    assert "1 of 10 runs have no per-episode results (stages/evaluate/episodes.jsonl): walker_stand/qat/seed 0" in text
+
+
+def test_a_table_whose_runs_have_no_episode_log_says_so(tmp_path):
+    for method in ("fp", "sqil"):
+        _dmc_run(tmp_path / "runs", "walker_stand", method, 0, None)
+    _, md = write_report(load_spec(ROOT / "sweeps" / "mujoco.yaml"), tmp_path / "runs", tmp_path / "reports", "x")
+    assert "Paired comparisons: none (no two methods of the table on the same episodes)." in md.read_text()
+    assert "No run of the table has per-episode results (stages/evaluate/episodes.jsonl" in md.read_text()
+    assert pd.read_csv(tmp_path / "reports" / "mujoco_pairs.csv").empty
+
+
+def test_the_report_warns_of_unmatched_episodes_and_says_how_many(tmp_path):
+    _dmc_run(tmp_path / "runs", "walker_stand", "fp", 0, [800.0 + e for e in range(10)])
+    _dmc_run(tmp_path / "runs", "walker_stand", "sqil", 0, [790.0 + e for e in range(8)])     # a shorter evaluation
+    with pytest.warns(stats.UnpairedEpisodes, match="walker_stand, seed 0, sqil vs fp: 2 unmatched"):
+        _, md = write_report(load_spec(ROOT / "sweeps" / "mujoco.yaml"), tmp_path / "runs", tmp_path / "reports", "x")
+    assert "2 episodes that only one run of a pair has were left out of its pair." in md.read_text()
+    row = pd.read_csv(tmp_path / "reports" / "mujoco_pairs.csv").iloc[0]
+    assert row["episodes"] == 8 and row["difference"] == pytest.approx(-10.0) and row["resolved"]
