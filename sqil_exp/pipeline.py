@@ -123,7 +123,9 @@ def evaluate(cache: Cache, cfg: Config, policy_stage: Stage) -> Stage:
     def compute(out: Path) -> dict:
         return evaluate_policy(cfg, policy_stage.path, out)
 
-    return cache.run("evaluate", {"eval": cfg.eval, "env": cfg.env}, (policy_stage,), compute)
+    # more episodes continue the evaluation of fewer: the episode list is a prefix (same seeds, same states)
+    return cache.run("evaluate", {"eval": cfg.eval, "env": cfg.env}, (policy_stage,), compute,
+                     budget=Budget(("eval.episodes",), state=("episodes.jsonl",)))
 
 
 # ---------------------------------------------------------------- the chain

@@ -114,3 +114,23 @@ def test_a_grown_replay_buffer_keeps_its_transitions_in_order(full):
     written = [0.0, 1.0, 2.0, 3.0] if full else [0.0, 1.0, 2.0]     # in the order they were written
     assert rb.buffer_size == 6 and rb.pos == len(written) and not rb.full
     assert rb.observations[:, 0, 0].tolist() == written + [0.0] * (6 - len(written))
+
+
+def test_more_evaluation_episodes_continue_the_evaluation_of_fewer(tiny, tmp_path):
+    """eval.episodes=3 after 2: the first 2 episodes are the shorter evaluation's records, only the third
+    is played, and the records equal those of 3 episodes played in one go."""
+    cfg = tiny("method=fp", "seed=42", "eval.references=false", "eval.episodes=2")
+    pipeline.run(cfg, tmp_path / "two")
+    three = pipeline.run(tiny("method=fp", "seed=42", "eval.references=false", "eval.episodes=3"), tmp_path / "three")
+    assert three["computed"] == ["evaluate"] and three["evaluate.episodes"] == 3
+    assert three["evaluate.continued_from"] == (tmp_path / "two" / "stages" / "evaluate").resolve().name
+
+    def records(run):
+        import json
+        lines = (run / "stages" / "evaluate" / "episodes.jsonl").read_text().splitlines()
+        return [{k: v for k, v in json.loads(x).items() if k != "seconds"} for x in lines]
+    once = _fresh(tiny("method=fp", "seed=42", "eval.references=false", "eval.episodes=3"), tmp_path, "once",
+                  ("expert", "demos", "fp"))
+    pipeline.run(once, tmp_path / "once_run")
+    assert records(tmp_path / "three") == records(tmp_path / "once_run")
+    assert records(tmp_path / "three")[:2] == records(tmp_path / "two")
