@@ -383,6 +383,13 @@ class EvalConfig:
     # envs a worker steps together, one batched policy call a step (MLP and CILRS; others play one):
     # the same episodes as one at a time, bit for bit, so not part of the key
     lockstep: int = field(default=16, metadata=NOT_KEYED)
+    # a table evaluated in rounds (sqil_exp.sweep): round_episodes more episodes per condition and seed a
+    # round until every target pair's 95 % CI half-width is <= target_halfwidth (the metric's units, e.g.
+    # points), or max_episodes; the rule reads widths only, never signs. One evaluation's result is its
+    # episode count's, so none of them is part of the key.
+    target_halfwidth: Optional[float] = field(default=None, metadata=NOT_KEYED)
+    max_episodes: Optional[int] = field(default=None, metadata=NOT_KEYED)
+    round_episodes: int = field(default=1, metadata=NOT_KEYED)
 
     def check(self, key: str) -> None:
         _require(self.episodes >= 1, f"{key}.episodes", f"got {self.episodes}; must be >= 1")
@@ -395,6 +402,11 @@ class EvalConfig:
                  f"got {self.paraphrase!r}; null, 'pick up', grab, remove or lift")
         _require(self.videos >= 0, f"{key}.videos", "must be >= 0")
         _require(self.lockstep >= 1, f"{key}.lockstep", f"got {self.lockstep}; envs a worker steps together, >= 1")
+        _require(self.target_halfwidth is None or self.target_halfwidth > 0, f"{key}.target_halfwidth",
+                 f"got {self.target_halfwidth}; a CI half-width in the metric's units, > 0 (null: a fixed count)")
+        _require(self.max_episodes is None or self.max_episodes >= self.episodes, f"{key}.max_episodes",
+                 f"got {self.max_episodes}; the cap of a table evaluated in rounds, >= eval.episodes ({self.episodes})")
+        _require(self.round_episodes >= 1, f"{key}.round_episodes", f"got {self.round_episodes}; must be >= 1")
 
 
 # ---------------------------------------------------------------- top level
@@ -471,14 +483,14 @@ def register() -> None:
 CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
 
 
-def compose(overrides: list[str] | None = None, hydra_node: bool = False) -> DictConfig:
-    """``conf/config.yaml`` with ``overrides``, outside a Hydra app (scripts, tests); ``hydra_node``
-    keeps the ``hydra`` node (mode, sweeper, callbacks)."""
+def compose(overrides: list[str] | None = None, hydra_node: bool = False, conf_dir: str | Path | None = None) -> DictConfig:
+    """``conf/config.yaml`` (or that of ``conf_dir``, e.g. a sweep's snapshot) with ``overrides``, outside a
+    Hydra app (scripts, tests); ``hydra_node`` keeps the ``hydra`` node (mode, sweeper, callbacks)."""
     from hydra import compose as hydra_compose, initialize_config_dir
 
     register()
     overrides = [o[1:] if o.startswith("+experiment=") else o for o in overrides or []]   # the experiment slot
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+    with initialize_config_dir(config_dir=str(Path(conf_dir or CONF_DIR).resolve()), version_base="1.3"):
         return hydra_compose("config", overrides=overrides, return_hydra_config=hydra_node)
 
 

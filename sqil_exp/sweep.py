@@ -88,21 +88,100 @@ def snapshot_conf(src: Path = CONF, root: Path | None = None) -> Path:
     return dest.resolve()
 
 
+ROUND_KEYS = ("eval.episodes", "eval.target_halfwidth", "eval.max_episodes", "eval.round_episodes")
+
+
+def _eval_settings(spec: TableSpec, fixed: list[str], conf: Path):
+    """The table's ``eval`` config as its runs compose it (the swept keys and Hydra's own left out), and the
+    override that keeps the rounds' keys out of the run folders' names (a row keeps its folder every round)."""
+    from .config import compose, to_typed
+
+    keys = [o for o in fixed if not o.startswith(("hydra", "~")) and o.partition("=")[0] not in spec.params]
+    cfg = compose([f"experiment={spec.experiment}", *keys], hydra_node=True, conf_dir=conf)
+    names = list(cfg.hydra.job.config.override_dirname.exclude_keys) + list(ROUND_KEYS)
+    return to_typed(compose([f"experiment={spec.experiment}", *keys], conf_dir=conf)).eval, \
+        f"hydra.job.config.override_dirname.exclude_keys=[{','.join(names)}]"
+
+
+def widest_halfwidth(spec: TableSpec, root: Path) -> tuple[float | None, int]:
+    """The largest 95 % CI half-width over the target pairs (``table.target_pairs``, else all the table's
+    pairs) of every task / condition / metric, from the run folders; and the rows it was taken over."""
+    from .report import collect, comparisons
+
+    runs, _ = collect(root)
+    if runs.empty:
+        return None, 0
+    pairs, _ = comparisons(spec, runs)
+    targets = {frozenset(p) for p in spec.table.target_pairs}
+    if targets:
+        pairs = pairs[[frozenset((a, b)) in targets for a, b in zip(pairs["first"], pairs["second"])]]
+    if pairs.empty:
+        return None, 0
+    return float(((pairs["ci_high"] - pairs["ci_low"]) / 2).max()), len(pairs)
+
+
+def _rounds(spec: TableSpec, paper: bool, extra: list[str], env: dict, dry_run: bool) -> int:
+    """``eval.target_halfwidth``: the table's multiruns at ``eval.episodes`` E, E + round, ... (each a cache
+    hit but for the new episodes: a longer evaluation continues the shorter), until the widest target pair's
+    CI half-width is at most the target or E reaches ``eval.max_episodes``. The rule reads the widths only,
+    never the differences' signs. Every row ends on the same episodes. ``multirun/<name>/rounds.json``
+    records the rounds, and a restarted table begins at its last round."""
+    import json
+
+    ev, same_folders = _eval_settings(spec, spec.overrides + (spec.paper_scale if paper else []) + extra,
+                                      Path(env.get(CONF_ENV, CONF)))
+    cap = ev.max_episodes or ev.episodes
+    state_file = Path(sweep_dir(spec, extra)) / "rounds.json"
+    history = json.loads(state_file.read_text())["rounds"] if state_file.exists() else []
+    episodes = max([ev.episodes] + [r["episodes"] for r in history])
+    shared = True
+    while True:
+        cmds = commands(spec, paper, extra + [f"eval.episodes={episodes}", same_folders])
+        cmds, shared = (cmds if shared else cmds[-1:]), False   # the shared stages once, then the table alone
+        for cmd in cmds:
+            print("+", shlex.join(cmd), flush=True)
+            if dry_run:
+                continue
+            rc = subprocess.run(cmd, env=env).returncode
+            if rc != 0:
+                print(f"sweep step exited with {rc}; writing the report of what finished", flush=True)
+                return rc
+        if dry_run:
+            return 0
+        widest, rows = widest_halfwidth(spec, Path(sweep_dir(spec, extra)))
+        history = [r for r in history if r["episodes"] != episodes] + [
+            {"episodes": episodes, "widest_halfwidth": widest, "pairs": rows, "target": ev.target_halfwidth}]
+        state_file.parent.mkdir(parents=True, exist_ok=True)
+        state_file.write_text(json.dumps({"rounds": history}, indent=1))
+        shown = "no pair yet" if widest is None else f"widest CI half-width {widest:.2f} over {rows} pairs"
+        print(f"round at {episodes} episodes per condition and seed: {shown} (target {ev.target_halfwidth:g}, "
+              f"cap {cap})", flush=True)
+        if (widest is not None and widest <= ev.target_halfwidth) or episodes >= cap:
+            return 0
+        episodes = min(episodes + ev.round_episodes, cap)
+
+
 def run(spec: TableSpec, *, paper: bool = False, extra: list[str] | None = None, dry_run: bool = False,
         report_only: bool = False, command: str = "") -> int:
-    """Run a table's multiruns (on one snapshot of ``conf/``) and write its report; the exit code."""
+    """Run a table's multiruns (on one snapshot of ``conf/``) and write its report; the exit code.
+    With ``eval.target_halfwidth`` set, the multiruns go in rounds of more episodes (:func:`_rounds`)."""
     extra = list(extra or [])
     if not report_only:
         env = dict(os.environ)
         if not dry_run:
             env[CONF_ENV] = str(snapshot_conf(Path(os.environ.get(CONF_ENV, CONF))))
             print(f"config: {env[CONF_ENV]} (a snapshot of conf/ that every job composes from)", flush=True)
-        for cmd in commands(spec, paper, extra):
-            print("+", shlex.join(cmd), flush=True)
-            if not dry_run:
-                rc = subprocess.run(cmd, env=env).returncode
-                if rc != 0:
-                    print(f"sweep step exited with {rc}; writing the report of what finished", flush=True)
+        fixed = spec.overrides + (spec.paper_scale if paper else []) + extra
+        if any(o.startswith("eval.target_halfwidth=") and o.partition("=")[2] not in ("null", "None")
+               for o in fixed):
+            _rounds(spec, paper, extra, env, dry_run)
+        else:
+            for cmd in commands(spec, paper, extra):
+                print("+", shlex.join(cmd), flush=True)
+                if not dry_run:
+                    rc = subprocess.run(cmd, env=env).returncode
+                    if rc != 0:
+                        print(f"sweep step exited with {rc}; writing the report of what finished", flush=True)
         if dry_run:
             return 0
     from .report import write_report

@@ -80,6 +80,7 @@ class Layout:
     metrics: List[Metric] = field(default_factory=list)   # the metrics of each condition (with conditions)
     paired: List[List[str]] = field(default_factory=list)  # [a, b]: more pairs than the default ones (pairs())
     effect: Optional[float] = None  # the difference the table is meant to resolve, in the metric's units
+    target_pairs: List[List[str]] = field(default_factory=list)   # eval.target_halfwidth's pairs (default: all)
     fit: bool = False               # each policy on the demo states (action MSE, final losses)
     stage_times: bool = False       # the wall time of every stage
     order: List[str] = field(default_factory=list)        # the methods' order in the table
@@ -370,6 +371,10 @@ def _check(spec: TableSpec, file: str, full: bool = True) -> None:
         twice = [j for j, q in enumerate(t.paired[:i]) if set(q) == set(pair)]
         if twice:
             fail(f"table.paired[{i}]", f"{pair} is table.paired[{twice[0]}] again; name each pair once")
+    for i, pair in enumerate(t.target_pairs):
+        if len(pair) != 2 or any(m not in (swept or methods) for m in pair):
+            fail(f"table.target_pairs[{i}]", f"got {pair}; a pair of two of the table's methods "
+                                             f"({', '.join(swept or methods)}), e.g. [sqil, qat]")
     effects = [("table.effect", t.effect)] + [(f"table.metrics[{i}].effect", m.effect) for i, m in enumerate(t.metrics)]
     for key, e in effects:
         if e is not None and e <= 0:
