@@ -42,9 +42,17 @@ KEYED_IF_SET = {"keyed_if_set": True}
 NOT_KEYED = {"keyed": False}
 
 
-def _keyed(f: dataclasses.Field, value: Any) -> bool:
+def keyed_if(predicate: Callable[[Any], bool]) -> dict:
+    """Field metadata: the field enters a key only when ``predicate(the config it belongs to)`` holds
+    (e.g. SIS's beta and p, which only the ``sis`` weighting reads)."""
+    return {"keyed_if": predicate}
+
+
+def _keyed(f: dataclasses.Field, value: Any, owner: Any = None) -> bool:
     if f.metadata.get("keyed") is False:
         return False
+    if "keyed_if" in f.metadata:
+        return bool(f.metadata["keyed_if"](owner))
     if f.metadata.get("keyed_if_set"):
         default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
         return value != default
@@ -53,7 +61,7 @@ def _keyed(f: dataclasses.Field, value: Any) -> bool:
 
 def _plain(x: Any) -> Any:
     if dataclasses.is_dataclass(x):
-        return {f.name: _plain(getattr(x, f.name)) for f in dataclasses.fields(x) if _keyed(f, getattr(x, f.name))}
+        return {f.name: _plain(getattr(x, f.name)) for f in dataclasses.fields(x) if _keyed(f, getattr(x, f.name), x)}
     if isinstance(x, dict):
         return {str(k): _plain(v) for k, v in sorted(x.items())}
     if isinstance(x, (list, tuple)):

@@ -14,7 +14,7 @@ from typing import Any, List, Optional
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-from .cache import KEYED_IF_SET, NOT_KEYED
+from .cache import KEYED_IF_SET, NOT_KEYED, keyed_if
 from .errors import ConfigError, require as _require
 
 __all__ = ["ConfigError", "Config", "compose", "to_typed"]
@@ -274,14 +274,16 @@ class QuaRotConfig(_WeightOnlyConfig):
 # ---------------------------------------------------------------- method (objective)
 @dataclass
 class MethodConfig:
-    name: str = MISSING            # fp | ptq | qat | qrd | sqil | lppd
-    quantized: bool = True         # evaluate a quantized policy
-    finetune: bool = True          # fine-tune the quantized policy (else: PTQ as is)
+    """The fine-tune's objective; its key is this config (``objective``): every field but the label and the
+    stage switches, beta and p only under the ``sis`` weighting that reads them. A new field enters the key."""
+    name: str = field(default=MISSING, metadata=NOT_KEYED)   # fp | ptq | qat | qrd | sqil | lppd
+    quantized: bool = field(default=True, metadata=NOT_KEYED)   # evaluate a quantized policy
+    finetune: bool = field(default=True, metadata=NOT_KEYED)    # fine-tune the quantized policy (else: PTQ as is)
     bc_weight: float = 1.0         # weight of the BC / QAT term (Eq. 1 / Eq. 3)
     distill_weight: float = 1.0    # weight of the distillation term (Eq. 6)
     weighting: str = "sis"         # distillation weights: sis (beta on the top-p) | uniform | raw_sis (SIS / mean SIS)
-    beta: float = 2.0
-    p: float = 0.2
+    beta: float = field(default=2.0, metadata=keyed_if(lambda m: m.weighting == "sis"))
+    p: float = field(default=0.2, metadata=keyed_if(lambda m: m.weighting == "sis"))
     distance: str = "l2"           # D: l2 | kl | logits_mse (token policies: the authors' code's QRD)
 
     def check(self, key: str) -> None:

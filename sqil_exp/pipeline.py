@@ -101,18 +101,13 @@ def finetune(cache: Cache, cfg: Config, demo_stage: Stage, fp_stage: Stage, ptq_
              sis_stage: Stage | None) -> Stage:
     from .training import train_quantized
 
-    m = cfg.method
-    objective = {"bc_weight": m.bc_weight, "distill_weight": m.distill_weight, "distance": m.distance,
-                 "weighting": m.weighting}
-    if m.weighting == "sis":
-        objective.update(beta=m.beta, p=m.p)
     inputs = (demo_stage, fp_stage, ptq_stage) + ((sis_stage,) if sis_stage else ())
 
     def compute(out: Path) -> dict:
         return train_quantized(cfg, demo_source(demo_stage), fp_stage.path, ptq_stage.path,
                                sis_stage.path if sis_stage else None, out)
 
-    return cache.run("finetune", {"objective": objective, "quantizer": cfg.quantizer,
+    return cache.run("finetune", {"objective": cfg.method, "quantizer": cfg.quantizer,
                                   "train": cfg.trainer.finetune, "seed": cfg.seed}, inputs, compute,
                      budget=_budget(cfg.trainer.finetune))
 

@@ -52,3 +52,9 @@ def test_a_new_method_field_enters_the_fine_tune_key(tiny):
     assert plan(tiny("method=sqil", "method.beta=3"))["finetune"] != base["finetune"]
     assert plan(tiny("method=sqil", "method.distance=kl"))["finetune"] != base["finetune"]
     assert plan(tiny("method=sqil", "method.beta=3"))["fp"] == base["fp"]
+
+
+def test_beta_and_p_enter_the_fine_tune_key_only_where_the_sis_weighting_reads_them(tiny):
+    lppd = plan(tiny("method=lppd"))                     # uniform weights: beta and p are not read
+    assert plan(tiny("method=lppd", "method.beta=4", "method.p=0.3"))["finetune"] == lppd["finetune"]
+    assert plan(tiny("method=qrd", "method.beta=4"))["finetune"] != plan(tiny("method=qrd"))["finetune"]
