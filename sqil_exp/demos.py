@@ -219,17 +219,17 @@ def load_demos(path: str | Path, obs_keys: list[str] | None = None, in_memory_by
             raise DemoFileError(f"{file}: not a readable HDF5 file ({e}); it may be truncated, re-record it") from e
         with f:
             if "data" not in f:
-                raise DemoFileError(f"{path}: no 'data' group (expected data/demo_i/{{obs,actions,rewards,dones}})")
+                raise DemoFileError(f"{file}: no 'data' group (expected data/demo_i/{{obs,actions,rewards,dones}})")
             names = _demo_names(f["data"])
             if not names:
-                raise DemoFileError(f"{path}: 'data' holds no demo_i groups")
+                raise DemoFileError(f"{file}: 'data' holds no demo_i groups")
             text = instruction(f["data"].attrs)
             first = f["data"][names[0]]
             stored = sorted(first["obs"].keys()) if "obs" in first else []
             if keys is None:
                 keys = list(obs_keys) if obs_keys else stored + (["instruction"] if text and "instruction" not in stored else [])
                 if not keys:
-                    raise DemoFileError(f"{path}:data/{names[0]}: no observations under 'obs/'")
+                    raise DemoFileError(f"{file}:data/{names[0]}: no observations under 'obs/'")
                 total = sum(int(f["data"][n].attrs.get("num_samples", len(f["data"][n]["actions"]))) for n in names)
                 big = {k for k in keys if k in first["obs"]
                        and total * int(np.prod(first["obs"][k].shape[1:])) * first["obs"][k].dtype.itemsize
@@ -238,7 +238,7 @@ def load_demos(path: str | Path, obs_keys: list[str] | None = None, in_memory_by
                 disk.update({k: [] for k in big})
             for name in names:
                 g = f["data"][name]
-                where = f"{path}:data/{name}"
+                where = f"{file}:data/{name}"
                 for k in ["actions", "rewards"] + [f"obs/{k}" for k in keys if not (k == "instruction" and text)]:
                     if k not in g:
                         raise DemoFileError(f"{where}: missing '{k}'")
@@ -261,7 +261,7 @@ def load_demos(path: str | Path, obs_keys: list[str] | None = None, in_memory_by
                 for k in obs:
                     obs[k].append(o[k])
                 for k in disk:
-                    disk[k].append((str(path), f"data/{name}/obs/{k}", n, g[f"obs/{k}"].shape[1:], g[f"obs/{k}"].dtype))
+                    disk[k].append((str(file), f"data/{name}/obs/{k}", n, g[f"obs/{k}"].shape[1:], g[f"obs/{k}"].dtype))
                 ep_idx.append(np.full(n, len(act)))
                 act.append(a)
                 t_idx.append(np.arange(n))
