@@ -1,5 +1,6 @@
-"""``kill -9`` at random moments, then the same command again, until the run finishes: the final metrics
-equal those of an uninterrupted run bit for bit, and no evaluation episode is lost or recorded twice.
+"""``kill -9`` at a random moment inside FP training, the fine-tune and the evaluation, each time starting
+the same command again, until the run finishes: the final metrics equal those of an uninterrupted run bit
+for bit, and no evaluation episode is lost or recorded twice.
 Slow (several minutes): ``pytest -m slow tests/test_kill.py``."""
 from __future__ import annotations
 
@@ -30,27 +31,38 @@ def _results(metrics: dict) -> dict:
     return {k: v for k, v in metrics.items() if not any(n in k for n in NOT_RESULTS)}
 
 
-def _command(args: list[str], cache: Path, kill_after: list[float], cwd: Path) -> tuple[list[str], float]:
-    """Run ``args``, ``kill -9`` its whole process group after each delay (while it still runs), then run it
-    to the end; returns the stages each kill interrupted (a folder begun, not done) and the last run's time."""
+def _in_progress(cache: Path, stage: str) -> bool:
+    """A folder of ``stage`` has begun and is not done (for training: its first checkpoint is written)."""
+    for f in cache.glob(f"{stage}/*/config.json"):
+        if not (f.parent / "_done.json").exists() and (stage not in ("fp", "finetune")
+                                                        or (f.parent / "ckpt" / "last.ckpt").exists()):
+            return True
+    return False
+
+
+def _command(args: list[str], cache: Path, kill_in: list[str], cwd: Path, rng: random.Random) -> list[str]:
+    """Run ``args``; for each stage of ``kill_in``, ``kill -9`` its whole process group a random moment after
+    that stage is under way, and start the command again; then run it to the end. Returns the stages each
+    kill interrupted."""
     env = {**os.environ, "SQIL_CACHE": str(cache)}
     cmd = [sys.executable, "-m", "sqil_exp", *args]
     landed = []
-    for delay in kill_after:
+    for stage in kill_in:
         p = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                              start_new_session=True)
-        try:
-            p.wait(timeout=delay)
-            break                                  # finished before the kill: nothing left to interrupt
-        except subprocess.TimeoutExpired:
+        while p.poll() is None and not _in_progress(cache, stage):
+            time.sleep(0.05)
+        if p.poll() is not None:
+            continue                               # the stage was cached already: nothing to interrupt
+        time.sleep(rng.uniform(0.0, 1.5))
+        if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
             p.wait()
             landed += sorted(f.parent.parent.name for f in cache.glob("*/*/config.json")
                              if not (f.parent / "_done.json").exists())
-    t0 = time.time()
     p = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=1200)
     assert p.returncode == 0, p.stderr[-3000:]
-    return landed, time.time() - t0
+    return landed
 
 
 def _prepared_cache(tmp_path: Path, name: str, base: list[str]) -> Path:
@@ -77,12 +89,11 @@ def test_a_run_killed_at_random_moments_ends_as_an_uninterrupted_one(tmp_path, s
     base = TINY + BUDGET
     args = base + ["method=sqil", f"seed={seed}"]
     clean = _prepared_cache(tmp_path, "clean", base)
-    _, seconds = _command(args + [f"hydra.run.dir={tmp_path / 'clean_run'}"], clean, [], tmp_path)
+    _command(args + [f"hydra.run.dir={tmp_path / 'clean_run'}"], clean, [], tmp_path, random.Random(0))
     killed = _prepared_cache(tmp_path, "killed", base)
-    rng = random.Random(seed)          # kill points spread over the run: FP training, fine-tune, evaluation
-    landed, _ = _command(args + [f"hydra.run.dir={tmp_path / 'killed_run'}"], killed,
-                         [rng.uniform(3, 0.9 * seconds) for _ in range(4)], tmp_path)
-    assert landed, "no kill landed before the run finished"
+    landed = _command(args + [f"hydra.run.dir={tmp_path / 'killed_run'}"], killed,
+                      ["fp", "finetune", "evaluate"], tmp_path, random.Random(seed))
+    assert {"fp", "finetune", "evaluate"} <= set(landed), landed
     a = json.loads((tmp_path / "clean_run" / "metrics.json").read_text())
     b = json.loads((tmp_path / "killed_run" / "metrics.json").read_text())
     assert _results(a) == _results(b), f"kills landed in {landed}"
@@ -95,12 +106,11 @@ def test_a_multirun_killed_at_random_moments_ends_as_an_uninterrupted_one(tmp_pa
     base = TINY + BUDGET
     args = ["-m", *base, "method=qat,sqil", "hydra.sweep.subdir=${method.name}"]
     clean = _prepared_cache(tmp_path, "clean", base)
-    _, seconds = _command(args + [f"hydra.sweep.dir={tmp_path / 'clean_sweep'}"], clean, [], tmp_path)
+    _command(args + [f"hydra.sweep.dir={tmp_path / 'clean_sweep'}"], clean, [], tmp_path, random.Random(0))
     killed = _prepared_cache(tmp_path, "killed", base)
-    rng = random.Random(7)
-    landed, _ = _command(args + [f"hydra.sweep.dir={tmp_path / 'killed_sweep'}"], killed,
-                         [rng.uniform(3, 0.9 * seconds) for _ in range(4)], tmp_path)
-    assert landed, "no kill landed before the sweep finished"
+    landed = _command(args + [f"hydra.sweep.dir={tmp_path / 'killed_sweep'}"], killed,
+                      ["fp", "finetune", "evaluate", "finetune"], tmp_path, random.Random(7))
+    assert {"finetune", "evaluate"} <= set(landed), landed
     for method in ("qat", "sqil"):
         a = json.loads((tmp_path / "clean_sweep" / method / "metrics.json").read_text())
         b = json.loads((tmp_path / "killed_sweep" / method / "metrics.json").read_text())
