@@ -117,6 +117,17 @@ class WeightOnlyQuantLinear(nn.Module):
         codes, scales, zeros = quantize_groups(w.detach(), bits, group_size, sym)
         return cls(codes, scales, zeros, bits, group_size, layer.bias)
 
+    @classmethod
+    def layout(cls, layer: nn.Module, bits: int, group_size: int) -> "WeightOnlyQuantLinear":
+        """The layer ``from_linear(layer, bits, group_size)`` makes, with placeholder codes (a checkpoint fills them)."""
+        out_f, in_f = layer.out_features, layer.in_features
+        gs = in_f if group_size in (-1, 0, None) else int(group_size)
+        if in_f % gs:
+            raise ValueError(f"quantizer.group_size: {gs} does not divide the layer's {in_f} input channels")
+        g = in_f // gs
+        return cls(torch.zeros(out_f, in_f, dtype=torch.uint8), torch.ones(out_f, g), torch.zeros(out_f, g, dtype=torch.uint8),
+                   bits, gs, layer.bias)
+
     def dequantized_weight(self) -> torch.Tensor:
         return dequantize_groups(self.codes, self.scales, self.zeros)
 
@@ -368,6 +379,24 @@ def awq_quantize_(model: nn.Module, calib: tuple, bits: int = 4, group_size: int
     return model.requires_grad_(False)
 
 
+def awq_layout_(model: nn.Module, bits: int = 4, group_size: int = 128, parts: str = "decoder",
+                names: list[str] | None = None) -> nn.Module:
+    """The modules ``awq_quantize_`` makes, in place, without calibration: a ``ScaledActivation`` where a
+    scale group folds through an activation, ``WeightOnlyQuantLinear`` for the targets (placeholder values)."""
+    spec = spec_of(model, parts)
+    targets = list(names) if names is not None else spec.linears
+    tset = set(targets)
+    for bspec in _blocks_of(spec, tset):
+        for g in spec.groups:
+            if g.block == bspec.name and g.kind == "activation" and any(n in tset for n in g.layers):
+                act = model.get_submodule(g.prev)
+                if not isinstance(act, ScaledActivation):
+                    set_module(model, g.prev, ScaledActivation(act, torch.ones(model.get_submodule(g.layers[0]).in_features)))
+    for n in targets:
+        set_module(model, n, WeightOnlyQuantLinear.layout(model.get_submodule(n), bits, group_size))
+    return model.requires_grad_(False)
+
+
 @register_quantizer("awq")
 class Awq:
     """``quantizer=awq_w4``: AWQ on the policy's scale groups, activations from the calibration batch; the
@@ -381,6 +410,16 @@ class Awq:
                              clip=cfg.clip_search, n_grid=cfg.alpha_grid, report=report)
 
     @staticmethod
+    def layout_(policy: nn.Module, cfg: Any) -> nn.Module:
+        return awq_layout_(policy, cfg.weight_bits, cfg.group_size, cfg.parts)
+
+    @staticmethod
     def prepare_finetune(student: nn.Module, cfg: Any) -> nn.Module:
+        from .lora import qlora_
+        return qlora_(student, cfg)
+
+    @staticmethod
+    def finetune_layout_(student: nn.Module, cfg: Any) -> nn.Module:
+        """The adapters ``prepare_finetune`` adds (their values come from a checkpoint)."""
         from .lora import qlora_
         return qlora_(student, cfg)

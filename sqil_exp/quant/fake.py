@@ -88,16 +88,36 @@ def fold_batchnorm_(model: nn.Module) -> nn.Module:
     return model
 
 
+def _chosen(model: nn.Module, cfg: Any) -> list[str]:
+    """The layers ``quantize_`` replaces: every Linear and Conv2d but the first / the outputs as ``cfg`` says."""
+    layers = quant_layers(model)
+    if not layers:
+        raise ValueError("quantize_: the model has no Linear or Conv2d layer to quantize")
+    last = set(getattr(model, "output_layers", [layers[-1][0]]))   # e.g. every action branch's output
+    return [n for i, (n, _) in enumerate(layers) if (i > 0 or cfg.quantize_first) and (n not in last or cfg.quantize_last)]
+
+
+def quantize_layout_(model: nn.Module, cfg: Any) -> nn.Module:
+    """The layers ``quantize_(model, cfg, calib)`` makes, in place, without calibration: the steps are
+    placeholders of the right shapes, an activation quantizer's sign comes with its state (a checkpoint)."""
+    for name in _chosen(model, cfg):
+        layer = model.get_submodule(name)
+        w = layer.weight
+        per_channel = cfg.step_init != "lsq" and cfg.granularity == "channel"
+        w_step = torch.ones([w.shape[0]] + [1] * (w.dim() - 1)) if per_channel else torch.ones(())
+        wq = LsqQuantizer(cfg.weight_bits, True, w_step, per_sample=False, learn=cfg.learn_steps)
+        aq = (LsqQuantizer(cfg.act_bits, True, torch.ones(()), per_sample=True, learn=cfg.learn_steps)
+              if cfg.act_bits else None)
+        _set(model, name, _WRAP[type(layer)](layer, wq, aq))
+    return model
+
+
 def quantize_(model: nn.Module, cfg: Any, calib: Any) -> nn.Module:
     """Replace layers in place by RTN fake-quantized ones (``cfg``: a QuantizerConfig).
 
     ``calib``: a batch of observations (a tensor, or a dict of tensors) the activation ranges come from.
     """
-    layers = quant_layers(model)
-    if not layers:
-        raise ValueError("quantize_: the model has no Linear or Conv2d layer to quantize")
-    last = set(getattr(model, "output_layers", [layers[-1][0]]))   # e.g. every action branch's output
-    chosen = [n for i, (n, _) in enumerate(layers) if (i > 0 or cfg.quantize_first) and (n not in last or cfg.quantize_last)]
+    chosen = _chosen(model, cfg)
     inputs = _calibrate_inputs(model, chosen, calib) if cfg.act_bits else {}
     channel_dim = 0 if cfg.granularity == "channel" else None
     pct = cfg.act_percentile if cfg.act_range == "percentile" else None

@@ -45,5 +45,13 @@ class LsqQuantizer(nn.Module):
         _, qp = qrange(bits, signed)
         return (2 * x.detach().abs().mean() / math.sqrt(qp)).clamp_min(1e-8)
 
+    def get_extra_state(self) -> dict:
+        """The code range (bits, sign) rides in the state_dict: an activation's sign is read off calibration data."""
+        return {"bits": int(self.bits), "signed": bool(self.signed)}
+
+    def set_extra_state(self, state: dict) -> None:
+        self.bits, self.signed = int(state["bits"]), bool(state["signed"])
+        self.qn, self.qp = qrange(self.bits, self.signed)
+
     def extra_repr(self) -> str:
         return f"bits={self.bits}, signed={self.signed}, range=[-{self.qn}, {self.qp}], steps={self.step.numel()}"

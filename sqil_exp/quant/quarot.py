@@ -155,11 +155,30 @@ def rotate_(policy: nn.Module, seed: int = 0, spec: QuantSpec | None = None) -> 
         hf = random_rotation(reader.in_features, g)
         _apply(reader, lambda w: w @ hf)
         m(o.module).online_rotation = hf.to(reader.weight.dtype)
+    _note_rotation(policy, rot, seed)
+    return policy
+
+
+def _note_rotation(policy: nn.Module, rot, seed: int) -> None:
+    """``policy.quarot``: the seed and the kind of each rotation (hadamard | random-orthogonal)."""
     policy.quarot = {"seed": seed, "residual": rotation_kind(rot.dim)}
     if rot.heads:
         policy.quarot["head"] = rotation_kind(rot.heads[0].head_dim)
     if rot.online:
-        policy.quarot["ffn"] = rotation_kind(m(rot.online[0].reader).in_features)
+        policy.quarot["ffn"] = rotation_kind(policy.get_submodule(rot.online[0].reader).in_features)
+
+
+def rotate_layout_(policy: nn.Module, seed: int = 0, spec: QuantSpec | None = None) -> nn.Module:
+    """The modules ``rotate_`` changes, without computing a rotation: every online rotation a placeholder
+    matrix (a checkpoint fills it; the folded norms and rotated weights are values only)."""
+    rot = (spec or spec_of(policy)).rotation
+    if rot is None:
+        raise ValueError(f"quarot: {type(policy).__name__}'s quant_spec names no rotation points")
+    for o in rot.online:
+        reader = policy.get_submodule(o.reader)
+        policy.get_submodule(o.module).online_rotation = torch.zeros(reader.in_features, reader.in_features,
+                                                                     dtype=reader.weight.dtype)
+    _note_rotation(policy, rot, seed)
     return policy
 
 
@@ -265,6 +284,17 @@ def quarot_quantize_(policy: nn.Module, bits: int = 4, group_size: int = 128, pa
     return policy.requires_grad_(False)
 
 
+def quarot_layout_(policy: nn.Module, bits: int = 4, group_size: int = 128, parts: str = "decoder", seed: int = 0,
+                   rotate: bool = True) -> nn.Module:
+    """The modules ``quarot_quantize_`` makes (either rounding), in place, without calibration."""
+    spec = spec_of(policy, parts)
+    if rotate and spec.rotation is not None:
+        rotate_layout_(policy, seed, spec)
+    for n in spec.linears:
+        set_module(policy, n, WeightOnlyQuantLinear.layout(policy.get_submodule(n), bits, group_size))
+    return policy.requires_grad_(False)
+
+
 @register_quantizer("quarot")
 class QuaRot:
     """``quantizer=quarot_w4``: rotate, then round (``quantizer.rounding``: rtn, or gptq calibrated on the
@@ -277,6 +307,15 @@ class QuaRot:
                                 seed=cfg.rotation_seed, percdamp=cfg.gptq_damp)
 
     @staticmethod
+    def layout_(policy: nn.Module, cfg: Any) -> nn.Module:
+        return quarot_layout_(policy, cfg.weight_bits, cfg.group_size, cfg.parts, seed=cfg.rotation_seed)
+
+    @staticmethod
     def prepare_finetune(student: nn.Module, cfg: Any) -> nn.Module:
+        from .lora import qlora_
+        return qlora_(student, cfg)
+
+    @staticmethod
+    def finetune_layout_(student: nn.Module, cfg: Any) -> nn.Module:
         from .lora import qlora_
         return qlora_(student, cfg)

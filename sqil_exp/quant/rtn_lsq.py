@@ -5,7 +5,7 @@ from typing import Any
 
 from torch import nn
 
-from .fake import fold_batchnorm_, quantize_
+from .fake import fold_batchnorm_, quantize_, quantize_layout_
 from .registry import register_quantizer
 
 
@@ -20,5 +20,14 @@ class RtnLsq:
         return quantize_(fold_batchnorm_(policy), cfg, calib.obs)
 
     @staticmethod
+    def layout_(policy: nn.Module, cfg: Any) -> nn.Module:
+        """The layers ``ptq`` makes (BatchNorm folded, QuantLinear / QuantConv2d), uncalibrated."""
+        return quantize_layout_(fold_batchnorm_(policy), cfg)
+
+    @staticmethod
     def prepare_finetune(student: nn.Module, cfg: Any) -> nn.Module:
+        return student
+
+    @staticmethod
+    def finetune_layout_(student: nn.Module, cfg: Any) -> nn.Module:
         return student
