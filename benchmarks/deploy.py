@@ -142,7 +142,8 @@ def build_torch(spec: dict):
 
     kind = spec["build"]
     if kind == "policy":                              # a saved policy.pt, optionally quantized here
-        model = torch.load(spec["path"], weights_only=False).eval()
+        from sqil_exp.policies.checkpoint import load_policy
+        model = load_policy(spec["path"]).eval()
         if spec.get("quant") == "ao_dynamic":
             import torch.ao.quantization as tq
             model = tq.quantize_dynamic(model, {torch.nn.Linear}, dtype=torch.qint8)
@@ -297,6 +298,7 @@ def mlp_section(a, workdir: Path) -> list[Candidate]:
     import torch
 
     from sqil_exp.deploy import export_qdq, open_run, static_ptq, torch_to_onnx
+    from sqil_exp.deploy.common import load_policies
     from sqil_exp.demos import load_demos
 
     run_dir = Path(a.run_dir) if a.run_dir else find_run_dir()
@@ -305,8 +307,7 @@ def mlp_section(a, workdir: Path) -> list[Candidate]:
     run = open_run(run_dir)
     d = load_demos(run.demos)
     states = d.obs[np.random.default_rng(0).permutation(len(d))[:a.n]]
-    fp = torch.load(run.fp_policy, weights_only=False).eval()
-    q = torch.load(run.q_policy, weights_only=False).eval()
+    fp, q = load_policies(run)
     widths = [m.in_features for m in fp.net if isinstance(m, torch.nn.Linear)] + [fp.net[-1].out_features]
     qc = run.cfg.quantizer
     name = f"{run.cfg.env.name} MLP {'-'.join(map(str, widths))}"

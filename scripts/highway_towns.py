@@ -25,10 +25,11 @@ def main() -> None:
 
     from sqil_exp.domains import make_env
     from sqil_exp.evaluate import rollout
+    from sqil_exp.policies.checkpoint import load_policy
 
     torch.set_num_threads(1)
     cfg = OmegaConf.load(args.run_dir / ".hydra" / "config.yaml")
-    policy = torch.load(args.run_dir / "stages" / args.policy / "policy.pt", weights_only=False).eval()
+    policy = load_policy(args.run_dir / "stages" / args.policy / "policy.pt").eval()
     print(f"{'lanes':>5} {'amplitude':>9} {'success':>8} {'offroad':>8} {'collisions':>10}   "
           f"({args.episodes} episodes each, {args.policy} policy of {args.run_dir})")
     for town in args.towns.split(","):

@@ -17,6 +17,7 @@ import torch
 
 from sqil_exp.demos import load_demos
 from sqil_exp.obs import take, to_tensor
+from sqil_exp.policies.checkpoint import load_policy
 
 
 def main() -> None:
@@ -28,7 +29,7 @@ def main() -> None:
     ap.add_argument("--swap-instruction", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    pol = torch.load(args.policy, weights_only=False).eval()
+    pol = load_policy(args.policy).eval()
     d = load_demos(args.demos, pol.obs_keys)
     idx = np.sort(np.random.default_rng(args.seed).choice(len(d.actions), args.states, replace=False))
     obs, a = take(d.obs, idx), torch.as_tensor(d.actions[idx])

@@ -190,9 +190,10 @@ def compute_sis_table(cfg: Any, demo_file: Path, fp_dir: Path, out: Path) -> dic
 
     from .demos import load_demos
     from .domains import obs_spec
+    from .policies.checkpoint import load_policy
 
     d = load_demos(demo_file)
-    policy = torch.load(fp_dir / "policy.pt", weights_only=False).eval()
+    policy = load_policy(fp_dir / "policy.pt").eval()
     perturb = make_perturbation(cfg.saliency, d.obs, obs_spec(cfg.env, list(d.obs) if isinstance(d.obs, dict) else []))
     gen = torch.Generator().manual_seed(cfg.saliency.seed)
     scored = d.t % cfg.saliency.every_k == 0   # every k-th frame of each episode

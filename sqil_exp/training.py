@@ -259,6 +259,7 @@ def _prepend_rows(log: Path, earlier: str) -> None:
 
 def train_fp(cfg: Any, demo_file: Path, out: Path) -> dict:
     from .policies import make_policy
+    from .policies.checkpoint import demo_recipe, save_policy
 
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     d = load_demos(demo_file)
@@ -270,7 +271,7 @@ def train_fp(cfg: Any, demo_file: Path, out: Path) -> dict:
     meta = fit(module, _loader(d.obs, d.actions, np.ones(len(d), np.float32), cfg.trainer.fp, cfg.seed),
                cfg, cfg.trainer.fp, out, "fp")
     policy = module.trained().eval()
-    torch.save(policy, out / "policy.pt")
+    save_policy(policy, out / "policy.pt", demo_recipe(cfg.policy, d))
     return {**meta, **action_errors(policy, d)}
 
 
@@ -290,14 +291,15 @@ def action_errors(policy: nn.Module, d, reference: nn.Module | None = None, max_
 def train_quantized(cfg: Any, demo_file: Path, fp_dir: Path, ptq_dir: Path, sis_dir: Path | None,
                     out: Path) -> dict:
     """Fine-tune the PTQ policy, made trainable by its quantizer's handler, under the method's objective."""
+    from .policies.checkpoint import demo_recipe, finetune_step, load_policy, quantize_step, save_policy
     from .quant.registry import handler
     from .saliency import load_sis, state_weights, top_p_mask
 
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     m = cfg.method
     d = load_demos(demo_file)
-    teacher = torch.load(fp_dir / "policy.pt", weights_only=False)
-    student = torch.load(ptq_dir / "policy.pt", weights_only=False)
+    teacher = load_policy(fp_dir / "policy.pt")
+    student = load_policy(ptq_dir / "policy.pt")
     student = handler(cfg.quantizer.name).prepare_finetune(student, cfg.quantizer)   # e.g. LSQ as is, or QLoRA
     sis = load_sis(sis_dir) if sis_dir is not None else None
     weights = state_weights(sis, len(d), m.weighting if m.distill_weight > 0 else "uniform", m.beta, m.p)
@@ -308,7 +310,8 @@ def train_quantized(cfg: Any, demo_file: Path, fp_dir: Path, ptq_dir: Path, sis_
     meta = fit(module, _loader(d.obs, d.actions, weights, cfg.trainer.finetune, cfg.seed),
                cfg, cfg.trainer.finetune, out, "finetune")
     student = module.trained().eval()
-    torch.save(student, out / "policy.pt")
+    save_policy(student, out / "policy.pt",
+                demo_recipe(cfg.policy, d, [quantize_step(cfg.quantizer), finetune_step(cfg.quantizer)]))
     extra = {"weight_mean": float(weights.mean()), "weight_max": float(weights.max())}
     if sis is not None and m.weighting == "sis":
         extra["sis_threshold"] = top_p_mask(sis, m.p)[1]

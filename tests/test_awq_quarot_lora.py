@@ -263,12 +263,19 @@ def test_the_ptq_stage_runs_quarot_with_gptq_rounding_through_the_registry(tmp_p
     import types
 
     from sqil_exp.config import compose, to_typed
-    from sqil_exp.demos import Episode, write_hdf5
+    from sqil_exp.demos import INSTRUCTION_BYTES, Episode, write_hdf5
+    from sqil_exp.policies import make_policy
+    from sqil_exp.policies.checkpoint import load_policy
     from sqil_exp.quant.registry import handler
     from sqil_exp.quant.stage import ptq
 
-    policy = with_weight_outliers(tiny_vla())
-    torch.save(policy, tmp_path / "policy.pt")
+    torch.manual_seed(0)
+    vla = to_typed(compose(["policy=vla", "policy.size=tiny", f"policy.cameras=[{','.join(CAMERAS)}]",
+                            "policy.proprio=[]"])).policy
+    policy = make_policy(vla, {**{c: (32, 32, 3) for c in CAMERAS}, "instruction": (INSTRUCTION_BYTES,)}, 7)
+    policy.set_tokenizers(np.random.default_rng(0).normal(size=(300, 7)), TEXTS)
+    policy = with_weight_outliers(policy.eval())
+    torch.save(policy, tmp_path / "policy.pt")          # an FP policy.pt pickled as the stages wrote it before
     g = np.random.default_rng(0)
     eps = [Episode({c: g.integers(0, 256, (12, 32, 32, 3), dtype=np.uint8) for c in CAMERAS},
                    g.normal(size=(12, 7)).astype(np.float32), np.zeros(12, np.float32)) for _ in range(2)]
@@ -278,9 +285,10 @@ def test_the_ptq_stage_runs_quarot_with_gptq_rounding_through_the_registry(tmp_p
         q = to_typed(compose(["quantizer=quarot_w4", f"quantizer.rounding={rounding}", f"quantizer.group_size={GROUP}",
                               "quantizer.calib_samples=16", "quantizer.gptq_samples=12"])).quantizer
         (tmp_path / rounding).mkdir()
-        metrics = ptq(types.SimpleNamespace(seed=0, quantizer=q), tmp_path / "demos.hdf5", tmp_path, tmp_path / rounding)
+        metrics = ptq(types.SimpleNamespace(seed=0, quantizer=q, policy=vla), tmp_path / "demos.hdf5", tmp_path,
+                      tmp_path / rounding)
         assert {"action_mse", "action_mse_to_fp"} <= set(metrics)
-        out[rounding] = torch.load(tmp_path / rounding / "policy.pt", weights_only=False)
+        out[rounding] = load_policy(tmp_path / rounding / "policy.pt")
         assert all(isinstance(out[rounding].get_submodule(n), WeightOnlyQuantLinear) for n in policy.decoder_linears())
     name = policy.decoder_linears()[0]
     assert not torch.equal(out["rtn"].get_submodule(name).codes, out["gptq"].get_submodule(name).codes)

@@ -7,10 +7,10 @@ import json
 
 import h5py
 import numpy as np
-import torch
 
 from sqil_exp import pipeline
 from sqil_exp.config import to_typed
+from sqil_exp.policies.checkpoint import load_policy
 from sqil_exp.quant.awq import WeightOnlyQuantLinear
 from sqil_exp.quant.lora import LoraLinear
 
@@ -35,7 +35,7 @@ def test_tiny_libero_chain_runs_every_stage(tmp_path):
         info = json.loads(f["data"].attrs["problem_info"])
         assert info["language_instruction"] and "agentview_rgb" in f["data/demo_0/obs"]
         assert f["data/demo_0/rewards"][-1] == 1.0                            # kept: a successful demo
-    student = torch.load(stages / "finetune" / "policy.pt", weights_only=False)
+    student = load_policy(stages / "finetune" / "policy.pt")
     lora = [m for m in student.modules() if isinstance(m, LoraLinear)]
     assert lora and all(isinstance(m.base, WeightOnlyQuantLinear) for m in lora)
     assert m["evaluate.0.episodes"] == 1 and 0.0 <= m["evaluate.success_rate"] <= 1.0

@@ -15,6 +15,7 @@ from sqil_exp.demos import Demos, encode_instruction
 from sqil_exp.deploy import EXPORTERS
 from sqil_exp.policies import make_policy
 from sqil_exp.policies.base import POLICIES, Policy, known_kinds, policy_class
+from sqil_exp.policies.checkpoint import load_policy
 
 from .conftest import compose_cfg
 
@@ -111,7 +112,7 @@ def test_a_policy_pickled_when_its_kind_was_one_module_still_loads(kind, tmp_pat
         torch.save(policy, tmp_path / "policy.pt")
     finally:
         cls.__module__ = module
-    loaded = torch.load(tmp_path / "policy.pt", weights_only=False)
+    loaded = load_policy(tmp_path / "policy.pt")                  # a legacy pickle loads as it always did
     assert type(loaded) is cls
     assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), policy.state_dict().values()))
 

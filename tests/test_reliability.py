@@ -16,6 +16,7 @@ from sqil_exp import pipeline
 from sqil_exp.cache import CacheError, main as cache_main
 from sqil_exp.config import ConfigError, to_typed
 from sqil_exp.evaluate import summarize
+from sqil_exp.policies.checkpoint import load_policy
 
 from .conftest import TINY, compose_cfg
 
@@ -108,7 +109,7 @@ def test_a_truncated_cached_policy_is_caught_named_and_repaired(tiny, tmp_path, 
     cfg = tiny("method=fp", "seed=52", "stop_after=fp")
     pipeline.run(cfg, tmp_path / "run")
     policy = (tmp_path / "run" / "stages" / "fp" / "policy.pt").resolve()
-    original = {k: v.clone() for k, v in torch.load(policy, weights_only=False).state_dict().items()}
+    original = {k: v.clone() for k, v in load_policy(policy).state_dict().items()}
     policy.write_bytes(policy.read_bytes()[:100])
     from sqil_exp import cache
     cache._CHECKSUMMED.clear()                   # a new process: sizes and checksums checked on first read
@@ -120,7 +121,7 @@ def test_a_truncated_cached_policy_is_caught_named_and_repaired(tiny, tmp_path, 
     assert cache_main(["verify", "--repair", cfg.cache_dir]) == 0
     m = pipeline.run(cfg, tmp_path / "run")      # recomputed: resumes from its final checkpoint
     assert m["computed"] == ["fp"]
-    again = torch.load(policy, weights_only=False).state_dict()
+    again = load_policy(policy).state_dict()
     assert all(torch.equal(again[k], v) for k, v in original.items())
 
 

@@ -11,13 +11,14 @@ import pytest
 import torch
 
 from sqil_exp import pipeline
+from sqil_exp.policies.checkpoint import load_policy
 from sqil_exp.training import ImitationModule
 
 from .test_pipeline import _crash_at
 
 
 def _weights(run_dir: Path, stage: str) -> dict[str, torch.Tensor]:
-    policy = torch.load(run_dir / "stages" / stage / "policy.pt", weights_only=False)
+    policy = load_policy(run_dir / "stages" / stage / "policy.pt")
     return policy.state_dict()
 
 

@@ -141,10 +141,10 @@ def open_run(run_dir: str | Path, policy: str = "auto") -> RunFolder:
 
 def load_policies(run: RunFolder) -> tuple[Any, Any]:
     """(the FP policy, the fake-quant policy or None), in eval mode."""
-    import torch
+    from ..policies.checkpoint import load_policy
 
-    fp = torch.load(run.fp_policy, weights_only=False).eval()
-    q = torch.load(run.q_policy, weights_only=False).eval() if run.q_policy else None
+    fp = load_policy(run.fp_policy).eval()
+    q = load_policy(run.q_policy).eval() if run.q_policy else None
     return fp, q
 
 

@@ -1,7 +1,7 @@
 """The VLA's two tokenizers: OpenVLA's 256-bin action tokenizer and a word-level instruction tokenizer.
 
-Both are fitted from the demos (no hub download) and live inside the policy, whose ``state_dict``
-carries them (the quantiles as buffers, the vocabulary as the VLA's extra state), so a loaded
+Both are fitted from the demos (no hub download) and live inside the policy, whose checkpoint
+carries them (the quantiles as buffers, the vocabulary as the VLA's ``checkpoint_extra``), so a loaded
 checkpoint tokenizes the same way.
 
 Action tokenizer (OpenVLA, Kim et al. 2024, Sec. 3.2): each action dimension is normalised to
@@ -76,7 +76,7 @@ class InstructionTokenizer:
     Ids: 0 = PAD, 1 = UNK, 2 = BOS, then the fitted words by decreasing frequency (ties
     alphabetical), at most ``max_vocab`` ids in all (rarer words become UNK). Every encoded
     instruction starts with BOS and is right-padded with PAD; a word never seen in ``fit`` (a
-    paraphrase such as "grab") becomes UNK. A plain Python object; the VLA's ``get_extra_state`` saves its vocabulary.
+    paraphrase such as "grab") becomes UNK. A plain Python object; the VLA's ``checkpoint_extra`` saves its vocabulary.
     """
 
     pad_id, unk_id, bos_id = 0, 1, 2

@@ -45,11 +45,12 @@ class LsqQuantizer(nn.Module):
         _, qp = qrange(bits, signed)
         return (2 * x.detach().abs().mean() / math.sqrt(qp)).clamp_min(1e-8)
 
-    def get_extra_state(self) -> dict:
-        """The code range (bits, sign) rides in the state_dict: an activation's sign is read off calibration data."""
+    def checkpoint_extra(self) -> dict:
+        """What a checkpoint keeps beside the state_dict: the code range (an activation's sign is read off
+        calibration data). Not ``get_extra_state``: a non-tensor state_dict entry breaks ONNX tracing."""
         return {"bits": int(self.bits), "signed": bool(self.signed)}
 
-    def set_extra_state(self, state: dict) -> None:
+    def load_checkpoint_extra(self, state: dict) -> None:
         self.bits, self.signed = int(state["bits"]), bool(state["signed"])
         self.qn, self.qp = qrange(self.bits, self.signed)
 

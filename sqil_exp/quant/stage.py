@@ -18,10 +18,11 @@ def ptq(cfg: Any, demo_file: Path, fp_dir: Path, out: Path) -> dict:
     its search chose); returns the action errors on the demo states."""
     from ..demos import load_demos
     from ..obs import take, to_tensor
+    from ..policies.checkpoint import demo_recipe, load_policy, quantize_step, save_policy
     from ..training import action_errors
 
     d = load_demos(demo_file)
-    fp = torch.load(fp_dir / "policy.pt", weights_only=False).eval()
+    fp = load_policy(fp_dir / "policy.pt").eval()
     policy = copy.deepcopy(fp)
     q = cfg.quantizer
     rng = np.random.default_rng(cfg.seed)
@@ -30,7 +31,7 @@ def ptq(cfg: Any, demo_file: Path, fp_dir: Path, out: Path) -> dict:
     h = handler(q.name)
     report: dict = {}
     policy = h.ptq(policy, q, calib, report)
-    torch.save(policy, out / "policy.pt")
+    save_policy(policy, out / "policy.pt", demo_recipe(cfg.policy, d, [quantize_step(q)]))
     if report:   # e.g. AWQ: the chosen alpha and block-output MSE of every scaled layer group
         (out / getattr(h, "report_file", f"{q.name}_search.json")).write_text(json.dumps(report, indent=1, default=float))
     return action_errors(policy, d, fp)

@@ -13,8 +13,8 @@ Choices:
 - The action vocabulary is a separate 256-way head (``lm_head``) and a separate input embedding
   (``action_embed``, 256 bins + START), not the last 256 ids of a text vocabulary as in OpenVLA.
 - Actions are tokenized by ``ActionTokenizer`` (quantile-normalised, 256 uniform bins); the
-  tokenizers live in the module: the action quantiles are buffers, the instruction vocabulary is the
-  module's extra state, so its ``state_dict`` (a checkpoint) carries both.
+  tokenizers live in the module: the action quantiles are buffers, the instruction vocabulary its
+  ``checkpoint_extra``, so a checkpoint carries both.
 - Decoder: Llama (RMSNorm, RoPE, SwiGLU, no bias); vision: a pre-norm ViT with biases and
   LayerNorm (as SigLIP/DINOv2). ``decoder_linears()`` / ``vision_linears()`` name what the weight
   quantizers may touch; the patch embedding, projector, embeddings and ``lm_head`` stay FP.
@@ -365,12 +365,12 @@ class CompactVLA(Policy):
             self.proprio_mean.copy_(x.mean(0))
             self.proprio_std.copy_(x.std(0).clamp_min(1e-3))
 
-    def get_extra_state(self) -> dict:
-        """The instruction vocabulary (no tensor), so it travels in the ``state_dict``."""
+    def checkpoint_extra(self) -> dict:
+        """What a checkpoint keeps beside the ``state_dict``: the instruction vocabulary (no tensor)."""
         tok = self.instruction_tokenizer
         return {"instruction_vocab": list(tok.itos), "max_vocab": int(tok.max_vocab)}
 
-    def set_extra_state(self, state: dict) -> None:
+    def load_checkpoint_extra(self, state: dict) -> None:
         tok = self.instruction_tokenizer
         tok.max_vocab, tok.itos = int(state["max_vocab"]), list(state["instruction_vocab"])
         tok.stoi = {w: i for i, w in enumerate(tok.itos)}
