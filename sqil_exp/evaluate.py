@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
-import multiprocessing.util
 import os
 import time
 import traceback
@@ -401,18 +400,13 @@ def _pool(cfg: Any, policy_dir: Path, n: int) -> ProcessPoolExecutor:
     pool = ProcessPoolExecutor(size, mp_context=mp.get_context("spawn"), initializer=_init_worker,
                                initargs=(str(policy_dir / "policy.pt"), cfg.env, cfg.eval))
     _SHARED.update(pool=pool, key=key, size=size)
-    # closed before multiprocessing joins this process's children at its exit: a process that is
-    # itself a worker (a joblib launcher's) would otherwise wait for idle workers that never end
-    if not _SHARED.get("finalizer"):
-        _SHARED["finalizer"] = mp.util.Finalize(None, close_pool, exitpriority=10)
     return pool
 
 
 def close_pool(kill: bool = False) -> None:
     """End the kept worker pool (``kill``: at once, e.g. after a hung episode)."""
     pool = _SHARED.pop("pool", None)
-    for k in ("key", "size"):
-        _SHARED.pop(k, None)
+    _SHARED.clear()
     if pool is None:
         return
     if kill:
