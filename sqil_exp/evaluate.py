@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import multiprocessing.util
 import os
 import time
 import traceback
@@ -230,10 +231,8 @@ def _init_worker(policy_file: str, env_cfg: Any, eval_cfg: Any) -> None:
     """A worker's policy (again whenever a job names another file) and, once, its env cache."""
     import torch
 
-    from .policies.checkpoint import load_policy
-
     torch.set_num_threads(1)
-    _WORKER["policy"] = load_policy(policy_file).eval()
+    _WORKER["policy"] = torch.load(policy_file, weights_only=False).eval()
     _WORKER["policy_file"] = _stamp(policy_file)
     if "envs" not in _WORKER:
         _WORKER["env_cfg"], _WORKER["envs"] = env_cfg, EnvCache(env_cfg, eval_cfg)
@@ -331,6 +330,8 @@ def evaluate_policy(cfg: Any, policy_dir: Path, out: Path) -> dict:
                 bar.update(1)
             todo = [j for j in todo if _job_id(j) not in finished]
     bar.close()
+    if mp.parent_process() is not None:   # inside a launcher's worker process (joblib): end the pool now
+        close_pool()
     if done and not any(r["ok"] for r in done):   # a set-up error, not a result: never cache it
         log.replace(out / "episodes.failed.jsonl")
         raise RuntimeError(f"every one of the {len(done)} evaluation episodes failed, so nothing is cached "
@@ -388,7 +389,9 @@ def chunks(jobs: list[dict], size: int, workers: int, solo: set = frozenset()) -
 def _pool(cfg: Any, policy_dir: Path, n: int) -> ProcessPoolExecutor:
     """The worker pool: the one the last evaluation of this process left, if it has the same env and
     evaluation settings and workers enough, else a new one (spawned: a worker imports torch and the
-    simulators once for all the evaluations of a run)."""
+    simulators once for all the evaluations of a run). Only a main process keeps its pool between
+    evaluations: a process that is itself a multiprocessing worker (a joblib launcher's) would wait
+    at its exit for the idle workers of a kept pool."""
     key = repr((cfg.env, cfg.eval))
     size = min(cfg.eval.workers, n)
     old = _SHARED.get("pool")
@@ -400,13 +403,18 @@ def _pool(cfg: Any, policy_dir: Path, n: int) -> ProcessPoolExecutor:
     pool = ProcessPoolExecutor(size, mp_context=mp.get_context("spawn"), initializer=_init_worker,
                                initargs=(str(policy_dir / "policy.pt"), cfg.env, cfg.eval))
     _SHARED.update(pool=pool, key=key, size=size)
+    # closed before multiprocessing joins this process's children at its exit: a process that is
+    # itself a worker (a joblib launcher's) would otherwise wait for idle workers that never end
+    if not _SHARED.get("finalizer"):
+        _SHARED["finalizer"] = mp.util.Finalize(None, close_pool, exitpriority=10)
     return pool
 
 
 def close_pool(kill: bool = False) -> None:
     """End the kept worker pool (``kill``: at once, e.g. after a hung episode)."""
     pool = _SHARED.pop("pool", None)
-    _SHARED.clear()
+    for k in ("key", "size"):
+        _SHARED.pop(k, None)
     if pool is None:
         return
     if kill:
