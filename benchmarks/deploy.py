@@ -142,7 +142,7 @@ def build_torch(spec: dict):
 
     kind = spec["build"]
     if kind == "policy":                              # a saved policy.pt, optionally quantized here
-        from sqil_exp.policies.checkpoint import load_policy
+        from sqil_exp.checkpoint import load_policy
         model = load_policy(spec["path"]).eval()
         if spec.get("quant") == "ao_dynamic":
             import torch.ao.quantization as tq

@@ -25,7 +25,7 @@ def main() -> None:
 
     from sqil_exp.domains import make_env
     from sqil_exp.evaluate import rollout
-    from sqil_exp.policies.checkpoint import load_policy
+    from sqil_exp.checkpoint import load_policy
 
     torch.set_num_threads(1)
     cfg = OmegaConf.load(args.run_dir / ".hydra" / "config.yaml")

@@ -17,7 +17,7 @@ import torch
 
 from sqil_exp.demos import load_demos
 from sqil_exp.obs import take, to_tensor
-from sqil_exp.policies.checkpoint import load_policy
+from sqil_exp.checkpoint import load_policy
 
 
 def main() -> None:

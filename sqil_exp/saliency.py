@@ -190,7 +190,7 @@ def compute_sis_table(cfg: Any, demo_file: Path, fp_dir: Path, out: Path) -> dic
 
     from .demos import load_demos
     from .domains import obs_spec
-    from .policies.checkpoint import load_policy
+    from .checkpoint import load_policy
 
     d = load_demos(demo_file)
     policy = load_policy(fp_dir / "policy.pt").eval()

@@ -259,7 +259,7 @@ def _prepend_rows(log: Path, earlier: str) -> None:
 
 def train_fp(cfg: Any, demo_file: Path, out: Path) -> dict:
     from .policies import make_policy
-    from .policies.checkpoint import demo_recipe, save_policy
+    from .checkpoint import demo_recipe, save_policy
 
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     d = load_demos(demo_file)
@@ -291,7 +291,7 @@ def action_errors(policy: nn.Module, d, reference: nn.Module | None = None, max_
 def train_quantized(cfg: Any, demo_file: Path, fp_dir: Path, ptq_dir: Path, sis_dir: Path | None,
                     out: Path) -> dict:
     """Fine-tune the PTQ policy, made trainable by its quantizer's handler, under the method's objective."""
-    from .policies.checkpoint import demo_recipe, finetune_step, load_policy, quantize_step, save_policy
+    from .checkpoint import demo_recipe, finetune_step, load_policy, quantize_step, save_policy
     from .quant.registry import handler
     from .saliency import load_sis, state_weights, top_p_mask
 

@@ -265,7 +265,7 @@ def test_the_ptq_stage_runs_quarot_with_gptq_rounding_through_the_registry(tmp_p
     from sqil_exp.config import compose, to_typed
     from sqil_exp.demos import INSTRUCTION_BYTES, Episode, write_hdf5
     from sqil_exp.policies import make_policy
-    from sqil_exp.policies.checkpoint import load_policy
+    from sqil_exp.checkpoint import load_policy
     from sqil_exp.quant.registry import handler
     from sqil_exp.quant.stage import ptq
 

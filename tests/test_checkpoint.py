@@ -1,4 +1,4 @@
-"""Policy checkpoints (``sqil_exp/policies/checkpoint.py``): state_dict + recipe, rebuilt bit for bit.
+"""Policy checkpoints (``sqil_exp/checkpoint.py``): state_dict + recipe, rebuilt bit for bit.
 
 One case a state a stage writes: the FP policy of every registered kind; rtn_lsq PTQ and its LSQ fine-tune
 (MLP, CILRS); AWQ and QuaRot (rtn and gptq rounding) on the tiny VLA, with and without QLoRA adapters.
@@ -17,7 +17,7 @@ from sqil_exp.config import AwqConfig, QuaRotConfig, RtnLsqConfig
 from sqil_exp.errors import UserError
 from sqil_exp.policies import make_policy
 from sqil_exp.policies.base import known_kinds
-from sqil_exp.policies.checkpoint import (FORMAT, demo_recipe, extra_state, finetune_step, load_policy,
+from sqil_exp.checkpoint import (FORMAT, demo_recipe, extra_state, finetune_step, load_policy,
                                           quantize_step, save_policy)
 from sqil_exp.quant.registry import Calibration, handler
 

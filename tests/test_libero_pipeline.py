@@ -10,7 +10,7 @@ import numpy as np
 
 from sqil_exp import pipeline
 from sqil_exp.config import to_typed
-from sqil_exp.policies.checkpoint import load_policy
+from sqil_exp.checkpoint import load_policy
 from sqil_exp.quant.awq import WeightOnlyQuantLinear
 from sqil_exp.quant.lora import LoraLinear
 

@@ -15,7 +15,7 @@ from sqil_exp.demos import Demos, encode_instruction
 from sqil_exp.deploy import EXPORTERS
 from sqil_exp.policies import make_policy
 from sqil_exp.policies.base import POLICIES, Policy, known_kinds, policy_class
-from sqil_exp.policies.checkpoint import load_policy
+from sqil_exp.checkpoint import load_policy
 
 from .conftest import compose_cfg
 

@@ -16,7 +16,7 @@ from sqil_exp import pipeline
 from sqil_exp.cache import CacheError, main as cache_main
 from sqil_exp.config import ConfigError, to_typed
 from sqil_exp.evaluate import summarize
-from sqil_exp.policies.checkpoint import load_policy
+from sqil_exp.checkpoint import load_policy
 
 from .conftest import TINY, compose_cfg
 

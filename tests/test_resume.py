@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from sqil_exp import pipeline
-from sqil_exp.policies.checkpoint import load_policy
+from sqil_exp.checkpoint import load_policy
 from sqil_exp.training import ImitationModule
 
 from .test_pipeline import _crash_at

@@ -141,7 +141,7 @@ def open_run(run_dir: str | Path, policy: str = "auto") -> RunFolder:
 
 def load_policies(run: RunFolder) -> tuple[Any, Any]:
     """(the FP policy, the fake-quant policy or None), in eval mode."""
-    from ..policies.checkpoint import load_policy
+    from ..checkpoint import load_policy
 
     fp = load_policy(run.fp_policy).eval()
     q = load_policy(run.q_policy).eval() if run.q_policy else None

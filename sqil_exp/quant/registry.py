@@ -7,7 +7,7 @@ A handler has two methods:
 - ``prepare_finetune(student, cfg) -> student``: make the PTQ policy trainable for the fine-tune stage;
 - ``layout_(policy, cfg) -> policy`` and ``finetune_layout_(student, cfg) -> student`` (default:
   ``prepare_finetune``): the module structure ``ptq`` / ``prepare_finetune`` produce, without calibration,
-  so a checkpoint (``sqil_exp.policies.checkpoint``) rebuilds the layout its ``state_dict`` fills.
+  so a checkpoint (``sqil_exp.checkpoint``) rebuilds the layout its ``state_dict`` fills.
 
 ``@register_quantizer("name")`` registers a handler class; the handler of ``name`` lives in
 ``sqil_exp/quant/<name>.py``, imported the first time the name is asked for.

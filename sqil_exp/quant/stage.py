@@ -18,7 +18,7 @@ def ptq(cfg: Any, demo_file: Path, fp_dir: Path, out: Path) -> dict:
     its search chose); returns the action errors on the demo states."""
     from ..demos import load_demos
     from ..obs import take, to_tensor
-    from ..policies.checkpoint import demo_recipe, load_policy, quantize_step, save_policy
+    from ..checkpoint import demo_recipe, load_policy, quantize_step, save_policy
     from ..training import action_errors
 
     d = load_demos(demo_file)

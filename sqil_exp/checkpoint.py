@@ -19,7 +19,7 @@ without calibration (the quantizer handler's ``layout_`` / ``finetune_layout_``)
 ``load_state_dict(strict=True)`` and the extra state: the same tensors, the same outputs bit for bit. A file
 that is a pickled ``nn.Module`` (what the stages wrote before) loads as it always did.
 
-``python -m sqil_exp.policies.checkpoint show <policy.pt>`` prints a file's format and recipe.
+``python -m sqil_exp.checkpoint show <policy.pt>`` prints a file's format and recipe.
 """
 from __future__ import annotations
 
@@ -31,7 +31,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from ..errors import UserError
+from .errors import UserError
 
 FORMAT = "sqil_exp.policy/1"
 
@@ -125,7 +125,7 @@ def policy_config(d: dict) -> Any:
     a field added since the file was written takes its default."""
     import importlib
 
-    from .base import known_kinds
+    from .policies import known_kinds
 
     kind = d.get("kind")
     if kind not in known_kinds():
@@ -137,7 +137,7 @@ def policy_config(d: dict) -> Any:
 
 def quantizer_config(d: dict) -> Any:
     """The typed quantizer config of ``d["name"]`` (its schema class in ``sqil_exp.config``)."""
-    from .. import config
+    from . import config
 
     def subclasses(c):
         for s in c.__subclasses__():
@@ -160,8 +160,8 @@ def _typed(cls: type, d: dict, what: str) -> Any:
 
 def rebuild(recipe: dict) -> nn.Module:
     """The module layout ``recipe`` describes, with fresh (meaningless) values; the global RNG is untouched."""
-    from ..quant.registry import handler
-    from . import make_policy
+    from .quant.registry import handler
+    from .policies import make_policy
 
     with torch.random.fork_rng(devices=[]):
         obs_shape = recipe["obs_shape"]
@@ -211,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
     import argparse
     import json
 
-    ap = argparse.ArgumentParser(prog="python -m sqil_exp.policies.checkpoint")
+    ap = argparse.ArgumentParser(prog="python -m sqil_exp.checkpoint")
     sub = ap.add_subparsers(dest="cmd", required=True)
     sub.add_parser("show", help="the format and recipe of a policy.pt").add_argument("file", type=Path)
     args = ap.parse_args(argv)
