@@ -231,8 +231,10 @@ def _init_worker(policy_file: str, env_cfg: Any, eval_cfg: Any) -> None:
     """A worker's policy (again whenever a job names another file) and, once, its env cache."""
     import torch
 
+    from .checkpoint import load_policy
+
     torch.set_num_threads(1)
-    _WORKER["policy"] = torch.load(policy_file, weights_only=False).eval()
+    _WORKER["policy"] = load_policy(policy_file).eval()
     _WORKER["policy_file"] = _stamp(policy_file)
     if "envs" not in _WORKER:
         _WORKER["env_cfg"], _WORKER["envs"] = env_cfg, EnvCache(env_cfg, eval_cfg)
