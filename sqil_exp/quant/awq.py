@@ -35,7 +35,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .registry import register_quantizer
+from .registry import QLoRAFinetune, register_quantizer
 from .spec import Block, QuantSpec, ScaleGroup, spec_of
 
 
@@ -398,7 +398,7 @@ def awq_layout_(model: nn.Module, bits: int = 4, group_size: int = 128, parts: s
 
 
 @register_quantizer("awq")
-class Awq:
+class Awq(QLoRAFinetune):
     """``quantizer=awq_w4``: AWQ on the policy's scale groups, activations from the calibration batch; the
     fine-tune trains LoRA adapters on the frozen quantized base (QLoRA)."""
 
@@ -413,13 +413,3 @@ class Awq:
     def layout_(policy: nn.Module, cfg: Any) -> nn.Module:
         return awq_layout_(policy, cfg.weight_bits, cfg.group_size, cfg.parts)
 
-    @staticmethod
-    def prepare_finetune(student: nn.Module, cfg: Any) -> nn.Module:
-        from .lora import qlora_
-        return qlora_(student, cfg)
-
-    @staticmethod
-    def finetune_layout_(student: nn.Module, cfg: Any) -> nn.Module:
-        """The adapters ``prepare_finetune`` adds (their values come from a checkpoint)."""
-        from .lora import qlora_
-        return qlora_(student, cfg)

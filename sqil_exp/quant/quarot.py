@@ -34,7 +34,7 @@ import torch
 from torch import nn
 
 from .awq import WeightOnlyQuantLinear, _grouped, _rows, _token_rows, group_qparams, set_module
-from .registry import register_quantizer
+from .registry import QLoRAFinetune, register_quantizer
 from .spec import QuantSpec, spec_of
 
 
@@ -296,7 +296,7 @@ def quarot_layout_(policy: nn.Module, bits: int = 4, group_size: int = 128, part
 
 
 @register_quantizer("quarot")
-class QuaRot:
+class QuaRot(QLoRAFinetune):
     """``quantizer=quarot_w4``: rotate, then round (``quantizer.rounding``: rtn, or gptq calibrated on the
     first ``gptq_samples`` demo states with damping ``gptq_damp``); the fine-tune is QLoRA."""
 
@@ -310,12 +310,3 @@ class QuaRot:
     def layout_(policy: nn.Module, cfg: Any) -> nn.Module:
         return quarot_layout_(policy, cfg.weight_bits, cfg.group_size, cfg.parts, seed=cfg.rotation_seed)
 
-    @staticmethod
-    def prepare_finetune(student: nn.Module, cfg: Any) -> nn.Module:
-        from .lora import qlora_
-        return qlora_(student, cfg)
-
-    @staticmethod
-    def finetune_layout_(student: nn.Module, cfg: Any) -> nn.Module:
-        from .lora import qlora_
-        return qlora_(student, cfg)

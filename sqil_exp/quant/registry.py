@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 import torch
+from torch import nn
 
 _HANDLERS: dict[str, Any] = {}
 
@@ -63,3 +64,15 @@ class Calibration:
             return self
         obs = {k: v[:n] for k, v in self.obs.items()} if isinstance(self.obs, dict) else self.obs[:n]
         return Calibration(obs, self.actions[:n])
+
+
+class QLoRAFinetune:
+    """The fine-tune of a weight-only quantizer, QLoRA: the quantized base stays frozen and LoRA adapters
+    train. Its layout (what a checkpoint fills) is the adapters themselves."""
+
+    @staticmethod
+    def prepare_finetune(student: nn.Module, cfg: Any) -> nn.Module:
+        from .lora import qlora_
+        return qlora_(student, cfg)
+
+    finetune_layout_ = prepare_finetune
