@@ -3,21 +3,9 @@ fake-quant policy on demo states and in the simulator, and write ``<run_dir>/dep
 
     python -m sqil_exp.deploy run_dir=multirun/mujoco/walker_stand/method=sqil,seed=0 [key=value ...]
 
-Files written to ``<run_dir>/deploy/`` (or ``out=...``):
-
-- ``fp32.onnx``: the run's FP policy;
-- ``fakequant_fp32.onnx``: its fake-quant policy as float ops (Div, Clip, Round, Mul), for reference;
-- ``int8_learned.onnx`` (``mode=learned``, the default): the learned integer codes and LSQ steps
-  in QDQ / integer-op form (see :mod:`sqil_exp.deploy.onnx_export`);
-- ``int8_static_ptq.onnx`` (``mode=static_ptq``): onnxruntime's ``quantize_static`` of the FP
-  policy, calibrated on demo states, what a user without our fake-quant layers would ship;
-- ``*.optimized.onnx``: the graph ORT actually runs after its optimizations (machine-specific,
-  for inspection: which integer kernels run);
-- ``check.json``: one entry per mode.
-
-The exporter is picked by the policy's ``export_kind`` (:func:`sqil_exp.deploy.common.exporter_for`);
-the files above are ``onnx_int8``'s (:mod:`sqil_exp.deploy.onnx_int8`). A ``CompactVLA`` (an awq /
-quarot run) is ``vla_ort`` (:mod:`sqil_exp.deploy.vla_ort`) instead: INT4 / INT8 weight-only
+The exporter is picked by the policy's ``export_kind`` (:func:`sqil_exp.deploy.common.exporter_for`):
+an MLP / CNN policy's is ``onnx_int8`` (:mod:`sqil_exp.deploy.onnx_int8`, whose docstring lists the
+files it writes). A ``CompactVLA`` (an awq / quarot run) is ``vla_ort`` (:mod:`sqil_exp.deploy.vla_ort`): INT4 / INT8 weight-only
 ``MatMulNBits`` graphs (vision, prefill, decode) built from the run's own codes, checked token by
 token against its torch policy on demo states and in paired LIBERO episodes;
 ``accuracy_level``, ``lora``, ``prefill`` and ``vla_batch`` are its keys, ``bits`` does not apply (the codes'
