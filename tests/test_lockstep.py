@@ -12,7 +12,6 @@ import torch
 from sqil_exp import evaluate
 from sqil_exp.config import RtnLsqConfig, to_typed
 from sqil_exp.evaluate import RowExact, chunks, rollout, rollout_lockstep
-from sqil_exp.obs import batch_of_one
 from sqil_exp.policies.cilrs.model import CilrsPolicy
 from sqil_exp.policies.mlp.model import GaussianMlpPolicy
 from sqil_exp.quant.fake import quantize_
@@ -62,10 +61,6 @@ def test_a_batched_mlp_call_gives_each_row_its_batch_1_action_bit_for_bit(shape)
     policy, gen = _mlp(obs_dim, act_dim, std, hidden), torch.Generator().manual_seed(1)
     for n in (2, 3, 8, 16, 33):
         assert _rows_equal(policy, torch.randn(n, obs_dim, generator=gen) * 3, n)
-    with torch.no_grad():   # a plain batched call is not: the GEMM sums in another order than one row's
-        x = torch.randn(32, obs_dim, generator=gen) * 3
-        plain = policy.act(x)
-        assert plain.shape == (32, act_dim)
 
 
 def test_a_batched_quantized_mlp_call_is_bit_exact_too():
