@@ -126,7 +126,14 @@ def test_a_truncated_cached_policy_is_caught_named_and_repaired(tiny, tmp_path, 
 
 
 def test_a_checksum_mismatch_of_the_same_size_is_caught_on_first_read(tiny, tmp_path):
+    import shutil
+
     cfg = tiny("method=fp", "seed=53", "stop_after=demos")
+    pipeline.run(cfg, tmp_path / "shared")            # the session's shared expert and demos, left intact:
+    own = tmp_path / "own_cache"                      # the damage is done to a copy of them
+    shutil.copytree(Path(cfg.cache_dir), own, ignore=shutil.ignore_patterns("fp", "saliency", "quantize",
+                                                                            "finetune", "evaluate", ".*"))
+    cfg.cache_dir = str(own)
     pipeline.run(cfg, tmp_path / "run")
     demos = (tmp_path / "run" / "stages" / "demos" / "demos.hdf5").resolve()
     data = bytearray(demos.read_bytes())
