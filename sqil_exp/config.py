@@ -392,6 +392,11 @@ class EvalConfig:
     target_halfwidth: Optional[float] = field(default=None, metadata=NOT_KEYED)
     max_episodes: Optional[int] = field(default=None, metadata=NOT_KEYED)
     round_episodes: int = field(default=1, metadata=NOT_KEYED)
+    # a sharded evaluation (e.g. one SLURM job a shard): shard i of K plays the episodes at positions
+    # p % K == i of the episode list into its own stage; the unsharded stage (K = 1) takes the finished
+    # shards' records and plays only what is missing (sqil_exp.evaluate.merge_shards)
+    shards: int = field(default=1, metadata=KEYED_IF_SET)
+    shard: int = field(default=0, metadata=KEYED_IF_SET)
 
     def check(self, key: str) -> None:
         _require(self.episodes >= 1, f"{key}.episodes", f"got {self.episodes}; must be >= 1")
@@ -409,6 +414,9 @@ class EvalConfig:
         _require(self.max_episodes is None or self.max_episodes >= self.episodes, f"{key}.max_episodes",
                  f"got {self.max_episodes}; the cap of a table evaluated in rounds, >= eval.episodes ({self.episodes})")
         _require(self.round_episodes >= 1, f"{key}.round_episodes", f"got {self.round_episodes}; must be >= 1")
+        _require(self.shards >= 1, f"{key}.shards", f"got {self.shards}; the number of shards, >= 1")
+        _require(0 <= self.shard < self.shards, f"{key}.shard",
+                 f"got {self.shard}; the shard this job plays, 0 <= eval.shard < eval.shards ({self.shards})")
 
 
 # ---------------------------------------------------------------- top level

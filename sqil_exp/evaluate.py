@@ -312,13 +312,73 @@ def _job_id(j: dict) -> tuple:
     return j.get("condition"), j["eval_seed"], j["episode"]
 
 
+def shard_jobs(eval_cfg: Any, jobs: list[dict]) -> list[dict]:
+    """The jobs shard ``eval.shard`` of ``eval.shards`` plays: those at positions p % shards == shard."""
+    k, i = getattr(eval_cfg, "shards", 1), getattr(eval_cfg, "shard", 0)
+    return jobs if k == 1 else [j for p, j in enumerate(jobs) if p % k == i]
+
+
+def _write_log(log: Path, records: list[dict]) -> None:
+    tmp = log.with_name(log.name + ".tmp")
+    tmp.write_text("".join(json.dumps(r) + "\n" for r in records))
+    tmp.replace(log)
+
+
+def merge_shards(cache_root: Path, cfg: Any, inputs: dict, out: Path) -> dict:
+    """Before an unsharded evaluation plays anything: the records of every finished shard stage of the same
+    evaluation (the same ``eval`` and ``env`` config but for ``eval.shards`` / ``eval.shard``, of the same
+    policy stage ``inputs``, any number of shards) join those already in ``out/episodes.jsonl``, written in
+    the episode list's order (a shard's videos copied here); ``evaluate_policy`` then plays only the rest.
+    What it merged, for the stage's record (empty if no shard was found)."""
+    import shutil
+
+    from .cache import DONE, _plain, verify
+
+    want = json.loads(json.dumps({"cfg": _plain({"eval": cfg.eval, "env": cfg.env}), "inputs": inputs}))
+    jobs = episode_jobs(cfg.eval, conditions(cfg.env), out / "videos")
+    order = {_job_id(j): n for n, j in enumerate(jobs)}
+    log = out / "episodes.jsonl"
+    have = {_job_id(r): r for r in read_episodes(log) if _job_id(r) in order}
+    shards, taken = [], 0
+    for f in sorted((Path(cache_root) / "evaluate").glob("*/config.json")):
+        c = json.loads(f.read_text())
+        ev = dict(c.get("cfg", {}).get("eval", {}))
+        if ev.pop("shards", 1) <= 1 or not (f.parent / DONE).exists():
+            continue
+        ev.pop("shard", None)
+        if {"cfg": {**c["cfg"], "eval": ev}, "inputs": c.get("inputs")} != want or verify(f.parent):
+            continue   # another evaluation's shard, or a damaged one (its episodes are played here)
+        shards.append(f.parent.name)
+        for r in read_episodes(f.parent / "episodes.jsonl"):
+            if _job_id(r) in order and _job_id(r) not in have:
+                if r.get("video"):
+                    dst = out / "videos" / Path(r["video"]).name
+                    if Path(r["video"]).exists():
+                        dst.parent.mkdir(parents=True, exist_ok=True)
+                        shutil.copy2(r["video"], dst)
+                    r = {**r, "video": str(dst)}
+                have[_job_id(r)] = r
+                taken += 1
+    if not shards:
+        return {}
+    _write_log(log, sorted(have.values(), key=lambda r: order[_job_id(r)]))
+    return {"merged": {"shards": shards, "episodes": taken}}
+
+
 def evaluate_policy(cfg: Any, policy_dir: Path, out: Path) -> dict:
+    """Play the episodes of ``episode_jobs`` (this shard's, under ``eval.shards``) not yet in
+    ``out/episodes.jsonl``; the summary of all of them, the log left in the episode list's order."""
     from tqdm.auto import tqdm
 
     log = out / "episodes.jsonl"
+    jobs = shard_jobs(cfg.eval, episode_jobs(cfg.eval, conditions(cfg.env), out / "videos"))
+    order = {_job_id(j): n for n, j in enumerate(jobs)}
     done = read_episodes(log)
+    if any(_job_id(r) not in order for r in done):   # a shard continued from a shorter evaluation's shard
+        done = [r for r in done if _job_id(r) in order]
+        _write_log(log, done)
     seen = {_job_id(r) for r in done}
-    todo = [j for j in episode_jobs(cfg.eval, conditions(cfg.env), out / "videos") if _job_id(j) not in seen]
+    todo = [j for j in jobs if _job_id(j) not in seen]
     bar = tqdm(total=len(seen) + len(todo), initial=len(seen), desc=f"eval {cfg.env.name}", unit="ep")
     solo: set = set()   # jobs of a lockstep chunk that hung or killed its worker: played alone next
     with log.open("a") as fh:
@@ -332,6 +392,10 @@ def evaluate_policy(cfg: Any, policy_dir: Path, out: Path) -> dict:
                 bar.update(1)
             todo = [j for j in todo if _job_id(j) not in finished]
     bar.close()
+    ranks = [order[_job_id(r)] for r in done]
+    if ranks != sorted(ranks):   # e.g. a merge's missing shard, played after the others' records
+        done = sorted(done, key=lambda r: order[_job_id(r)])
+        _write_log(log, done)
     if mp.parent_process() is not None:   # inside a launcher's worker process (joblib): end the pool now
         close_pool()
     if done and not any(r["ok"] for r in done):   # a set-up error, not a result: never cache it

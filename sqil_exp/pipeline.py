@@ -113,10 +113,13 @@ def finetune(cache: Cache, cfg: Config, demo_stage: Stage, fp_stage: Stage, ptq_
 
 
 def evaluate(cache: Cache, cfg: Config, policy_stage: Stage) -> Stage:
-    from .evaluate import evaluate_policy
+    from .evaluate import evaluate_policy, merge_shards
 
     def compute(out: Path) -> dict:
-        return evaluate_policy(cfg, policy_stage.path, out)
+        # unsharded: the finished shards' episodes first (eval.shards), so only the missing ones are played
+        merged = merge_shards(cache.root, cfg, {policy_stage.name: policy_stage.key}, out) \
+            if cfg.eval.shards == 1 else {}
+        return {**evaluate_policy(cfg, policy_stage.path, out), **merged}
 
     # more episodes continue the evaluation of fewer: the episode list is a prefix (same seeds, same states)
     return cache.run("evaluate", {"eval": cfg.eval, "env": cfg.env}, (policy_stage,), compute,

@@ -63,6 +63,34 @@ def commands(spec: TableSpec, paper: bool = False, extra: list[str] | None = Non
     return cmds
 
 
+def shards(extra: list[str]) -> int:
+    """The ``eval.shards=K`` among the extra overrides (1 if none)."""
+    given = [o.partition("=")[2] for o in extra if o.startswith("eval.shards=")]
+    try:
+        k = int(given[-1]) if given else 1
+    except ValueError:
+        raise SpecError(f"eval.shards={given[-1]}: the number of evaluation shards, an integer >= 1") from None
+    if k < 1:
+        raise SpecError(f"eval.shards={k}: the number of evaluation shards, an integer >= 1")
+    return k
+
+
+def table_commands(spec: TableSpec, paper: bool = False, extra: list[str] | None = None) -> list[list[str]]:
+    """``commands``; with ``eval.shards=K`` (K > 1) the table's own multirun is two: first every run once a
+    shard, ``eval.shard=0,...,K-1`` swept (into ``<sweep dir>_shards``, on the launcher the user picks),
+    then the table's runs unsharded, into the sweep dir: each a cache hit but for its evaluations, which
+    merge the shards' episodes (and play any a shard did not finish)."""
+    extra = list(extra or [])
+    k = shards(extra)
+    if k == 1:
+        return commands(spec, paper, extra)
+    rest = [o for o in extra if not o.startswith(("eval.shards=", "eval.shard=", "hydra.sweep.dir="))]
+    sharded = commands(spec, paper, rest + [f"eval.shards={k}", f"eval.shard={','.join(map(str, range(k)))}",
+                                            f"hydra.sweep.dir={sweep_dir(spec, extra)}_shards"])
+    merge = commands(spec, paper, rest + [f"hydra.sweep.dir={sweep_dir(spec, extra)}"])
+    return merge[:-1] + sharded[-1:] + merge[-1:]   # the shared stages' prefetch once, unsharded
+
+
 def snapshot_conf(src: Path = CONF, root: Path | None = None) -> Path:
     """A copy of ``src`` in ``<cache>/conf/<hash of its files>``: what a sweep's jobs compose from.
 
@@ -136,8 +164,9 @@ def _rounds(spec: TableSpec, paper: bool, extra: list[str], env: dict, dry_run: 
     episodes = max([ev.episodes] + [r["episodes"] for r in history])
     shared = True
     while True:
-        cmds = commands(spec, paper, extra + [f"eval.episodes={episodes}", same_folders])
-        cmds, shared = (cmds if shared else cmds[-1:]), False   # the shared stages once, then the table alone
+        cmds = table_commands(spec, paper, extra + [f"eval.episodes={episodes}", same_folders])
+        # the shared stages once, then the table alone
+        cmds, shared = (cmds if shared else cmds[len(spec.prefetch):]), False
         for cmd in cmds:
             print("+", shlex.join(cmd), flush=True)
             if dry_run:
@@ -176,7 +205,7 @@ def run(spec: TableSpec, *, paper: bool = False, extra: list[str] | None = None,
                for o in fixed):
             _rounds(spec, paper, extra, env, dry_run)
         else:
-            for cmd in commands(spec, paper, extra):
+            for cmd in table_commands(spec, paper, extra):
                 print("+", shlex.join(cmd), flush=True)
                 if not dry_run:
                     rc = subprocess.run(cmd, env=env).returncode
@@ -202,6 +231,7 @@ def main(argv: list[str] | None = None) -> None:
     a = ap.parse_args(argv)
     try:
         spec = load_table(a.sweep)
+        shards(a.overrides)
     except SpecError as e:
         exit_with(e)
     command = "python -m sqil_exp.sweep " + " ".join([a.sweep] + (["--paper"] if a.paper else []) + a.overrides)
