@@ -4,9 +4,21 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
+# Domains whose model (not only the initial state) is drawn from the task's seed: ``lqr`` builds its
+# bodies' stiffness and damping from ``random`` in ``suite.load``, so a reseeded env is another system.
+_MODEL_FROM_SEED = frozenset({"lqr"})
+
 
 class DmcEnv(gym.Env):
-    """One dm_control task; the observation dict is flattened in dm_control's key order."""
+    """One dm_control task; the observation dict is flattened in dm_control's key order.
+
+    ``reset(seed=s)`` plays the episode a fresh ``suite.load(..., task_kwargs={"random": s})``
+    would: ``suite.load`` only hands ``s`` to ``base.Task.__init__`` (``np.random.RandomState(s)``),
+    and nothing draws from it before the first ``initialize_episode``; ``control.Environment.reset``
+    starts from ``mj_resetData`` whatever the previous episode left. So the loaded env is kept and
+    its task gets a new ``RandomState(s)``, instead of parsing and compiling the model again
+    (50-100 ms, a fifth of a 1000-step episode); ``tests/test_dmc.py`` checks the two bit for bit.
+    """
 
     metadata = {"render_modes": ["rgb_array"]}
 
@@ -14,6 +26,7 @@ class DmcEnv(gym.Env):
         from dm_control import suite
 
         self._make = lambda s: suite.load(dmc_domain, dmc_task, task_kwargs={"random": s})
+        self._reload = dmc_domain in _MODEL_FROM_SEED
         self._env = self._make(seed)
         self.episode_length = episode_length
         obs_dim = sum(int(np.prod(v.shape)) for v in self._env.observation_spec().values())
@@ -21,21 +34,26 @@ class DmcEnv(gym.Env):
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
         self.action_space = gym.spaces.Box(spec.minimum.astype(np.float32), spec.maximum.astype(np.float32),
                                            dtype=np.float32)
+        self._low, self._high = self.action_space.low, self.action_space.high
         self._t = 0
 
     @staticmethod
     def _flat(ts) -> np.ndarray:
-        return np.concatenate([np.asarray(v, np.float32).ravel() for v in ts.observation.values()])
+        # axis=None ravels each entry (scalars too); the float64 -> float32 cast is astype's rounding
+        return np.concatenate(list(ts.observation.values()), axis=None, dtype=np.float32)
 
     def reset(self, *, seed: int | None = None, options=None):
         super().reset(seed=seed)
         if seed is not None:
-            self._env = self._make(seed)
+            if self._reload:
+                self._env = self._make(seed)
+            else:
+                self._env.task._random = np.random.RandomState(seed)
         self._t = 0
         return self._flat(self._env.reset()), {}
 
     def step(self, action):
-        ts = self._env.step(np.clip(action, self.action_space.low, self.action_space.high))
+        ts = self._env.step(np.minimum(np.maximum(action, self._low), self._high))   # np.clip, without its wrapper
         self._t += 1
         truncated = ts.last() or self._t >= self.episode_length
         return self._flat(ts), float(ts.reward or 0.0), False, truncated, {}
