@@ -15,6 +15,8 @@ This module imports no exporter; the exporters import it.
 """
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
+
 import json
 import platform
 import time
@@ -213,14 +215,15 @@ def versions() -> dict:
 DEFAULT_EXPORT_KIND = "onnx_int8"     # a policy class without ``export_kind``: the QDQ export of its LSQ layers
 
 
-class Exporter:
+class Exporter(ABC):
     """One export kind: ``export(job)`` writes the files and ``check.json`` and returns the entry;
     ``printable(entry)`` is the part of it the command prints."""
 
     kind: str = ""
 
+    @abstractmethod
     def export(self, job: Job) -> dict:
-        raise NotImplementedError
+        """Write the files and ``check.json`` into the job's folder; return the entry."""
 
     def printable(self, entry: dict) -> dict:
         return entry

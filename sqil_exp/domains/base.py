@@ -6,6 +6,8 @@ evaluation and the saliency scorer go through these; they never name a domain.
 """
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
+
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, ClassVar, Mapping
@@ -30,7 +32,7 @@ class ObsSpec:
     images: tuple[ImageSpec, ...] = ()
 
 
-class Domain:
+class Domain(ABC):
     """One domain's edge of the pipeline: its envs, evaluation conditions and reset protocol, its expert
     and demonstrations, its observation layout, the instruction a language policy reads, and the checks
     that cross its config with the rest."""
@@ -38,11 +40,11 @@ class Domain:
     name: ClassVar[str] = ""
     eval_options: ClassVar[tuple[str, ...]] = ()   # evaluation-only env changes it has (eval.<option>)
 
+    @abstractmethod
     def make_env(self, env_cfg: Any, seed: int | None = None, condition: str | None = None,
                  eval_cfg: Any = None):
         """The env of ``env_cfg`` under ``condition`` (one of :meth:`conditions`; None: the demo
         condition); ``eval_cfg`` carries the evaluation-only changes named by ``eval_options``."""
-        raise NotImplementedError
 
     def conditions(self, env_cfg: Any) -> list:
         """The evaluation conditions; ``[None]``: the env as it is."""
@@ -82,17 +84,18 @@ class Domain:
         """The language instruction a demo file of this domain carries in its ``data`` attributes."""
         return None
 
-    def check(self, cfg: Any) -> None:
+    def check(self, cfg: Any) -> None:  # noqa: B027 (a hook with nothing to check by default)
         """Cross-checks of the typed config that involve this domain; raise ``ConfigError``."""
 
 
-class Expert:
+class Expert(ABC):
     """One ``expert.kind``: how it is made into its stage folder and how it acts."""
 
     name: ClassVar[str] = ""
 
+    @abstractmethod
     def train(self, cfg: Any, domain: Domain, out: Path) -> dict:
-        raise NotImplementedError
+        """Make the expert into its stage folder ``out``; return its meta (e.g. its measured return)."""
 
     def load(self, cfg: Any, path: Path, env) -> Callable:
         raise ValueError(f"expert.kind: {self.name!r} records its demos itself (see record_demos)")
