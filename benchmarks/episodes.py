@@ -1,52 +1,47 @@
-"""Evaluation episodes per CPU-hour, the old path and the new side by side in one run, per domain.
+"""Evaluation episodes per CPU-hour: a baseline commit's code and this tree's, side by side in one run.
 
-    python benchmarks/episodes.py [--highway-episodes 3] [--skip-breakdown]
+    python benchmarks/episodes.py [--baseline 0c6337c] [--dmc-episodes 50] [--highway-episodes 10]
+                                  [--skip-breakdown]
 
 A "run" here is what one pipeline run evaluates: three policies (FP, PTQ, the method's) on the same
-jobs, each under the domain's default protocol (``eval=default``: 10 episodes, 2 workers; driving
-``--highway-episodes`` per NoCrash condition, all four conditions). LIBERO is not here yet: its VLA
-plays one env per worker (``evaluate.BATCH_EXACT``), so only the kept pool changes its cost, and
-``benchmarks/libero_step.py`` says where its step goes.
+episodes, each through ``evaluate.evaluate_policy`` as the pipeline calls it, at the table's protocol
+(``+experiment=dmc_w4a4`` / ``highway_w4a4``, 2 workers; the episode counts as given, the same for
+both sides). Each side runs in its own process with its own code on ``sys.path``:
 
-- old: what ``evaluate`` did before lockstep: per policy a fresh ``spawn`` pool of ``eval.workers``
-  processes (each imports torch and the simulators and loads the policy), one episode a job
-  (``evaluate._run_episode`` -> ``evaluate.rollout``, batch-1 policy calls);
-- new: ``evaluate.evaluate_policy`` three times as the pipeline calls it, at the default
-  ``eval.lockstep``: one kept pool for the three, each worker stepping its envs together with one
-  batched (bit-exact) policy call a step.
+- old: the ``--baseline`` commit's ``sqil_exp`` and ``conf`` (``git archive`` into a temp dir). At the
+  default, 0c6337c (before lockstep): per policy a fresh ``spawn`` pool, one episode a job, batch-1
+  policy calls, ``suite.load`` at every DMC reset, the fake-quantized weights re-quantized each call.
+- new: this tree: one kept pool for the three, ``eval.lockstep`` envs a worker stepped together with
+  one batched (bit-exact) policy call a step, DMC resets that reseed the loaded env, the quantized
+  weight kept between calls without autograd.
 
-CPU time is user + system of this process and of its reaped workers (``getrusage``), so another
-user's load on the machine costs wall time, not CPU time. The policies are untrained (the cost of a
-step does not depend on the weights; the PTQ and method policies carry RTN W4A4 fake-quant layers
-as the real ones do) and play full episodes until the env ends them, as evaluation does.
-Then, unless ``--skip-breakdown``, where a step's time goes, in this process on one thread.
+Both sides build the same untrained policies (the same seeds; the PTQ and method policies carry RTN
+W4A4 fake-quant layers as the real ones do; the cost of a step does not depend on the weights) and
+play full episodes until the env ends them. The table says whether both played the same episodes
+bit for bit (every return equal). CPU time is user + system of the side's process and its reaped
+workers (``getrusage``), so another load on the machine costs wall time, not CPU time. Then, unless
+``--skip-breakdown``, where a step of this tree's goes, in this process on one thread.
 """
 from __future__ import annotations
 
 import argparse
-import multiprocessing as mp
+import json
 import os
 import platform
 import resource
+import subprocess
+import sys
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from sqil_exp import evaluate
-from sqil_exp.config import RtnLsqConfig, compose, to_typed
-from sqil_exp.domains import conditions, make_env
-from sqil_exp.obs import batch_of_one
-from sqil_exp.policies import make_policy
-from sqil_exp.quant.fake import quantize_
-
+REPO = Path(__file__).resolve().parents[1]
 CASES = {
-    "dmc cartpole_balance (MLP)": ["env=dmc/cartpole_balance", "policy=mlp"],
-    "dmc walker_stand (MLP)": ["env=dmc/walker_stand", "policy=mlp"],
-    "highway nocrash_dense (CILRS w8)": ["env=highway/nocrash_dense", "policy=cilrs", "expert=idm"],
+    "dmc cartpole_balance (MLP)": ["+experiment=dmc_w4a4", "env=dmc/cartpole_balance"],
+    "dmc walker_stand (MLP)": ["+experiment=dmc_w4a4", "env=dmc/walker_stand"],
+    "highway nocrash_dense (CILRS w8)": ["+experiment=highway_w4a4"],
 }
 
 
@@ -56,6 +51,8 @@ def cpu_seconds() -> float:
 
 
 def cpu_info() -> str:
+    import torch
+
     model, flags = "?", []
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -68,67 +65,108 @@ def cpu_info() -> str:
         pass
     simd = [f for f in flags if f.startswith(("avx", "fma", "amx", "sse4", "f16c"))]
     return (f"CPU: {model}, {os.cpu_count()} logical cores; SIMD flags: {' '.join(simd) or '?'}\n"
-            f"torch {torch.__version__}, {torch.get_num_threads()} thread(s) in this process, 1 in each "
-            f"evaluation worker; python {platform.python_version()}; load average {os.getloadavg()[0]:.2f}")
+            f"torch {torch.__version__}, 1 thread in each side's process and evaluation worker; "
+            f"python {platform.python_version()}; load average {os.getloadavg()[0]:.2f}")
 
 
-def policies(cfg, root: Path) -> list[Path]:
+# --- one side: runs with either tree's sqil_exp first on sys.path, so it uses API common to both ---
+
+def _policies(cfg, root: Path) -> list[Path]:
     """Three untrained policy folders: FP, and two with RTN W4A4 fake-quant layers (PTQ, method)."""
+    import torch
+
+    from sqil_exp import config, evaluate
+    from sqil_exp.domains import conditions, make_env
+    from sqil_exp.policies import make_policy
+    from sqil_exp.quant.fake import quantize_
+
+    quant_cfg = getattr(config, "RtnLsqConfig", None) or config.QuantizerConfig
     env = make_env(cfg.env, condition=conditions(cfg.env)[0], eval_cfg=cfg.eval)
     obs, _ = env.reset(seed=0)
     if hasattr(env, "close"):
         env.close()
     shape = {k: np.shape(v) for k, v in obs.items()} if isinstance(obs, dict) else int(np.prod(np.shape(obs)))
     act_dim = int(np.prod(env.action_space.shape))
-    calib = evaluate._stack([obs] * 64)
+    calib = evaluate._stack([obs] * 64) if hasattr(evaluate, "_stack") else _stack_old(obs, 64)
     out = []
     for i, name in enumerate(("fp", "ptq", "method")):
         torch.manual_seed(i)
         p = make_policy(cfg.policy, shape, act_dim).eval()
         if name != "fp":
-            quantize_(p, RtnLsqConfig(), calib)
+            quantize_(p, quant_cfg(), calib)
         (root / name).mkdir(parents=True)
         torch.save(p, root / name / "policy.pt")
         out.append(root / name)
     return out
 
 
-def old_path(cfg, dirs: list[Path]) -> list[int]:
-    """Before lockstep: a fresh spawn pool per evaluation, one batch-1 episode per job; the lengths."""
-    n = []
-    for d in dirs:
-        jobs = evaluate.episode_jobs(cfg.eval, conditions(cfg.env))
-        with ProcessPoolExecutor(min(cfg.eval.workers, len(jobs)), mp_context=mp.get_context("spawn"),
-                                 initializer=evaluate._init_worker,
-                                 initargs=(str(d / "policy.pt"), cfg.env, cfg.eval)) as pool:
-            res = list(pool.map(evaluate._run_episode, jobs))
-        assert all(r["ok"] for r in res), [r.get("error") for r in res if not r["ok"]][:1]
-        n.extend(r["length"] for r in res)
-    return n
+def _stack_old(obs, n: int):
+    from sqil_exp.obs import to_tensor
+
+    if isinstance(obs, dict):
+        return to_tensor({k: np.stack([np.asarray(obs[k])] * n) for k in obs})
+    return to_tensor(np.stack([np.asarray(obs)] * n))
 
 
-def new_path(cfg, dirs: list[Path], root: Path) -> list[int]:
-    n = []
+def side(overrides: list[str], root: Path) -> dict:
+    """Three evaluations as one pipeline run makes them; CPU-s, wall-s and each episode's return."""
+    import torch
+
+    from sqil_exp import evaluate
+    from sqil_exp.config import compose, to_typed
+
+    torch.set_num_threads(1)
+    cfg = to_typed(compose(overrides + [f"cache_dir={root}/cache"]))
+    dirs = _policies(cfg, root)
+    c0, t0 = cpu_seconds(), time.perf_counter()
+    episodes = []
     try:
         for d in dirs:
             out = root / f"eval_{d.name}"
             out.mkdir()
             s = evaluate.evaluate_policy(cfg, d, out)
-            assert s["failed_episodes"] == 0
-            n.extend(r["length"] for r in evaluate.read_episodes(out / "episodes.jsonl"))
+            assert s.get("failed_episodes", 0) == 0, s
+            episodes += [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     finally:
-        evaluate.close_pool()
-    return n
+        getattr(evaluate, "close_pool", lambda: None)()   # reap the kept workers, so their CPU counts
+    return {"cpu": cpu_seconds() - c0, "wall": time.perf_counter() - t0,
+            "returns": [e["return"] for e in episodes], "lengths": [e["length"] for e in episodes]}
 
 
-def measure(fn) -> tuple[float, float, list[int]]:
-    c0, t0 = cpu_seconds(), time.perf_counter()
-    n = fn()
-    return cpu_seconds() - c0, time.perf_counter() - t0, n
+# --- the driver ---
+
+def run_side(code: Path, overrides: list[str], tmp: Path) -> dict:
+    env = {**os.environ, "PYTHONPATH": str(code), "OMP_NUM_THREADS": "1"}
+    out = subprocess.run([sys.executable, __file__, "--side", json.dumps(overrides), str(tmp)], cwd=code,
+                         env=env, capture_output=True, text=True)
+    if out.returncode:
+        sys.exit(f"a side failed in {code}:\n{out.stderr[-3000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def breakdown(cfg, d: Path, b: int, steps: int = 200) -> str:
-    """ms of one env reset, one env step, a batch-1 policy call and a batch-``b`` call per env."""
+def baseline_tree(commit: str, into: Path) -> Path:
+    into.mkdir(parents=True)
+    archive = subprocess.run(["git", "-C", str(REPO), "archive", commit, "sqil_exp", "conf"],
+                             capture_output=True, check=False)
+    if archive.returncode:
+        sys.exit(f"--baseline {commit}: git archive failed ({archive.stderr.decode().strip()}); "
+                 "run from a git clone and name a commit it has")
+    subprocess.run(["tar", "-x", "-C", str(into)], input=archive.stdout, check=True)
+    return into
+
+
+def breakdown(overrides: list[str], root: Path, b: int, steps: int = 200) -> str:
+    """This tree: ms of one env reset, one env step, a batch-1 policy call and a batch-``b`` call per env."""
+    import torch
+
+    from sqil_exp import evaluate
+    from sqil_exp.config import compose, to_typed
+    from sqil_exp.domains import conditions, make_env
+    from sqil_exp.obs import batch_of_one
+
+    torch.set_num_threads(1)
+    cfg = to_typed(compose(overrides + [f"cache_dir={root}/cache"]))
+    d = _policies(cfg, root)[1]
     env = make_env(cfg.env, condition=conditions(cfg.env)[0], eval_cfg=cfg.eval)
     policy = torch.load(d / "policy.pt", weights_only=False).eval()
     t0 = time.perf_counter()
@@ -160,47 +198,46 @@ def breakdown(cfg, d: Path, b: int, steps: int = 200) -> str:
             f"batch {b} {1e3 * actb:5.2f} ms per env (PTQ policy)")
 
 
-def worker_start(cfg, d: Path) -> float:
-    """CPU seconds to start one spawn worker that imports torch and the simulators and loads a policy."""
-    c0 = cpu_seconds()
-    with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=evaluate._init_worker,
-                             initargs=(str(d / "policy.pt"), cfg.env, cfg.eval)) as pool:
-        pool.submit(int).result()
-    return cpu_seconds() - c0
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--highway-episodes", type=int, default=3, help="episodes per NoCrash condition and policy")
+    ap.add_argument("--baseline", default="0c6337c", help="the commit whose code is the old side")
+    ap.add_argument("--dmc-episodes", type=int, default=50, help="episodes per DMC evaluation (the table's 50)")
+    ap.add_argument("--highway-episodes", type=int, default=10, help="episodes per NoCrash condition")
     ap.add_argument("--skip-breakdown", action="store_true")
+    ap.add_argument("--side", nargs=2, metavar=("OVERRIDES", "DIR"), help=argparse.SUPPRESS)
     args = ap.parse_args()
-    torch.set_num_threads(1)
-    cases = dict(CASES)
-    cases["highway nocrash_dense (CILRS w8)"] = cases["highway nocrash_dense (CILRS w8)"] + [
-        f"eval.episodes={args.highway_episodes}"]
+    if args.side:
+        print(json.dumps(side(json.loads(args.side[0]), Path(args.side[1]))))
+        return
     print(cpu_info())
     rows, notes = [], []
     with tempfile.TemporaryDirectory() as tmp:
-        for i, (name, overrides) in enumerate(cases.items()):
-            cfg = to_typed(compose(overrides + [f"cache_dir={tmp}/cache"]))
-            root = Path(tmp) / f"case{i}"
-            dirs = policies(cfg, root)
-            old = measure(lambda: old_path(cfg, dirs))
-            new = measure(lambda: new_path(cfg, dirs, root))
-            rows.append((name, cfg, old, new))
+        old_code = baseline_tree(args.baseline, Path(tmp) / "baseline")
+        for i, (name, overrides) in enumerate(CASES.items()):
+            n = args.highway_episodes if name.startswith("highway") else args.dmc_episodes
+            overrides = overrides + [f"eval.episodes={n}"]
+            sides = {}
+            for label, code in (("old", old_code), ("new", REPO)):
+                (Path(tmp) / f"{label}{i}").mkdir()
+                sides[label] = run_side(code, overrides, Path(tmp) / f"{label}{i}")
+            rows.append((name, sides))
             if not args.skip_breakdown:
-                notes.append(f"  {name}: {breakdown(cfg, dirs[1], max(evaluate.lockstep(cfg), 2))}; "
-                             f"a worker's start {worker_start(cfg, dirs[0]):.1f} CPU-s")
-    print(f"\nthree evaluations (FP, PTQ, method) of a run, {rows[0][1].eval.workers} workers; eval.lockstep "
-          f"default {rows[0][1].eval.lockstep} (MLP and CILRS; other policies 1):")
+                from sqil_exp import evaluate
+                from sqil_exp.config import compose, to_typed
+
+                b = max(evaluate.lockstep(to_typed(compose(overrides + [f"cache_dir={tmp}/c"]))), 2)
+                notes.append(f"  {name}: {breakdown(overrides, Path(tmp) / f'parts{i}', b)}")
+    print(f"\nthree evaluations (FP, PTQ, method) of a run, 2 workers; old = {args.baseline}, new = this tree:")
     print(f"  {'domain':34s} {'episodes':>8s} {'old CPU-s':>9s} {'new CPU-s':>9s} {'old ep/CPU-h':>12s} "
-          f"{'new ep/CPU-h':>12s} {'ratio':>6s} {'old wall-s':>10s} {'new wall-s':>10s} {'steps/ep':>8s}")
-    for name, _, (oc, ow, on), (nc, nw, nn) in rows:
-        assert sorted(on) == sorted(nn)   # the same episodes, the same lengths
-        print(f"  {name:34s} {len(on):8d} {oc:9.1f} {nc:9.1f} {3600 * len(on) / oc:12.0f} {3600 * len(nn) / nc:12.0f} "
-              f"{oc / nc:5.2f}x {ow:10.1f} {nw:10.1f} {np.mean(on):8.0f}")
+          f"{'new ep/CPU-h':>12s} {'ratio':>6s} {'old wall-s':>10s} {'new wall-s':>10s} {'steps/ep':>8s}  same returns")
+    for name, s in rows:
+        o, w = s["old"], s["new"]
+        same = sorted(o["returns"]) == sorted(w["returns"])
+        print(f"  {name:34s} {len(o['returns']):8d} {o['cpu']:9.1f} {w['cpu']:9.1f} {3600 * len(o['returns']) / o['cpu']:12.0f} "
+              f"{3600 * len(w['returns']) / w['cpu']:12.0f} {o['cpu'] / w['cpu']:5.2f}x {o['wall']:10.1f} {w['wall']:10.1f} "
+              f"{np.mean(o['lengths']):8.0f}  {'yes' if same else 'NO'}")
     if notes:
-        print("\nwhere a step goes (this process, one thread):")
+        print("\nwhere a step goes (this tree, this process, one thread):")
         print("\n".join(notes))
     print(f"load average at the end {os.getloadavg()[0]:.2f}")
 

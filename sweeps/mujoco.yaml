@@ -7,7 +7,7 @@ experiment: dmc_w4a4
 params:
   env: dmc/cartpole_balance,dmc/walker_stand,dmc/cheetah_run,dmc/finger_spin
   method: fp,ptq,qat,lppd,qrd,sqil
-  seed: 0,1,2
+  seed: 0,1,2,3,4
 prefetch:                       # shared stages first, in parallel: every task's expert, every FP policy
   - {stop_after: expert, keys: [env]}
   - {stop_after: fp, keys: [env, seed]}

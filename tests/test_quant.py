@@ -115,3 +115,42 @@ def test_ptq_error_shrinks_with_bits():
 def test_weight_only_quantization_leaves_activations_alone():
     model = quantize_(_mlp(), QuantizerConfig(weight_bits=4, act_bits=None), torch.randn(8, 5))
     assert all(m.aq is None for m in model.modules() if isinstance(m, QuantLinear))
+
+
+def _w4a4_mlp(seed: int = 0) -> nn.Module:
+    torch.manual_seed(seed)
+    net = nn.Sequential(nn.Linear(6, 64), nn.ReLU(), nn.Linear(64, 64), nn.ReLU(), nn.Linear(64, 2))
+    return quantize_(net, QuantizerConfig(), torch.randn(128, 6))
+
+
+def test_inference_reuses_the_fake_quantized_weight_and_gives_the_same_bits():
+    """Without autograd the quantized weight is computed once; the outputs are those of re-quantizing."""
+    net, x = _w4a4_mlp(), torch.randn(5, 6)
+    layer = net[2]
+    with torch.no_grad():
+        first = net(x)
+        cached = layer.quantized_weight()
+        assert layer.quantized_weight() is cached                    # kept, not recomputed
+        assert torch.equal(cached, layer.wq(layer.weight))
+        assert torch.equal(net(x), first)
+    assert torch.equal(net(x).detach(), first)                       # the autograd path quantizes anew
+
+
+def test_the_kept_weight_follows_training_and_loading():
+    net, x = _w4a4_mlp(), torch.randn(5, 6)
+    with torch.no_grad():
+        before = net(x)
+    opt = torch.optim.SGD(net.parameters(), lr=0.1)
+    net(x).pow(2).sum().backward()
+    opt.step()                                                       # weights and steps change in place
+    with torch.no_grad():
+        after = net(x)
+        assert not torch.equal(after, before)
+        for m in net:
+            if isinstance(m, QuantLinear):
+                assert torch.equal(m.quantized_weight(), m.wq(m.weight))
+    other = _w4a4_mlp(seed=1)
+    with torch.no_grad():
+        other(x)                                                     # fills other's cache
+        other.load_state_dict(net.state_dict())
+        assert torch.equal(other(x), after)

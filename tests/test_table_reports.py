@@ -33,7 +33,7 @@ def _write(d: Path, m: dict, stages: dict | None = None) -> None:
 def _mujoco(root: Path) -> None:
     for task in ("cartpole_balance", "walker_stand", "cheetah_run", "finger_spin"):
         for method in ("fp", "ptq", "qat", "lppd", "qrd", "sqil"):
-            for seed in (0, 1, 2):
+            for seed in range(5):                   # sweeps/mujoco.yaml's seeds
                 if (task, method, seed) == ("finger_spin", "qrd", 2):
                     (root / task / f"method={method},seed={seed}").mkdir(parents=True)
                     (root / task / f"method={method},seed={seed}" / "error.txt").write_text("Traceback\n")
@@ -45,7 +45,7 @@ def _mujoco(root: Path) -> None:
                     "distance": "l2", "weighting": "sis" if method in ("qrd", "sqil") else "uniform",
                     "every_k": 4, "perturbation": "gaussian", "demos.episodes": 50, "fp.steps": 20000,
                     "finetune.steps": 3000 if method in ("qat", "lppd", "qrd", "sqil") else None,
-                    "evaluate.return_mean": 1000 * _value(task, method, seed), "evaluate.episodes": 10,
+                    "evaluate.return_mean": 1000 * _value(task, method, seed), "evaluate.episodes": 50,
                     "expert.expert_return_mean": 900.0 + len(task)})
 
 

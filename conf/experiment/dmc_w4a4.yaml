@@ -9,4 +9,4 @@ defaults:
 demos:
   episodes: 50     # 50 x 1000 expert steps: enough for BC to match the expert
 eval:
-  episodes: 10
+  episodes: 50     # per training seed (x 5 seeds in sweeps/mujoco.yaml): a DMC episode costs ~0.3 CPU-s

@@ -18,17 +18,36 @@ from .rtn import rtn_step
 
 
 class QuantLinear(nn.Module):
+    """A layer whose weight (and input, for W/A quantization) is fake-quantized on the way in.
+
+    Without autograd (evaluation, SIS, calibration) the fake-quantized weight is computed once and
+    kept until the weight or its step changes (their in-place version counters and storage say so):
+    the same tensor ``wq(weight)`` gives every time, so the outputs' bits do not change, but a batch-1
+    evaluation step stops re-quantizing every weight matrix. Tracing (ONNX export) always quantizes.
+    """
+
     def __init__(self, layer: nn.Module, wq: LsqQuantizer, aq: LsqQuantizer | None):
         super().__init__()
         self.weight = layer.weight
         self.bias = layer.bias
         self.wq, self.aq = wq, aq
+        self._w_cache: tuple | None = None
 
     def _op(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
         return F.linear(x, w, self.bias)
 
+    def quantized_weight(self) -> torch.Tensor:
+        if torch.is_grad_enabled() or torch.jit.is_tracing() or torch.compiler.is_compiling():
+            return self.wq(self.weight)
+        w, s = self.weight, self.wq.step
+        stamp = (w._version, w.data_ptr(), s._version, s.data_ptr(), self.wq.bits, self.wq.signed)
+        cached = getattr(self, "_w_cache", None)    # absent in modules pickled before it existed
+        if cached is None or cached[0] != stamp:
+            cached = self._w_cache = (stamp, self.wq(w))
+        return cached[1]
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self._op(self.aq(x) if self.aq is not None else x, self.wq(self.weight))
+        return self._op(self.aq(x) if self.aq is not None else x, self.quantized_weight())
 
 
 class QuantConv2d(QuantLinear):
