@@ -225,3 +225,24 @@ def test_camera_images_stored_channels_last_are_perturbed_patch_by_patch_too():
     assert out.shape == (1, 4, 6, 6, 3)
     changed = (out != obs["agentview_rgb"][:, None]).any(-1)[0]                # (K, H, W)
     assert changed[0, :3, :3].any() and not changed[0, 3:, :].any() and not changed[0, :, 3:].any()
+
+
+@pytest.mark.parametrize("condition", ["tt", "nn"])
+def test_lanes_that_remember_projections_play_the_same_episode(condition):
+    """Remembered lane coordinates (a third of a step's time) change no bit of what the env returns."""
+    cfg = to_typed(compose_cfg(["+experiment=highway_w4a4", "env.max_steps=25"]))
+    plays = []
+    for remember in (True, False):
+        env = make_env(cfg.env, condition=condition)
+        env._env.config["remember_lanes"] = remember      # read when reset builds the road
+        obs, _ = env.reset(seed=11)
+        rng, trace, done = np.random.default_rng(0), [obs["image"].copy()], False
+        while not done:
+            obs, r, term, trunc, info = env.step(rng.uniform(-1, 1, 2).astype(np.float32))
+            trace += [obs["image"].copy(), obs["speed"].copy(), r, obs["command"]]
+            done = term or trunc
+        plays.append((trace, info["episode_metrics"]))
+        assert type(env._env.road.network.lanes_list()[0]).__name__.startswith("Fast") == remember
+    (a, ma), (b, mb) = plays
+    assert len(a) == len(b) and ma == mb
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))

@@ -36,6 +36,30 @@ def _road_env_class():
     from highway_env.road.lane import LineType, SineLane, StraightLane
     from highway_env.road.road import Road, RoadNetwork
 
+    class Remembered:
+        """A lane that remembers the local coordinates of the positions it was asked about.
+
+        highway-env finds each vehicle's neighbours by projecting every other vehicle onto the lane
+        (``Road.neighbour_vehicles``), so one simulation step asks a lane the same ~30 positions some
+        ~30 times over: a third of a step. The projection is a pure function of the position's bits,
+        so the remembered value is the computed one (``tests/test_highway.py`` plays both)."""
+
+        def local_coordinates(self, position):
+            memo = self.__dict__.setdefault("_memo", {})
+            key = position.tobytes() if isinstance(position, np.ndarray) else tuple(position)
+            hit = memo.get(key)
+            if hit is None:
+                if len(memo) >= 4096:
+                    memo.clear()
+                hit = memo[key] = super().local_coordinates(position)
+            return hit
+
+    class FastSineLane(Remembered, SineLane):
+        pass
+
+    class FastStraightLane(Remembered, StraightLane):
+        pass
+
     class TownHighwayEnv(HighwayEnv):
         def _create_road(self) -> None:
             town = self.config["town"]
@@ -45,11 +69,13 @@ def _road_env_class():
                 lines = [LineType.CONTINUOUS_LINE if i == 0 else LineType.STRIPED,
                          LineType.CONTINUOUS_LINE if i == n - 1 else LineType.NONE]
                 start, end = np.array([0.0, i * width]), np.array([length, i * width])
+                sine, straight = (FastSineLane, FastStraightLane) if self.config.get("remember_lanes", True) else (
+                    SineLane, StraightLane)
                 if town["amplitude"] > 0:
-                    lane = SineLane(start, end, town["amplitude"], 2 * np.pi / town["wavelength"], 0.0,
-                                    line_types=lines, speed_limit=30)
+                    lane = sine(start, end, town["amplitude"], 2 * np.pi / town["wavelength"], 0.0,
+                                line_types=lines, speed_limit=30)
                 else:
-                    lane = StraightLane(start, end, line_types=lines, speed_limit=30)
+                    lane = straight(start, end, line_types=lines, speed_limit=30)
                 net.add_lane("0", "1", lane)
             self.road = Road(network=net, np_random=self.np_random, record_history=False)
 
