@@ -227,7 +227,8 @@ def render(spec: TableSpec, runs: pd.DataFrame, failed: list[Path], command: str
 
 def policy_fit(runs: pd.DataFrame, order: list | None) -> str:
     """Each method's final policy offline, on the demo states: its action error against the demos and
-    against the FP policy, and its training losses (a fine-tune's last tenth). Precise where tens of
+    against the FP policy, its training losses (a fine-tune's last tenth) and, where both terms train it
+    (SQIL), the ratio of the distillation term's gradient norm to the BC term's. Precise where tens of
     rollouts are not: it shows whether a fine-tune moved the quantized policy towards FP or away."""
     rows = []
     for r in runs.to_dict("records"):
@@ -235,7 +236,8 @@ def policy_fit(runs: pd.DataFrame, order: list | None) -> str:
         if stage is not None:
             rows.append({"task": r["task"], "method": r["method"], "policy": stage,
                          "action MSE": r[f"{stage}.action_mse"], "action MSE to FP": r.get(f"{stage}.action_mse_to_fp"),
-                         "final BC": r.get(f"{stage}.final_bc"), "final distill": r.get(f"{stage}.final_distill")})
+                         "final BC": r.get(f"{stage}.final_bc"), "final distill": r.get(f"{stage}.final_distill"),
+                         "grad distill / BC": r.get(f"{stage}.final_grad_ratio")})
     if not rows:
         return ""
     keys = (["task"] if runs["task"].nunique() > 1 else []) + ["method", "policy"]
@@ -244,7 +246,8 @@ def policy_fit(runs: pd.DataFrame, order: list | None) -> str:
     t = t.sort_values(keys[:-1], key=lambda c: c.map(rank) if c.name == "method" else c, kind="stable")
     t = t.astype(object).where(t.notna(), None)          # "-" where a stage has no such figure
     return ("Each method's policy on the demo states (mean over seeds; each training stage's losses over its last "
-            "tenth):\n\n" + t.to_markdown(index=False, floatfmt=".4g", missingval="-"))
+            "tenth; grad distill / BC: the L2 norms of the two terms' gradients on the trainable weights, their "
+            "loss weights applied):\n\n" + t.to_markdown(index=False, floatfmt=".4g", missingval="-"))
 
 
 def _stage_seconds(folder: Path) -> float:

@@ -95,8 +95,33 @@ class ImitationModule(L.LightningModule):
 
     def training_step(self, batch, batch_idx):
         terms = self.loss(*batch)
-        self.log_dict({f"train/{k}": v.detach() for k, v in terms.items()}, prog_bar=True)
+        logged = {f"train/{k}": v.detach() for k, v in terms.items()}
+        if "bc" in terms and "distill" in terms and self._logging_now():
+            logged.update({f"train/{k}": v for k, v in self.term_grad_norms(terms).items()})
+        self.log_dict(logged, prog_bar=True)
         return terms["loss"]
+
+    def term_grad_norms(self, terms: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """The L2 norm, over the trainable parameters, of the gradient each term of the loss contributes
+        (weights applied: BC with its auxiliary loss, ``bc_weight``; distillation, ``distill_weight``),
+        and distill / BC: how much the distillation term can move the fine-tune. The graph is kept, so
+        the step's own backward, and with it training, is unchanged."""
+        params = [p for p in self.student.parameters() if p.requires_grad]
+
+        def norm(t: torch.Tensor) -> torch.Tensor:
+            grads = torch.autograd.grad(t, params, retain_graph=True, allow_unused=True)
+            return torch.sqrt(sum((g.detach().float() ** 2).sum() for g in grads if g is not None))
+
+        o = self.objective
+        bc = norm(o.bc_weight * (terms["bc"] + terms.get("aux", 0.0)))
+        distill = norm(o.distill_weight * terms["distill"])
+        return {"grad_bc": bc, "grad_distill": distill, "grad_ratio": distill / bc.clamp_min(1e-30)}
+
+    def _logging_now(self) -> bool:
+        """True at the steps Lightning writes to the log (``trainer.log_every``): the gradient norms cost
+        two more backward passes, so they are measured only where they are kept."""
+        connector = getattr(getattr(self, "_trainer", None), "_logger_connector", None)
+        return bool(connector is not None and connector.should_update_logs)
 
     def optimizer_step(self, *args, **kwargs) -> None:
         super().optimizer_step(*args, **kwargs)

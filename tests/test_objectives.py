@@ -124,3 +124,33 @@ def test_a_weight_average_is_the_ema_of_the_students_steps_and_leaves_them_uncha
     got = torch.nn.utils.parameters_to_vector(averaged.trained().parameters())
     assert torch.allclose(got, expected, atol=1e-6) and not torch.allclose(got, steps[-1])
     assert plain.trained() is plain.student
+
+
+def test_each_terms_gradient_norm_is_that_of_its_own_weighted_loss():
+    """grad_bc / grad_distill: the norm of each weighted term's gradient alone, computed independently."""
+    student, teacher = _policy(0), _policy(1)
+    obs, act, w = torch.randn(16, 4), torch.randn(16, 2), torch.full((16,), 2.0)
+    module = ImitationModule(student, Objective(1.0, 0.5, "l2"), 1e-3, teacher=teacher)
+    norms = module.term_grad_norms(module.loss(obs, act, w))
+    ref = {}
+    for name, weight in (("bc", 1.0), ("distill", 0.5)):
+        student.zero_grad()
+        (weight * module.loss(obs, act, w)[name]).backward()
+        ref[name] = torch.sqrt(sum((p.grad ** 2).sum() for p in student.parameters() if p.grad is not None))
+    torch.testing.assert_close(norms["grad_bc"], ref["bc"])
+    torch.testing.assert_close(norms["grad_distill"], ref["distill"])
+    torch.testing.assert_close(norms["grad_ratio"], ref["distill"] / ref["bc"])
+    assert norms["grad_ratio"] > 0
+
+
+def test_measuring_the_gradient_norms_leaves_the_step_unchanged():
+    obs, act, w = torch.randn(16, 4), torch.randn(16, 2), torch.ones(16)
+    grads = []
+    for measure in (True, False):
+        student = _policy(0)
+        module = ImitationModule(student, Objective(1.0, 1.0, "l2"), 1e-3, teacher=_policy(1))
+        module._logging_now = lambda measure=measure: measure
+        module.log_dict = lambda *a, **k: None          # outside a Trainer
+        module.training_step((obs, act, w), 0).backward()
+        grads.append([p.grad.clone() for p in student.parameters()])
+    assert all(torch.equal(a, b) for a, b in zip(*grads))
