@@ -14,8 +14,8 @@ import torch
 from torch import nn
 
 from sqil_exp.policies.vla import CompactVLA
-from sqil_exp.quant.awq import (ScaledActivation, WeightOnlyQuantLinear, awq_quantize_, awq_scale_, quantize_groups,
-                                rtn_quantize_)
+from sqil_exp.quant.awq import (ScaledActivation, WeightOnlyQuantLinear, awq_quantize_, awq_scale_, dequantize_groups,
+                                quantize_groups, rtn_quantize_)
 from sqil_exp.quant.lora import LoraLinear, add_lora_, lora_parameters, merge_lora, merged_weights
 from sqil_exp.quant.quarot import hadamard_matrix, quarot_quantize_, random_rotation, rotate_
 
@@ -87,6 +87,23 @@ def test_weight_only_layer_stores_uint_codes_group_scales_and_zero_points(sym, g
     x = torch.randn(5, 64)
     assert torch.allclose(q(x), x @ w.T + lin.bias, atol=1e-6)
     assert not any(p.requires_grad for p in q.parameters())
+
+
+def test_a_weight_only_layer_dequantizes_once_until_its_buffers_change():
+    """The dequantized weight is kept (a decode step used to rebuild every layer's) and is what rebuilding gives."""
+    torch.manual_seed(0)
+    layer = WeightOnlyQuantLinear.from_linear(nn.Linear(64, 32), 4, 16)
+    x = torch.randn(3, 64)
+    w = layer.dequantized_weight()
+    assert layer.dequantized_weight() is w
+    torch.testing.assert_close(w, dequantize_groups(layer.codes, layer.scales, layer.zeros), rtol=0, atol=0)
+    before = layer(x)
+    other = WeightOnlyQuantLinear.from_linear(nn.Linear(64, 32), 4, 16)
+    layer.load_state_dict(other.state_dict())                  # in-place copies: the kept weight is dropped
+    assert layer.dequantized_weight() is not w
+    assert torch.equal(layer(x), other(x)) and not torch.equal(layer(x), before)
+    layer.scales.mul_(2)
+    assert torch.equal(layer.dequantized_weight(), dequantize_groups(layer.codes, layer.scales, layer.zeros))
 
 
 def test_group_size_must_divide_the_input_width():

@@ -129,7 +129,17 @@ class WeightOnlyQuantLinear(nn.Module):
                    bits, gs, layer.bias)
 
     def dequantized_weight(self) -> torch.Tensor:
-        return dequantize_groups(self.codes, self.scales, self.zeros)
+        """W, computed once and kept until a buffer changes (their in-place version counters and storage
+        say so: loading a checkpoint, a scale search): the codes are frozen, so a decode step stops
+        dequantizing every layer; the same tensor every time, so no output bit moves. Tracing (ONNX
+        export) always dequantizes."""
+        if torch.jit.is_tracing() or torch.compiler.is_compiling():
+            return dequantize_groups(self.codes, self.scales, self.zeros)
+        stamp = tuple((t._version, t.data_ptr(), t.dtype) for t in (self.codes, self.scales, self.zeros))
+        cached = self.__dict__.get("_w_cache")          # absent in modules pickled before it existed
+        if cached is None or cached[0] != stamp:
+            cached = self.__dict__["_w_cache"] = (stamp, dequantize_groups(self.codes, self.scales, self.zeros))
+        return cached[1]
 
     @property
     def weight(self) -> torch.Tensor:
