@@ -477,6 +477,11 @@ def _policy_schemas() -> dict[tuple[str, str], type]:
     return out
 
 
+def policy_settings(kind: str) -> type:
+    """The settings dataclass of ``policy.kind=<kind>`` (its ClassVars say what the policy offers)."""
+    return _policy_schemas()[("policy", kind)]
+
+
 def register() -> None:
     """Register the schemas with Hydra's ConfigStore, and the ``pid`` resolver that makes a run folder's
     name unique among the runs going at once (idempotent)."""

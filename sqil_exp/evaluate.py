@@ -4,8 +4,9 @@
 batched policy call per step (``eval.lockstep`` envs a worker); ``evaluate_policy`` farms episodes out,
 appends each result to ``episodes.jsonl`` as it arrives (a killed evaluation resumes at the next
 unfinished episode), and counts a crashed or hung episode as a failure logged with its seed.
-A batched call gives every env the action a batch-1 call would, bit for bit (:class:`RowExact`), so
-lockstep episodes are the episodes ``rollout`` plays. The worker pool outlives one evaluation: a run's
+A batched call gives every env the action a batch-1 call would, bit for bit (the policy's
+``act_batch``: :class:`RowExact` for MLP and CILRS, guarded greedy tokens for the VLA), so lockstep
+episodes are the episodes ``rollout`` plays. The worker pool outlives one evaluation: a run's
 FP, PTQ and method evaluations share it (each worker loads the policy a job names). A domain with several
 evaluation conditions (``env.conditions``, e.g. NoCrash's town x weather) plays the same env seeds
 in each, and the summary carries every metric per condition as ``<condition>.<metric>``.
@@ -26,13 +27,10 @@ from typing import Any
 import numpy as np
 
 from .domains import conditions
+from .policies.row_exact import RowExact  # noqa: F401  (re-exported: the lockstep tests and benchmarks use it)
 
 _WORKER: dict[str, Any] = {}
 _SHARED: dict[str, Any] = {}   # the parent's worker pool, kept for the next evaluation of the same env
-# Policy kinds whose batched call RowExact makes bit-equal to batch-1 calls (tests/test_lockstep.py);
-# any other kind (the VLA: softmax, RMSNorm, SiLU sum and round in another order in a batch) plays
-# one env per worker as before, whatever eval.lockstep says.
-BATCH_EXACT = ("mlp", "cilrs")
 
 
 def rollout(policy, env, seed: int, options: dict | None = None, frames: list | None = None) -> dict:
@@ -60,76 +58,6 @@ def _result(total: float, steps: int, info: dict) -> dict:
     if "success" in info:
         out["success"] = float(info["success"])
     return out
-
-
-class RowExact:
-    """Within it, ``F.linear`` and ``F.conv2d`` on a batch give every row the bits a batch-1 call gives.
-
-    A (B, K) x (K, N) GEMM sums in another order than the matrix-vector product of one row, and
-    PyTorch runs a batch-1 3x3 conv on its own im2col kernel but a batch of them on oneDNN, so a
-    plain batched call moves actions in the last bit (and with it a chaotic episode). Here a linear
-    layer is a ``baddbmm`` of B one-row products against the weight expanded (the batch-1 kernel per
-    row; layers under 400 weights, where ``bmm`` runs its own loop, go row by row), and a conv runs
-    on the backend its batch-1 call picks (im2col runs each image alone, the same bits either way).
-    The rest of an MLP / CILRS forward is elementwise or per-row, exact in a batch.
-    """
-
-    def __init__(self):
-        from torch.overrides import TorchFunctionMode
-
-        outer = self
-
-        class _Mode(TorchFunctionMode):
-            def __torch_function__(self, func, types, args=(), kwargs=None):
-                return outer._dispatch(func, args, kwargs or {})
-
-        self._mode = _Mode()
-
-    def __enter__(self):
-        self._mode.__enter__()
-        return self
-
-    def __exit__(self, *exc):
-        return self._mode.__exit__(*exc)
-
-    @staticmethod
-    def _dispatch(func, args, kwargs):
-        import torch
-        import torch.nn.functional as F
-
-        x = args[0] if args else None
-        if func is F.linear and x.dim() == 2 and x.shape[0] > 1:
-            w = args[1]
-            b = args[2] if len(args) > 2 else kwargs.get("bias")
-            n, k = w.shape
-            if n * k < 400:
-                return torch.cat([F.linear(x[i:i + 1], w, b) for i in range(len(x))])
-            wt = w.t().expand(len(x), k, n)
-            if b is None:
-                return torch.bmm(x[:, None], wt).squeeze(1)
-            return torch.baddbmm(b.expand(len(x), 1, n), x[:, None], wt).squeeze(1)
-        if func is F.conv2d and x.dim() == 4 and x.shape[0] > 1:
-            full = dict(zip(("weight", "bias", "stride", "padding", "dilation", "groups"), args[1:]), **kwargs)
-            w, bias = full["weight"], full.get("bias")
-            stride, padding, dilation, groups = (full.get(k, d) for k, d in
-                                                 (("stride", 1), ("padding", 0), ("dilation", 1), ("groups", 1)))
-            if not isinstance(padding, str):
-                pair = lambda v: list(v) if isinstance(v, (tuple, list)) else [v, v]   # noqa: E731
-                sel = lambda t: torch._C._select_conv_backend(t, w, bias, pair(stride), pair(padding),  # noqa: E731
-                                                              pair(dilation), False, [0, 0], groups, None)
-                one, many = sel(x[:1]), sel(x)
-                if one == many:
-                    return func(*args, **kwargs)
-                if str(one).endswith("Slow2d"):
-                    was = torch._C._get_mkldnn_enabled()
-                    torch._C._set_mkldnn_enabled(False)
-                    try:
-                        if str(sel(x)).endswith("Slow2d"):
-                            return func(*args, **kwargs)
-                    finally:
-                        torch._C._set_mkldnn_enabled(was)
-            return torch.cat([func(x[i:i + 1], *args[1:], **kwargs) for i in range(len(x))])
-        return func(*args, **kwargs)
 
 
 def _stack(obs: list):
@@ -165,14 +93,14 @@ def rollout_lockstep(policy, envs: list, episodes: list[tuple]) -> list[dict]:
             fail(i)
         secs[i] += time.perf_counter() - t0
     live = [i for i in range(n) if res[i] is None]
-    with torch.no_grad(), RowExact():
+    with torch.no_grad():
         while live:
             for i in live:
                 if episodes[i][2] is not None:
                     episodes[i][2].append(envs[i].render())
             t0 = time.perf_counter()
             try:
-                actions = policy.act(_stack([obs[i] for i in live]))
+                actions = policy.act_batch(_stack([obs[i] for i in live]))
             except Exception:
                 for i in live:
                     fail(i)
@@ -431,9 +359,13 @@ def read_episodes(log: Path) -> list[dict]:
 
 
 def lockstep(cfg: Any) -> int:
-    """How many envs a worker steps together: ``eval.lockstep`` for a policy kind in ``BATCH_EXACT``, else 1."""
+    """How many envs a worker steps together: ``eval.lockstep`` if the policy's settings say its
+    ``act_batch`` gives every row a batch-1 action (``lockstep = True``), else 1."""
+    from .config import policy_settings
+
     kind = getattr(cfg.policy, "kind", None)
-    return max(1, int(getattr(cfg.eval, "lockstep", 1))) if kind in BATCH_EXACT else 1
+    exact = kind is not None and getattr(policy_settings(kind), "lockstep", False)
+    return max(1, int(getattr(cfg.eval, "lockstep", 1))) if exact else 1
 
 
 def chunks(jobs: list[dict], size: int, workers: int, solo: set = frozenset()) -> list[list[dict]]:

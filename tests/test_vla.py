@@ -217,3 +217,44 @@ def test_the_expected_action_sis_moves_with_every_patch_where_the_greedy_one_is_
     assert scores.shape == (3, 4) and bool((scores > 0).all())
     same = PatchPerturbation("noise", 2, CAMERAS[0], noise_scale=1e-9, channels_last=True)   # uint8: no change
     assert torch.equal(position_scores(policy.saliency_output(obs, "mean_action"), obs, same, torch.Generator()), torch.zeros(3, 4))
+
+
+def _rows(obs: dict, i: int) -> dict:
+    return {k: v[i:i + 1] for k, v in obs.items()}
+
+
+def test_a_batched_action_is_the_batch_1_action_on_1000_states():
+    """Lockstep evaluation's call: every row's tokens and action bits equal a batch-1 ``act``; the
+    batch's logits stay far inside the tie margin that sends a row to decode alone."""
+    policy = tiny_vla()
+    worst = 0.0
+    for k in range(1000 // 20):
+        obs, actions = batch(policy, b=20, seed=k)
+        obs["instruction"] = policy.encode_instructions([INSTRUCTIONS[(i + k) % 3] for i in range(20)])
+        with torch.no_grad():
+            got = policy.act_batch(obs)
+            want = torch.cat([policy.act(_rows(obs, i)) for i in range(20)])
+            assert torch.equal(got, want)
+            logits = policy(obs, actions)
+            alone = torch.cat([policy(_rows(obs, i), actions[i:i + 1]) for i in range(20)])
+            worst = max(worst, float((logits - alone).abs().max()))
+    assert worst < CompactVLA.TIE_MARGIN / 10, worst
+
+
+def test_a_row_near_a_tie_decodes_alone(monkeypatch):
+    policy = tiny_vla()
+    obs, _ = batch(policy, b=6)
+    alone = []
+    decode = CompactVLA.act_tokens
+
+    def spy(self, o, *a, **k):
+        alone.append(len(next(iter(v for v in o.values()))))
+        return decode(self, o, *a, **k)
+
+    monkeypatch.setattr(CompactVLA, "TIE_MARGIN", float("inf"))    # every row counts as near a tie
+    monkeypatch.setattr(CompactVLA, "act_tokens", spy)
+    with torch.no_grad():
+        got = policy.act_batch(obs)
+    assert alone == [6, 1, 1, 1, 1, 1, 1]
+    with torch.no_grad():
+        assert torch.equal(got, torch.cat([policy.act(_rows(obs, i)) for i in range(6)]))

@@ -8,7 +8,8 @@ reaches a policy only through these hooks:
 - ``forward(obs[, action])`` -> the action head's parameters; ``teacher_forced`` policies (token decoders)
   take the demo action too. ``head.nll(out, action)`` is the BC loss (Eq. 1), ``head.distance(out, target, D)``
   the distillation distance (Eq. 6); ``aux_loss(out)`` an extra per-state imitation term or None.
-- ``act(obs)`` -> the action executed in the simulator (batched).
+- ``act(obs)`` -> the action executed in the simulator (batched). ``act_batch(obs)``: the same, each
+  row with the bits a batch-1 ``act`` gives it (lockstep evaluation; by default :class:`RowExact`).
 - ``fit_data_stats(demos, policy_cfg)``: what the policy learns from the demos before training
   (normalisers, tokenizers), called once by FP training.
 - ``saliency_output(obs, score)`` -> the function of observations whose change SIS measures (Eq. 4).
@@ -16,7 +17,8 @@ reaches a policy only through these hooks:
   (``sqil_exp.quant.spec``); without it a quantizer sees every linear layer.
 - ``export_kind``: the deployment exporter (``sqil_exp.deploy``) that ships it.
 The settings dataclass declares ``distances`` and ``saliency_scores``: the D and SIS scores it offers, so a
-config asking for another is refused before any work.
+config asking for another is refused before any work; and ``lockstep``: whether its ``act_batch`` is
+exact, so evaluation may step ``eval.lockstep`` envs together.
 """
 from __future__ import annotations
 
@@ -62,6 +64,15 @@ class Policy(nn.Module):
 
     def fit_data_stats(self, demos, policy_cfg) -> None:
         """Nothing to learn from the demos before training."""
+
+    def act_batch(self, obs):
+        """``act`` on a batch, every row bit-equal to a batch-1 ``act`` of it: the linear and conv layers
+        computed row by row on the batch-1 kernels (:class:`RowExact`); exact for a network whose other
+        operations are elementwise or per row (the MLP, CILRS)."""
+        from .row_exact import RowExact
+
+        with RowExact():
+            return self.act(obs)
 
     def aux_loss(self, out):
         """An extra per-state imitation term (e.g. CILRS's speed prediction), or None."""

@@ -19,6 +19,7 @@ class CilrsPolicyConfig:
 
     distances: ClassVar[tuple[str, ...]] = ("l2", "kl")
     saliency_scores: ClassVar[tuple[str, ...]] = ("action",)
+    lockstep: ClassVar[bool] = True     # act_batch (RowExact) is bit-exact: evaluation may batch envs
 
     def check(self, key: str) -> None:
         require(len(self.blocks) == 4 and min(self.blocks) >= 1, f"{key}.blocks", "four positive block counts")

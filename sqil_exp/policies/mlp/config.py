@@ -18,6 +18,7 @@ class MlpPolicyConfig:
 
     distances: ClassVar[tuple[str, ...]] = ("l2", "kl")          # the D its Gaussian head offers
     saliency_scores: ClassVar[tuple[str, ...]] = ("action",)     # what SIS may measure moving
+    lockstep: ClassVar[bool] = True     # act_batch (RowExact) is bit-exact: evaluation may batch envs
 
     def check(self, key: str) -> None:
         require(self.obs_std_min > 0, f"{key}.obs_std_min", "must be > 0")

@@ -20,6 +20,7 @@ class VlaPolicyConfig:
     # token distributions: also the authors' logits distance; SIS may measure each token's expected action
     distances: ClassVar[tuple[str, ...]] = ("l2", "kl", "logits_mse")
     saliency_scores: ClassVar[tuple[str, ...]] = ("action", "mean_action")
+    lockstep: ClassVar[bool] = True     # act_batch: batch-1 greedy tokens (a near-tie row decodes alone)
 
     def check(self, key: str) -> None:
         from .model import SIZES

@@ -294,6 +294,11 @@ class ActionTokenHead(nn.Module):
         return self.tokenizer.decode(logits.argmax(-1))
 
 
+def _row(obs: dict, i: int) -> dict:
+    """Row ``i`` of a batched observation as a batch of one (tensors, arrays and instruction lists alike)."""
+    return {k: v[i:i + 1] for k, v in obs.items()}
+
+
 def _decoder_real_tokens(args: tuple, kwargs: dict) -> torch.Tensor | None:
     """A decoder block call's real tokens (B, S) from its attention mask: the last query sees every real key."""
     mask = args[3] if len(args) > 3 else kwargs.get("mask")
@@ -578,13 +583,18 @@ class CompactVLA(Policy):
         return self.lm_head(h[:, p - 1:])
 
     @torch.no_grad()
-    def act_tokens(self, obs: dict, use_cache: bool = True) -> torch.Tensor:
-        """Greedy autoregressive decoding of the action tokens (B, action_dim)."""
+    def act_tokens(self, obs: dict, use_cache: bool = True, margins: list | None = None) -> torch.Tensor:
+        """Greedy autoregressive decoding of the action tokens (B, action_dim); ``margins``, if given,
+        collects each step's gap between the top two logits (B,)."""
         x, valid = self._prefix(obs)
         h, cache = self._decode(x, valid, KVCache() if use_cache else None)
         tokens: list[torch.Tensor] = []
         for t in range(self.action_dim):
-            tokens.append(self.lm_head(h[:, -1]).argmax(-1))
+            logits = self.lm_head(h[:, -1])
+            if margins is not None:
+                top = logits.topk(2, -1).values
+                margins.append(top[:, 0] - top[:, 1])
+            tokens.append(logits.argmax(-1))
             if t == self.action_dim - 1:
                 break
             if use_cache:
@@ -606,3 +616,21 @@ class CompactVLA(Policy):
     def act(self, obs: dict, use_cache: bool = True) -> torch.Tensor:
         """(B, action_dim) continuous actions: greedy tokens decoded to their bin centres."""
         return self.action_tokenizer.decode(self.act_tokens(obs, use_cache))
+
+    # A batch's logits differ from each row's batch-1 logits by rounding only (reductions in another
+    # order, padded instructions, vectorised tails): ~1e-6 here, tests/test_vla.py measures it. A greedy
+    # token whose top two logits are further apart than this is therefore the batch-1 token.
+    TIE_MARGIN = 1e-3
+
+    @torch.no_grad()
+    def act_batch(self, obs: dict) -> torch.Tensor:
+        """``act`` on a batch with every row's tokens those of a batch-1 ``act``: the batch decodes
+        together, and a row any of whose tokens was within ``TIE_MARGIN`` of a tie decodes again alone.
+        Equal tokens give equal actions (bin centres), so a lockstep episode is the one-at-a-time one."""
+        margins: list[torch.Tensor] = []
+        tokens = self.act_tokens(obs, margins=margins)
+        if len(tokens) > 1:
+            close = torch.stack(margins, 1).amin(1) < self.TIE_MARGIN
+            for i in close.nonzero().flatten().tolist():
+                tokens[i] = self.act_tokens(_row(obs, i))[0]
+        return torch.cat([self.action_tokenizer.decode(tokens[i:i + 1]) for i in range(len(tokens))])
