@@ -34,19 +34,24 @@ _SHARED: dict[str, Any] = {}   # the parent's worker pool, kept for the next eva
 
 
 def rollout(policy, env, seed: int, options: dict | None = None, frames: list | None = None) -> dict:
-    """One episode; ``frames``, if given, collects ``env.render()`` of every step (for a video)."""
+    """One episode; ``frames``, if given, collects ``env.render()`` of every step (for a video). A policy
+    whose ``act_batch`` returns (1, k, A) plays those k actions before it is asked again."""
     import torch
 
     from .obs import batch_of_one
 
     obs, _ = env.reset(seed=seed, options=options)
     total, steps, done, info = 0.0, 0, False, {}
+    plan = getattr(policy, "act_batch", policy.act)    # a chunk policy's: (1, k, A), k actions to play
+    queue: list = []
     with torch.no_grad():
         while not done:
             if frames is not None:
                 frames.append(env.render())
-            action = policy.act(batch_of_one(obs))[0].numpy()
-            obs, r, term, trunc, info = env.step(action)
+            if not queue:
+                planned = plan(batch_of_one(obs))[0]
+                queue = list(planned) if planned.dim() == 2 else [planned]
+            obs, r, term, trunc, info = env.step(queue.pop(0).numpy())
             total += r
             steps += 1
             done = term or trunc
@@ -93,24 +98,29 @@ def rollout_lockstep(policy, envs: list, episodes: list[tuple]) -> list[dict]:
             fail(i)
         secs[i] += time.perf_counter() - t0
     live = [i for i in range(n) if res[i] is None]
+    queue: list[list] = [[] for _ in range(n)]    # a chunk policy's actions still to play, per env
     with torch.no_grad():
         while live:
             for i in live:
                 if episodes[i][2] is not None:
                     episodes[i][2].append(envs[i].render())
             t0 = time.perf_counter()
+            ask = [i for i in live if not queue[i]]
             try:
-                actions = policy.act_batch(_stack([obs[i] for i in live]))
+                if ask:
+                    planned = policy.act_batch(_stack([obs[i] for i in ask]))   # (B, A), or (B, k, A): k to play
+                    for row, i in enumerate(ask):
+                        queue[i] = list(planned[row]) if planned.dim() == 3 else [planned[row]]
             except Exception:
                 for i in live:
                     fail(i)
                 break
             share = (time.perf_counter() - t0) / len(live)
             still = []
-            for row, i in enumerate(live):
+            for i in live:
                 t0 = time.perf_counter()
                 try:
-                    obs[i], r, term, trunc, info = envs[i].step(actions[row].numpy())
+                    obs[i], r, term, trunc, info = envs[i].step(queue[i].pop(0).numpy())
                 except Exception:
                     fail(i)
                     continue

@@ -77,7 +77,7 @@ class ImitationModule(L.LightningModule):
         out = forward(self.student, obs, action)
         head = self.student.head
         terms: dict[str, torch.Tensor] = {}
-        loss = out.new_zeros(())
+        loss = torch.zeros((), device=action.device)
         if self.objective.bc_weight > 0:
             terms["bc"] = head.nll(out, action).mean()
             loss = loss + self.objective.bc_weight * terms["bc"]
@@ -87,7 +87,7 @@ class ImitationModule(L.LightningModule):
                 loss = loss + self.objective.bc_weight * terms["aux"]
         if self.objective.distill_weight > 0:
             with torch.no_grad():
-                target = forward(self.teacher, obs, action)
+                target = self.teacher.distill_target(obs, action, out)
             terms["distill"] = (weight * head.distance(out, target, self.objective.distance)).mean()
             loss = loss + self.objective.distill_weight * terms["distill"]
         terms["loss"] = loss
@@ -293,7 +293,7 @@ def train_fp(cfg: Any, demo_file: Path, out: Path) -> dict:
     policy.fit_data_stats(d, cfg.policy)   # normaliser, tokenizers: whatever the policy reads off the demos
     module = ImitationModule(policy, Objective(bc_weight=1.0), cfg.trainer.fp.lr, cfg.trainer.fp.weight_decay,
                              schedule=schedule(cfg.trainer.fp), ema_decay=cfg.trainer.fp.ema_decay)
-    meta = fit(module, _loader(d.obs, d.actions, np.ones(len(d), np.float32), cfg.trainer.fp, cfg.seed),
+    meta = fit(module, _loader(d.obs, policy.action_targets(d), np.ones(len(d), np.float32), cfg.trainer.fp, cfg.seed),
                cfg, cfg.trainer.fp, out, "fp")
     policy = module.trained().eval()
     save_policy(policy, out / "policy.pt", demo_recipe(cfg.policy, d))
@@ -332,7 +332,7 @@ def train_quantized(cfg: Any, demo_file: Path, fp_dir: Path, ptq_dir: Path, sis_
                              cfg.trainer.finetune.lr, cfg.trainer.finetune.weight_decay,
                              teacher=teacher if m.distill_weight > 0 else None,
                              schedule=schedule(cfg.trainer.finetune), ema_decay=cfg.trainer.finetune.ema_decay)
-    meta = fit(module, _loader(d.obs, d.actions, weights, cfg.trainer.finetune, cfg.seed),
+    meta = fit(module, _loader(d.obs, student.action_targets(d), weights, cfg.trainer.finetune, cfg.seed),
                cfg, cfg.trainer.finetune, out, "finetune")
     student = module.trained().eval()
     save_policy(student, out / "policy.pt",

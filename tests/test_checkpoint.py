@@ -39,6 +39,7 @@ CASES.update({
     "awq-vla": ("vla", AWQ, False), "awq-vla-lora": ("vla", AWQ, True), "awq-both-vla-lora": ("vla", AWQ_BOTH, True),
     "quarot-rtn-vla": ("vla", QUAROT, False), "quarot-rtn-vla-lora": ("vla", QUAROT, True),
     "quarot-gptq-vla": ("vla", QUAROT_GPTQ, False), "quarot-gptq-vla-lora": ("vla", QUAROT_GPTQ, True),
+    "awq-flow": ("flow", AWQ, False), "awq-flow-lora": ("flow", AWQ, True),
 })
 
 
@@ -60,7 +61,7 @@ def _state(kind: str, q, finetuned: bool):
     demos, shape = _demos(kind, cfg)
     policy = make_policy(cfg, shape, A)
     policy.fit_data_stats(demos, cfg)
-    obs, actions = _obs(demos, np.arange(6)), torch.as_tensor(demos.actions[:6])
+    obs, actions = _obs(demos, np.arange(6)), torch.as_tensor(policy.action_targets(demos)[:6])
     _train_step(policy, obs, actions)           # BatchNorm statistics and weights off their init
     steps = []
     if q is not None:
@@ -90,7 +91,8 @@ def assert_same(loaded, policy, obs, actions) -> None:
         [(n, p.requires_grad) for n, p in policy.named_parameters()]
     assert [m.training for m in loaded.modules()] == [m.training for m in policy.modules()]
     for x, y in zip(_outputs(loaded, obs, actions), _outputs(policy, obs, actions)):
-        assert torch.equal(x, y)
+        for u, v in zip(*(t if isinstance(t, tuple) else (t,) for t in (x, y))):   # a flow's FlowOut too
+            assert torch.equal(u, v)
 
 
 @pytest.mark.parametrize("case", list(CASES))

@@ -7,6 +7,7 @@ import json
 
 import h5py
 import numpy as np
+import pytest
 
 from sqil_exp import pipeline
 from sqil_exp.config import to_typed
@@ -71,3 +72,18 @@ def test_libero_demo_noise_needs_one_std_per_action_dimension(tmp_path):
     cfg = to_typed(compose_cfg(TINY_LIBERO + ["demos.action_noise=[0.1,0.1]"]))
     with pytest.raises(ValueError, match="demos.action_noise: LIBERO actions have 7 dimensions"):
         libero_suite.task_jobs(cfg, tmp_path)
+
+
+@pytest.mark.slow
+def test_the_flow_policy_runs_the_same_chain_with_a_quantized_action_expert(tmp_path):
+    """policy=flow through every stage on LIBERO: the prefix decoder and the action expert quantized
+    (AWQ) and fine-tuned with QLoRA under SQIL, episodes playing 2 actions of each chunk."""
+    cfg = to_typed(compose_cfg(TINY_LIBERO + ["policy=flow", "policy.size=tiny", "policy.expert_width=32",
+                                              "policy.horizon=4", "policy.execute=2", "policy.integration_steps=2", "saliency.score=action",
+                                              "trainer.log_every=2", "method=sqil", f"cache_dir={tmp_path}"]))
+    m = pipeline.run(cfg, tmp_path / "run")
+    assert m["computed"] == ["expert", "demos", "fp", "saliency", "quantize", "finetune", "evaluate"]
+    student = load_policy(tmp_path / "run" / "stages" / "finetune" / "policy.pt")
+    lora = {n for n, m in student.named_modules() if isinstance(m, LoraLinear)}
+    assert any(n.startswith("expert.layers.") for n in lora) and any(n.startswith("decoder.layers.") for n in lora)
+    assert m["finetune.final_grad_ratio"] > 0 and 0.0 <= m["evaluate.success_rate"] <= 1.0

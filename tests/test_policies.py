@@ -46,7 +46,9 @@ def _demos(kind: str, policy_cfg) -> tuple[Demos, object]:
 
 def _tiny(kind: str):
     extra = {"vla": ["policy.size=tiny"], "cilrs": ["policy.width=4", "policy.hidden=16"],
-             "mlp": ["policy.hidden=[16]"]}.get(kind, [])
+             "mlp": ["policy.hidden=[16]"],
+             "flow": ["policy.size=tiny", "policy.horizon=4", "policy.expert_width=32", "policy.integration_steps=3"]
+             }.get(kind, [])
     return to_typed(compose_cfg([f"policy={kind}", *extra])).policy
 
 
@@ -56,7 +58,7 @@ def _obs(demos: Demos, idx: np.ndarray):
 
 
 def test_every_policy_package_is_registered():
-    assert known_kinds() == ["cilrs", "mlp", "vla"]
+    assert known_kinds() == ["cilrs", "flow", "mlp", "vla"]
     for kind in known_kinds():
         assert policy_class(kind) is POLICIES[kind] and POLICIES[kind].kind == kind
 
@@ -69,7 +71,8 @@ def test_a_policy_meets_the_contract(kind):
     policy = make_policy(cfg, shape, A)
     assert isinstance(policy, Policy) and type(policy) is policy_class(kind)
     policy.fit_data_stats(demos, cfg)                       # normalisers, tokenizers: before training
-    obs, action = _obs(demos, np.arange(4)), torch.as_tensor(demos.actions[:4])
+    obs, action = _obs(demos, np.arange(4)), torch.as_tensor(policy.action_targets(demos)[:4])
+    assert len(policy.action_targets(demos)) == len(demos)                # one BC target per demo step
 
     out = policy(obs, action) if policy.teacher_forced else policy(obs)
     nll = policy.head.nll(out, action)
@@ -77,15 +80,17 @@ def test_a_policy_meets_the_contract(kind):
     nll.mean().backward()                                        # and it trains
     assert any(p.grad is not None for p in policy.parameters())
     with torch.no_grad():
+        target = policy.distill_target(obs, action, out)          # the teacher's side of D (itself here)
         for d in type(cfg).distances:                             # every D the config may name
-            assert policy.head.distance(out, out.detach(), d).shape == (4,), d
+            assert policy.head.distance(out, target, d).shape == (4,), d
+            assert torch.allclose(policy.head.distance(out, target, d), torch.zeros(4), atol=1e-6), d
         aux = policy.aux_loss(out)
         assert aux is None or aux.shape == (4,)
         act = policy.eval().act(obs)
         assert act.shape == (4, A)
         for score in type(cfg).saliency_scores:                   # what SIS may measure moving
             assert policy.saliency_output(obs, score)(obs).shape[0] == 4, score
-    assert policy.export_kind in EXPORTERS
+    assert policy.export_kind in EXPORTERS or policy.export_kind == "none"   # "none": no exporter yet
     if hasattr(policy, "quant_spec"):
         from sqil_exp.quant.spec import QuantSpec
         assert isinstance(policy.quant_spec(), QuantSpec)

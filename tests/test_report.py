@@ -139,7 +139,7 @@ def test_the_sign_test_is_exact_and_two_sided():
     assert sign_test(8, 5) == pytest.approx(0.581, abs=1e-3)        # 2 * P(X <= 5), X ~ Bin(13, 1/2)
 
 
-@pytest.mark.parametrize("table", ["libero_awq", "libero_quarot", "libero_awq_w3"])
+@pytest.mark.parametrize("table", ["libero_awq", "libero_quarot", "libero_awq_w3", "libero_pi0"])
 def test_the_libero_headline_command_is_its_tables_run(table, monkeypatch):
     """``python -m sqil_exp +experiment=libero_awq`` is the table ``sweeps/libero_awq.yaml``: the same
     ``sweep.run`` as ``python -m sqil_exp.sweep libero_awq``, its methods swept from the spec alone."""
@@ -186,7 +186,7 @@ def test_an_experiment_that_is_no_table_and_a_hand_made_multirun_go_to_hydra():
     assert _table(["experiment=libero_awq", "method=sqil"]).name == "libero_awq"
 
 
-@pytest.mark.parametrize("experiment", ["libero_awq", "libero_quarot", "libero_awq_w3"])
+@pytest.mark.parametrize("experiment", ["libero_awq", "libero_quarot", "libero_awq_w3", "libero_pi0"])
 def test_a_table_experiment_holds_the_config_only(experiment):
     """The swept keys, the sweep folder and the report live in the table spec, not in the experiment."""
     from omegaconf import OmegaConf
@@ -196,4 +196,4 @@ def test_a_table_experiment_holds_the_config_only(experiment):
     for prefix in ("", "+"):
         cfg = compose_cfg_with_hydra([f"{prefix}experiment={experiment}"])
         assert cfg.hydra.mode is None and not OmegaConf.select(cfg, "hydra.sweeper.params")
-        assert not cfg.hydra.callbacks and cfg.policy.kind == "vla"
+        assert not cfg.hydra.callbacks and cfg.policy.kind == ("flow" if experiment == "libero_pi0" else "vla")

@@ -11,7 +11,11 @@ reaches a policy only through these hooks:
 - ``act(obs)`` -> the action executed in the simulator (batched). ``act_batch(obs)``: the same, each
   row with the bits a batch-1 ``act`` gives it (lockstep evaluation; by default :class:`RowExact`).
 - ``fit_data_stats(demos, policy_cfg)``: what the policy learns from the demos before training
-  (normalisers, tokenizers), called once by FP training.
+  (normalisers, tokenizers), called once by FP training; ``action_targets(demos)``: what BC regresses
+  per demo step (the action; a chunk policy: the next H actions).
+- ``distill_target(obs, action, student_out)``: the (teacher) policy's output the distillation term
+  compares the student's ``out`` with (its forward on the same inputs; a flow policy: its velocity
+  at the student's own noisy point).
 - ``saliency_output(obs, score)`` -> the function of observations whose change SIS measures (Eq. 4).
 - ``quant_spec(parts)`` (optional): the layers, scale groups and rotation points a quantizer may touch
   (``sqil_exp.quant.spec``); without it a quantizer sees every linear layer.
@@ -73,6 +77,14 @@ class Policy(nn.Module):
 
         with RowExact():
             return self.act(obs)
+
+    def action_targets(self, demos):
+        """The BC target of each demo step: its action."""
+        return demos.actions
+
+    def distill_target(self, obs, action, student_out):
+        """The teacher's output for the distillation term: its forward on the student's inputs."""
+        return self(obs, action) if self.teacher_forced else self(obs)
 
     def aux_loss(self, out):
         """An extra per-state imitation term (e.g. CILRS's speed prediction), or None."""

@@ -27,7 +27,7 @@ def ptq(cfg: Any, demo_file: Path, fp_dir: Path, out: Path) -> dict:
     q = cfg.quantizer
     rng = np.random.default_rng(cfg.seed)
     idx = np.sort(rng.choice(len(d), min(q.calib_samples, len(d)), replace=False))
-    calib = Calibration(to_tensor(take(d.obs, idx)), torch.as_tensor(d.actions[idx]))
+    calib = Calibration(to_tensor(take(d.obs, idx)), torch.as_tensor(policy.action_targets(d)[idx]))
     h = handler(q.name)
     report: dict = {}
     policy = h.ptq(policy, q, calib, report)

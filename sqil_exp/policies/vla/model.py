@@ -459,7 +459,7 @@ class CompactVLA(Policy):
         (the ViT's GELU through ``ScaledActivation``; up -> down only while down's input is not rotated
         online); QuaRot's rotation points of the decoder's residual stream (None for ``parts=vision``:
         the ViT's LayerNorm subtracts the mean, it is not rotation-invariant)."""
-        from ...quant.spec import Block, HeadRotation, OnlineRotation, QuantSpec, Rotation, ScaleGroup
+        from ...quant.spec import Block, HeadRotation, OnlineRotation, QuantSpec, ScaleGroup
 
         linears = self.quant_targets(parts)
         blocks, groups, no_clip = [], [], set()
@@ -490,14 +490,19 @@ class CompactVLA(Policy):
             writers += [f"{b}.self_attn.o_proj", f"{b}.mlp.down_proj"]
             heads.append(HeadRotation(qkv[2], f"{b}.self_attn.o_proj", at.heads, at.head_dim))
             online.append(OnlineRotation(f"{b}.mlp", f"{b}.mlp.down_proj"))
-        rotation = None
-        if parts != "vision":
-            prefix = [f"{p}.fc2" for p, m in (("projector", self.projector), ("proprio_projector", self.proprio_projector))
-                      if m is not None]                       # the prefix tokens' writers
-            rotation = Rotation(self.lm_head.in_features, tuple(norms) + (("decoder.norm", ("lm_head",)),),
-                                ("embed_tokens", "action_embed"), tuple(prefix + writers),
-                                tuple(readers) + ("lm_head",), tuple(heads), tuple(online))
+        rotation = self._rotation(norms, readers, writers, heads, online) if parts != "vision" else None
         return QuantSpec(linears, blocks, groups, frozenset(no_clip), rotation)
+
+    def _rotation(self, norms: list, readers: list, writers: list, heads: list, online: list):
+        """QuaRot's rotation of the decoder's residual stream: its norms and readers, the prefix tokens'
+        writers (projectors, embeddings), each layer's writers, per-head value/output and online rotations."""
+        from ...quant.spec import Rotation
+
+        prefix = [f"{p}.fc2" for p, m in (("projector", self.projector), ("proprio_projector", self.proprio_projector))
+                  if m is not None]                       # the prefix tokens' writers
+        return Rotation(self.lm_head.in_features, tuple(norms) + (("decoder.norm", ("lm_head",)),),
+                        ("embed_tokens", "action_embed"), tuple(prefix + writers),
+                        tuple(readers) + ("lm_head",), tuple(heads), tuple(online))
 
     def param_counts(self) -> dict[str, int]:
         n = lambda m: sum(p.numel() for p in m.parameters())   # noqa: E731
@@ -522,7 +527,7 @@ class CompactVLA(Policy):
             if x.shape[-2:] != (s, s):
                 x = F.interpolate(x, size=(s, s), mode="bilinear", align_corners=False, antialias=True)
             imgs.append(x * 2 - 1)
-        return torch.stack(imgs).to(self.lm_head.weight.device)
+        return torch.stack(imgs).to(self.embed_tokens.weight.device)
 
     def _instruction_ids(self, obs: dict) -> torch.Tensor:
         """Token ids from ids, strings, or the pipeline's per-step UTF-8 bytes (uint8, ``INSTRUCTION_BYTES``)."""
@@ -533,7 +538,7 @@ class CompactVLA(Policy):
             ins = self.encode_instructions([str(t) for t in ins])
         elif getattr(ins, "dtype", None) in (torch.uint8, np.uint8) and ins.shape[-1] == INSTRUCTION_BYTES:
             ins = self.encode_instructions([decode_instruction(r) for r in np.asarray(ins)])
-        return torch.as_tensor(ins).long().to(self.lm_head.weight.device)
+        return torch.as_tensor(ins).long().to(self.embed_tokens.weight.device)
 
     def _prefix(self, obs: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """[vision; instruction; START] embeddings (B, P, dim) and which positions are real tokens (B, P)."""
