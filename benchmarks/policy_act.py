@@ -1,0 +1,87 @@
+"""What a LIBERO policy's action costs, side by side in one process on one thread.
+
+    python benchmarks/policy_act.py [--batches 1,2,4,8,16] [--rounds 3] [--calls 5]
+
+Rows: the default compact token VLA (FP, and AWQ-layout INT4 weight-only of its decoder: the layers a
+PTQ / QAT / SQIL row evaluates), each at batch sizes B of ``act_batch`` (the lockstep call: B envs a
+worker steps together; every row's tokens are the batch-1 ones), in ms per env; and the default
+pi0-style flow policy's ``plan`` (prefix + ``integration_steps`` action-expert passes for one chunk) at
+batch 1. Random weights (a step's cost does not depend on them) and random 128x128 camera images;
+the variants alternate in rounds so drift of the machine hits them alike; medians are printed.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import os
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from sqil_exp.policies.flow.model import FlowVLA
+from sqil_exp.policies.vla.model import SIZES, make_compact_vla
+from sqil_exp.quant.awq import rtn_quantize_
+
+CAMERAS = ["agentview_rgb", "eye_in_hand_rgb"]
+PROPRIO = {"ee_pos": 3, "ee_ori": 3, "gripper_states": 2}
+INSTRUCTION = "pick up the alphabet soup and place it in the basket"
+
+
+def observations(b: int, seed: int) -> dict:
+    rng = np.random.default_rng(seed)
+    obs = {c: torch.as_tensor(rng.integers(0, 256, (b, 128, 128, 3), dtype=np.uint8)) for c in CAMERAS}
+    obs.update({k: torch.as_tensor(rng.normal(size=(b, n)).astype(np.float32)) for k, n in PROPRIO.items()})
+    obs["instruction"] = [INSTRUCTION] * b
+    return obs
+
+
+def ms_per_env(fn, obs: dict, calls: int) -> float:
+    b = len(obs["instruction"])
+    with torch.no_grad():
+        fn(obs)
+        t0 = time.perf_counter()
+        for _ in range(calls):
+            fn(obs)
+    return 1000 * (time.perf_counter() - t0) / calls / b
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--batches", default="1,2,4,8,16")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--calls", type=int, default=5)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    batches = [int(b) for b in args.batches.split(",")]
+
+    fp = make_compact_vla("default", CAMERAS, action_dim=7, proprio=PROPRIO).eval()
+    fp.set_tokenizers(np.random.default_rng(0).uniform(-1, 1, (256, 7)).astype(np.float32), [INSTRUCTION],
+                      {k: v.numpy() for k, v in observations(64, 1).items() if k in PROPRIO})
+    w4 = rtn_quantize_(copy.deepcopy(fp), 4, 128, "decoder")
+    flow = FlowVLA(CAMERAS, action_dim=7, proprio=PROPRIO, **SIZES["default"]).eval()
+    flow.instruction_tokenizer.fit([INSTRUCTION])
+
+    cases = {f"token VLA {name}, act_batch B={b}": (p.act_batch, b) for name, p in (("FP", fp), ("INT4", w4))
+             for b in batches}
+    cases[f"flow policy FP, plan of {flow.horizon} actions ({flow.integration_steps} Euler steps), B=1"] = (flow.plan, 1)
+    times: dict[str, list[float]] = {k: [] for k in cases}
+    obs = {b: observations(b, 2) for b in set(batches) | {1}}
+    for _ in range(args.rounds):
+        for name, (fn, b) in cases.items():
+            times[name].append(ms_per_env(fn, obs[b], args.calls))
+
+    model = next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")), "?")
+    print(f"CPU: {model}; 1 torch thread; load average {os.getloadavg()[0]:.2f}; median of {args.rounds} rounds "
+          f"x {args.calls} calls")
+    print(f"  {'policy call':70s} {'ms per env':>10s}")
+    for name, ts in times.items():
+        print(f"  {name:70s} {statistics.median(ts):10.1f}")
+    counts = {k: round(v / 1e6, 2) for k, v in flow.param_counts().items()}
+    print(f"flow policy parameters (M): {counts}")
+
+
+if __name__ == "__main__":
+    main()
