@@ -245,9 +245,10 @@ def policy_fit(runs: pd.DataFrame, order: list | None) -> str:
     rank = {m: i for i, m in enumerate(order or [])}
     t = t.sort_values(keys[:-1], key=lambda c: c.map(rank) if c.name == "method" else c, kind="stable")
     t = t.astype(object).where(t.notna(), None)          # "-" where a stage has no such figure
+    ratio = ("; grad distill / BC: the L2 norms of the two terms' gradients on the trainable weights, their loss "
+             "weights applied" if "grad distill / BC" in t.columns else "")
     return ("Each method's policy on the demo states (mean over seeds; each training stage's losses over its last "
-            "tenth; grad distill / BC: the L2 norms of the two terms' gradients on the trainable weights, their "
-            "loss weights applied):\n\n" + t.to_markdown(index=False, floatfmt=".4g", missingval="-"))
+            f"tenth{ratio}):\n\n" + t.to_markdown(index=False, floatfmt=".4g", missingval="-"))
 
 
 def _stage_seconds(folder: Path) -> float:

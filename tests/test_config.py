@@ -37,10 +37,10 @@ def test_every_experiment_composes(experiment):
     to_typed(compose_cfg([f"+experiment={experiment}"]))
 
 
-@pytest.mark.parametrize("experiment,episodes", [("dmc_w4a4", 50), ("highway_w4a4", 10), ("libero_awq", 50)])
+@pytest.mark.parametrize("experiment,episodes", [("dmc_w4a4", 50), ("highway_w4a4", 50), ("libero_awq", 50)])
 def test_eval_paper_is_each_domains_paper_protocol(experiment, episodes):
     """eval=paper: 3 rounds; on LIBERO one episode from each of a task's 50 fixed initial states; DMC keeps
-    its table's 50 episodes a round (more than the paper's 10: a DMC episode is cheap)."""
+    its table's 50 episodes a round, driving its 50 per condition (more than the paper's 10: the tables buy power)."""
     cfg = to_typed(compose_cfg([f"+experiment={experiment}", "eval=paper"]))
     assert (cfg.eval.episodes, cfg.eval.seeds) == (episodes, 3)
 

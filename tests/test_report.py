@@ -197,3 +197,16 @@ def test_a_table_experiment_holds_the_config_only(experiment):
         cfg = compose_cfg_with_hydra([f"{prefix}experiment={experiment}"])
         assert cfg.hydra.mode is None and not OmegaConf.select(cfg, "hydra.sweeper.params")
         assert not cfg.hydra.callbacks and cfg.policy.kind == ("flow" if experiment == "libero_pi0" else "vla")
+
+
+def test_the_fit_section_shows_the_gradient_ratio_where_a_fine_tune_logged_it():
+    import pandas as pd
+
+    from sqil_exp.report import policy_fit
+
+    runs = pd.DataFrame([{"task": "t", "method": "sqil", "finetune.action_mse": 0.1, "finetune.final_bc": 2.0,
+                          "finetune.final_distill": 0.01, "finetune.final_grad_ratio": 0.004},
+                         {"task": "t", "method": "qat", "finetune.action_mse": 0.2, "finetune.final_bc": 2.1}])
+    text = policy_fit(runs, ["qat", "sqil"])
+    assert "grad distill / BC" in text and "0.004" in text and "their loss weights applied" in text
+    assert "grad distill" not in policy_fit(runs.drop(columns="finetune.final_grad_ratio"), None)

@@ -16,5 +16,5 @@ demos:
 quantizer:
   calib_samples: 512
 eval:
-  episodes: 10       # per condition and evaluation seed
+  episodes: 50       # per condition and training seed: 100 per condition and method over sweeps/cilrs_main.yaml's 2 seeds
   episode_timeout: 300.0
