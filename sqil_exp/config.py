@@ -397,6 +397,9 @@ class EvalConfig:
     # shards' records and plays only what is missing (sqil_exp.evaluate.merge_shards)
     shards: int = field(default=1, metadata=KEYED_IF_SET)
     shard: int = field(default=0, metadata=KEYED_IF_SET)
+    # the first episode index (LIBERO: initial state; elsewhere: env seed offset): 0 for the reports,
+    # eval=libero_validation's 40 for choosing settings on episodes no report shows
+    first_episode: int = field(default=0, metadata=KEYED_IF_SET)
 
     def check(self, key: str) -> None:
         _require(self.episodes >= 1, f"{key}.episodes", f"got {self.episodes}; must be >= 1")
@@ -408,6 +411,7 @@ class EvalConfig:
         _require(self.paraphrase in (None, "pick up", "grab", "remove", "lift"), f"{key}.paraphrase",
                  f"got {self.paraphrase!r}; null, 'pick up', grab, remove or lift")
         _require(self.videos >= 0, f"{key}.videos", "must be >= 0")
+        _require(self.first_episode >= 0, f"{key}.first_episode", f"got {self.first_episode}; must be >= 0")
         _require(self.lockstep >= 1, f"{key}.lockstep", f"got {self.lockstep}; envs a worker steps together, >= 1")
         _require(self.target_halfwidth is None or self.target_halfwidth > 0, f"{key}.target_halfwidth",
                  f"got {self.target_halfwidth}; a CI half-width in the metric's units, > 0 (null: a fixed count)")

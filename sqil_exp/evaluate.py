@@ -231,16 +231,16 @@ def _run_episode(job: dict) -> dict:
 
 def episode_jobs(eval_cfg: Any, conds: list | None = None, video_dir: Path | None = None) -> list[dict]:
     """The (condition, seed index, episode index, env seed) list: the same for every policy, so rows
-    are paired, and the same env seeds in every condition. The first ``eval.videos`` episodes of each
+    are paired, and the same env seeds in every condition; episode indices start at ``eval.first_episode``. The first ``eval.videos`` episodes of each
     condition also save a video into ``video_dir``."""
-    jobs = []
+    jobs, first = [], int(getattr(eval_cfg, "first_episode", 0))
     for c in conds or [None]:
         for s in range(eval_cfg.seeds):
-            for e in range(eval_cfg.episodes):
+            for e in range(first, first + eval_cfg.episodes):
                 job = {"eval_seed": s, "episode": e, "env_seed": eval_cfg.seed + 1000 * s + e}
                 if c is not None:
                     job = {"condition": c, **job}
-                if video_dir is not None and s == 0 and e < eval_cfg.videos:
+                if video_dir is not None and s == 0 and e - first < eval_cfg.videos:
                     job["video"] = str(video_dir / f"{'' if c is None else f'{c}_'}episode_{e}.mp4")
                 jobs.append(job)
     return jobs

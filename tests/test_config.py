@@ -109,3 +109,18 @@ def test_hyperparameters_live_only_in_conf():
         text = f.read_text()
         for pattern in ("beta=2", "p=0.2", "every_k=4", "grid=8"):
             assert pattern not in text, f"{f} hard-codes {pattern}"
+
+
+def test_the_libero_validation_split_starts_at_initial_state_40_and_is_its_own_stage():
+    from sqil_exp import evaluate, pipeline
+
+    report = to_typed(compose_cfg(["+experiment=libero_awq", "method=fp"]))
+    val = to_typed(compose_cfg(["+experiment=libero_awq", "method=fp", "eval=libero_validation"]))
+    jobs = evaluate.episode_jobs(val.eval, ["0"])
+    assert [j["episode"] for j in jobs] == list(range(40, 50))
+    assert {j["episode"] for j in evaluate.episode_jobs(report.eval, ["0"])}.isdisjoint(range(40, 50))
+    a, b = pipeline.plan(report), pipeline.plan(val)
+    assert a["fp"] == b["fp"] and a["evaluate"] != b["evaluate"]     # the same policy, other episodes
+    with pytest.raises(ConfigError, match="eval.first_episode: got 45: with eval.episodes=10 episodes would start "
+                                          "from initial states up to 54"):
+        to_typed(compose_cfg(["+experiment=libero_awq", "eval=libero_validation", "eval.first_episode=45"]))

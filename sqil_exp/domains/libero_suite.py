@@ -243,6 +243,10 @@ class Libero(Domain):
 
         _require(cfg.eval.episodes <= cfg.env.init_states, "eval.episodes",   # episode i starts from state i
                  f"got {cfg.eval.episodes}; a LIBERO task has {cfg.env.init_states} fixed initial states")
+        last = cfg.eval.first_episode + cfg.eval.episodes
+        _require(last <= cfg.env.init_states, "eval.first_episode",
+                 f"got {cfg.eval.first_episode}: with eval.episodes={cfg.eval.episodes} episodes would start from "
+                 f"initial states up to {last - 1}, but a LIBERO task has {cfg.env.init_states} (0..{cfg.env.init_states - 1})")
 
 
 @register_expert("scripted")
