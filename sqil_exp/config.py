@@ -338,6 +338,9 @@ class StageTrainConfig:
     lr_schedule: str = field(default="constant", metadata=KEYED_IF_SET)   # constant | cosine (to 0 at `steps`)
     warmup_steps: int = field(default=0, metadata=KEYED_IF_SET)           # linear warm-up from lr / warmup_steps
     ema_decay: float = field(default=0.0, metadata=KEYED_IF_SET)          # > 0: the stage's policy is this EMA of the weights
+    # the quantizers' learned step sizes (LSQ) in their own Adam group at this rate (null: the stage's lr);
+    # Adam's per-parameter scaling cancels LSQ's gradient scale g, so a separate rate is how to slow them
+    step_lr: Optional[float] = field(default=None, metadata=KEYED_IF_SET)
 
     def check(self, key: str) -> None:
         _require(self.steps >= 1, f"{key}.steps", "must be >= 1")
@@ -347,6 +350,8 @@ class StageTrainConfig:
         _require(0 <= self.ema_decay < 1, f"{key}.ema_decay", f"got {self.ema_decay}; in [0, 1) (0: no weight average)")
         _require(self.augment_shift >= 0, f"{key}.augment_shift", "must be >= 0 (pixels; 0 turns it off)")
         _require(self.lr > 0, f"{key}.lr", "must be > 0")
+        _require(self.step_lr is None or self.step_lr > 0, f"{key}.step_lr",
+                 f"got {self.step_lr}; the quantizer steps' learning rate, > 0 (null: the stage's lr)")
         _require(self.batch_size >= 1, f"{key}.batch_size", "must be >= 1")
 
 

@@ -62,12 +62,15 @@ class ImitationModule(L.LightningModule):
 
     def __init__(self, student: nn.Module, objective: Objective, lr: float, weight_decay: float = 0.0,
                  teacher: nn.Module | None = None, schedule: tuple[str, int, int] = ("constant", 0, 0),
-                 ema_decay: float = 0.0):
+                 ema_decay: float = 0.0, step_lr: float | None = None):
         super().__init__()
         if objective.distill_weight > 0 and teacher is None:
             raise ValueError("a distillation objective needs the FP teacher")
         self.student, self.objective, self.lr, self.weight_decay = student, objective, lr, weight_decay
-        self.schedule, self.ema_decay = schedule, float(ema_decay)
+        self.schedule, self.ema_decay, self.step_lr = schedule, float(ema_decay), step_lr
+        self._floors: list | None = None
+        # updates the floor changed; not persistent, so checkpoints of runs before it still resume
+        self.register_buffer("floored", torch.zeros((), dtype=torch.long), persistent=False)
         self.teacher = teacher.eval().requires_grad_(False) if teacher is not None else None
         self.ema = copy.deepcopy(student).eval().requires_grad_(False) if self.ema_decay > 0 else None
         if self.ema is not None:
@@ -125,8 +128,22 @@ class ImitationModule(L.LightningModule):
 
     def optimizer_step(self, *args, **kwargs) -> None:
         super().optimizer_step(*args, **kwargs)
+        self._floor_params()
         if self.ema is not None:      # here, not in on_train_batch_end: a checkpoint of this step must hold it
             self._update_ema()
+
+    @torch.no_grad()
+    def _floor_params(self) -> None:
+        """Keep each floored parameter (an LSQ step) at or above its floor; count the steps that needed it
+        (``floored``, in the fine-tune's summary: 0 means the guard changed nothing)."""
+        if self._floors is None:
+            special = self._special_params()
+            self._floors = [(p, special[id(p)][1]) for p in self.student.parameters()
+                            if p.requires_grad and special.get(id(p), (None, None))[1] is not None]
+        for p, floor in self._floors:
+            if bool((p < floor).any()):
+                p.clamp_(min=floor)
+                self.floored += 1
 
     @torch.no_grad()
     def _update_ema(self) -> None:
@@ -143,8 +160,23 @@ class ImitationModule(L.LightningModule):
         """The policy this training produced: the weight average if one is kept, else the student."""
         return self.student if self.ema is None else self.ema
 
+    def _special_params(self) -> dict[int, tuple[str, float | None]]:
+        """Parameters whose module names a ``param_group`` (e.g. LSQ's steps): id -> (group, floor)."""
+        out = {}
+        for m in self.student.modules():
+            group = getattr(type(m), "param_group", None)
+            if group:
+                for p in m.parameters(recurse=False):
+                    out[id(p)] = (group, getattr(type(m), "param_floor", None))
+        return out
+
     def configure_optimizers(self):
         params = [p for p in self.student.parameters() if p.requires_grad]
+        if self.step_lr is not None:   # the quantizer steps in their own group at their own rate
+            special = self._special_params()
+            groups = [{"params": [p for p in params if id(p) not in special]},
+                      {"params": [p for p in params if id(p) in special], "lr": self.step_lr}]
+            params = [g for g in groups if g["params"]]
         opt = torch.optim.Adam(params, lr=self.lr, weight_decay=self.weight_decay)
         if self.schedule[:2] == ("constant", 0):
             return opt
@@ -331,13 +363,15 @@ def train_quantized(cfg: Any, demo_file: Path, fp_dir: Path, ptq_dir: Path, sis_
     module = ImitationModule(student, Objective(m.bc_weight, m.distill_weight, m.distance),
                              cfg.trainer.finetune.lr, cfg.trainer.finetune.weight_decay,
                              teacher=teacher if m.distill_weight > 0 else None,
-                             schedule=schedule(cfg.trainer.finetune), ema_decay=cfg.trainer.finetune.ema_decay)
+                             schedule=schedule(cfg.trainer.finetune), ema_decay=cfg.trainer.finetune.ema_decay,
+                             step_lr=cfg.trainer.finetune.step_lr)
     meta = fit(module, _loader(d.obs, student.action_targets(d), weights, cfg.trainer.finetune, cfg.seed),
                cfg, cfg.trainer.finetune, out, "finetune")
     student = module.trained().eval()
     save_policy(student, out / "policy.pt",
                 demo_recipe(cfg.policy, d, [quantize_step(cfg.quantizer), finetune_step(cfg.quantizer)]))
-    extra = {"weight_mean": float(weights.mean()), "weight_max": float(weights.max())}
+    extra = {"weight_mean": float(weights.mean()), "weight_max": float(weights.max()),
+             "floored_updates": int(module.floored)}    # quantizer steps lifted back to their floor (0: none)
     if sis is not None and m.weighting == "sis":
         extra["sis_threshold"] = top_p_mask(sis, m.p)[1]
     return {**meta, **extra, **action_errors(student, d, teacher.eval())}

@@ -1,6 +1,7 @@
 """The objectives: Eq. 1's likelihood, the distances D, and the weighted loss of Eqs. 6-7."""
 from __future__ import annotations
 
+import pytest
 import torch
 from torch.distributions import Normal, kl_divergence
 
@@ -154,3 +155,37 @@ def test_measuring_the_gradient_norms_leaves_the_step_unchanged():
         module.training_step((obs, act, w), 0).backward()
         grads.append([p.grad.clone() for p in student.parameters()])
     assert all(torch.equal(a, b) for a, b in zip(*grads))
+
+
+def _w4a4_student(seed: int = 0):
+    from sqil_exp.config import RtnLsqConfig
+    from sqil_exp.quant import quantize_
+
+    student = _policy(seed)
+    return quantize_(student, RtnLsqConfig(), torch.randn(64, 4))
+
+
+def test_the_quantizer_steps_train_in_their_own_group_at_step_lr():
+    student = _w4a4_student()
+    module = ImitationModule(student, Objective(1.0, 0.0, "l2"), 1e-3, step_lr=1e-5)
+    (opt,) = [module.configure_optimizers()]
+    steps = {id(m.step) for m in student.modules() if type(m).__name__ == "LsqQuantizer"}
+    rest, quant = opt.param_groups
+    assert {id(p) for p in quant["params"]} == steps and quant["lr"] == 1e-5 and rest["lr"] == 1e-3
+    assert not steps & {id(p) for p in rest["params"]}
+    plain = ImitationModule(_w4a4_student(), Objective(1.0, 0.0, "l2"), 1e-3).configure_optimizers()
+    assert len(plain.param_groups) == 1                     # step_lr unset: one group, as before
+
+
+def test_a_step_pushed_below_its_floor_is_lifted_back_and_counted():
+    from sqil_exp.quant.lsq import STEP_FLOOR
+
+    student = _w4a4_student()
+    module = ImitationModule(student, Objective(1.0, 0.0, "l2"), 1e-3)
+    with torch.no_grad():
+        module._floor_params()
+        assert int(module.floored) == 0                     # nothing to do: the guard changes nothing
+        q = next(m for m in student.modules() if type(m).__name__ == "LsqQuantizer")
+        q.step.fill_(-0.5)
+        module._floor_params()
+    assert float(q.step.min()) == pytest.approx(STEP_FLOOR) and int(module.floored) == 1

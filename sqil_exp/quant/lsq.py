@@ -13,6 +13,8 @@ from torch import nn
 
 from .rtn import qrange
 
+STEP_FLOOR = 1e-8     # a step at or below 0 would divide by zero or flip the code grid
+
 
 def grad_scale(x: torch.Tensor, g: float) -> torch.Tensor:
     """Value of ``x``, gradient of ``g * x``."""
@@ -25,6 +27,11 @@ def round_ste(x: torch.Tensor) -> torch.Tensor:
 
 
 class LsqQuantizer(nn.Module):
+    # for the optimizer (sqil_exp.training): this module's own parameter (the step) goes into the
+    # "quant_step" param group (``trainer.<stage>.step_lr``) and is kept >= STEP_FLOOR after each update
+    param_group = "quant_step"
+    param_floor = STEP_FLOOR
+
     def __init__(self, bits: int, signed: bool, step: torch.Tensor, per_sample: bool, learn: bool = True):
         super().__init__()
         self.bits, self.signed, self.per_sample = bits, signed, per_sample
