@@ -142,14 +142,10 @@ class FlowVLA(CompactVLA):
 
     @classmethod
     def from_config(cls, policy_cfg, obs_shape, act_dim: int) -> "FlowVLA":
-        missing = [k for k in policy_cfg.proprio if k not in (obs_shape or {})]
-        if missing:
-            raise ValueError(f"policy.proprio: {missing} not in the demos' observations (they have: "
-                             f"{', '.join(sorted(obs_shape or {}))})")
         return cls(list(policy_cfg.cameras), action_dim=act_dim, horizon=policy_cfg.horizon,
                    execute=policy_cfg.execute, expert_width=policy_cfg.expert_width,
                    integration_steps=policy_cfg.integration_steps, time_sampling=policy_cfg.time_sampling,
-                   noise_seed=policy_cfg.noise_seed, proprio={k: int(np.prod(obs_shape[k])) for k in policy_cfg.proprio},
+                   noise_seed=policy_cfg.noise_seed, proprio=cls.proprio_sizes(policy_cfg, obs_shape),
                    **{**SIZES[policy_cfg.size], "max_instr_len": policy_cfg.max_instr_len})
 
     # ------------------------------------------------------------------ data

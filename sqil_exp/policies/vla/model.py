@@ -380,15 +380,20 @@ class CompactVLA(Policy):
         tok.max_vocab, tok.itos = int(state["max_vocab"]), list(state["instruction_vocab"])
         tok.stoi = {w: i for i, w in enumerate(tok.itos)}
 
-    @classmethod
-    def from_config(cls, policy_cfg, obs_shape, act_dim: int) -> "CompactVLA":
+    @staticmethod
+    def proprio_sizes(policy_cfg, obs_shape) -> dict[str, int]:
+        """``policy.proprio``'s keys and sizes in the demos' observations (an error naming what is missing)."""
         missing = [k for k in policy_cfg.proprio if k not in (obs_shape or {})]
         if missing:
             raise ValueError(f"policy.proprio: {missing} not in the demos' observations (they have: "
                              f"{', '.join(sorted(obs_shape or {}))})")
+        return {k: int(np.prod(obs_shape[k])) for k in policy_cfg.proprio}
+
+    @classmethod
+    def from_config(cls, policy_cfg, obs_shape, act_dim: int) -> "CompactVLA":
         return make_compact_vla(policy_cfg.size, list(policy_cfg.cameras), action_dim=act_dim,
                                 max_instr_len=policy_cfg.max_instr_len, label_sigma=policy_cfg.label_sigma,
-                                proprio={k: int(np.prod(obs_shape[k])) for k in policy_cfg.proprio})
+                                proprio=cls.proprio_sizes(policy_cfg, obs_shape))
 
     def saliency_output(self, obs: dict, score: str = "action"):
         """``action``: the greedy action. ``mean_action``: the expected action of each token's distribution,
