@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from sqil_exp.config import to_typed
-from sqil_exp.demos import encode_instruction
+from sqil_exp.demos import Demos, encode_instruction
 from sqil_exp.domains import ImageSpec, ObsSpec, make_env
 from sqil_exp.policies import make_policy
 from sqil_exp.quant import QuantLinear, quantize_
@@ -46,20 +46,23 @@ def test_every_env_is_a_real_simulator_that_steps(option):
 @pytest.mark.parametrize("option", _options("policy"))
 def test_every_policy_acts_on_its_domains_observations(option):
     cfg = _compose(f"policy={option}")
-    act_dim = 7 if cfg.policy.kind == "vla" else 2
+    act_dim = 7 if hasattr(cfg.policy, "cameras") else 2           # the LIBERO policies: 7-D actions
     if cfg.policy.kind == "cilrs":
         pi, obs = make_policy(cfg.policy, {"image": (4, 128, 64)}, 2), _image_obs(3)
-    elif cfg.policy.kind == "vla":
+    elif hasattr(cfg.policy, "cameras"):                           # the token VLA and the flow policy
         sizes = {"ee_pos": 3, "ee_ori": 3, "gripper_states": 2}          # LIBERO's proprioception
         shapes = {**{k: (128, 128, 3) for k in cfg.policy.cameras}, **{k: (d,) for k, d in sizes.items()}}
         pi = make_policy(cfg.policy, shapes, act_dim)
         rng = np.random.default_rng(0)
-        demo_obs = {k: rng.normal(size=(64, d)) for k, d in sizes.items()}
-        pi.set_tokenizers(rng.uniform(-1, 1, (64, 7)), ["pick up the bowl and place it on the plate"], demo_obs)
-        text = np.stack([encode_instruction("pick up the bowl and place it on the plate")] * 3)
+        text = np.stack([encode_instruction("pick up the bowl and place it on the plate")] * 64)
+        demo_obs = {k: rng.normal(size=(64, d)).astype(np.float32) for k, d in sizes.items()}
+        demo_obs.update({k: rng.integers(0, 256, (64, 128, 128, 3), dtype=np.uint8) for k in cfg.policy.cameras})
+        demo_obs["instruction"] = text
+        pi.fit_data_stats(Demos(obs=demo_obs, actions=rng.uniform(-1, 1, (64, 7)).astype(np.float32),
+                                episode=np.zeros(64, int), t=np.arange(64), returns=np.zeros(64)), cfg.policy)
         obs = {k: torch.randint(0, 255, (3, 128, 128, 3), dtype=torch.uint8) for k in cfg.policy.cameras}
         obs.update({k: torch.randn(3, d) for k, d in sizes.items()})
-        obs["instruction"] = torch.as_tensor(text)                  # the pipeline's per-step UTF-8 bytes
+        obs["instruction"] = torch.as_tensor(text[:3])              # the pipeline's per-step UTF-8 bytes
     else:
         pi, obs = make_policy(cfg.policy, 5, 2), torch.randn(3, 5)
     assert pi.act(obs).shape == (3, act_dim) and torch.isfinite(pi.act(obs)).all()
