@@ -1,0 +1,93 @@
+"""SAC expert training speed (env steps per second) for loop settings, side by side in one process.
+
+    python benchmarks/sac_speed.py [--task walker_stand] [--steps 1500] [--rounds 2]
+
+Each variant trains stable-baselines3's SAC as ``sqil_exp.domains.sac_expert.train_sac`` does (MlpPolicy
+[256, 256], lr 3e-4, batch 128, one torch thread) for ``--steps`` env steps past a 500-step warm-up,
+and prints env steps per second, gradient steps per second and the update-to-data ratio (UTD): what a
+variant buys in speed, and what it changes in the learning (a lower UTD or a larger batch is another
+learning curve, to be checked on returns before it becomes a default). Variants alternate in rounds,
+so drift of the machine hits them alike; medians are printed, with the time of the env alone.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+
+import numpy as np
+import torch
+
+VARIANTS = {   # name: (n_envs, train_freq, gradient_steps, batch_size)
+    "as today: 1 env, 1 update a step": (1, 1, 1, 128),
+    "1 env, 2 updates every 2 steps": (1, 2, 2, 128),
+    "4 envs, 4 updates every 4 steps": (4, 1, 4, 128),
+    "1 env, 1 update every 2 steps (UTD 0.5)": (1, 2, 1, 128),
+    "1 env, 1 update a step, batch 256": (1, 1, 1, 256),
+}
+
+
+def make_vec(task: str, n: int):
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from sqil_exp.domains.dmc import DmcEnv
+
+    dom, _, name = task.partition("_")
+    return DummyVecEnv([lambda i=i: DmcEnv(dom, name, seed=i) for i in range(n)])
+
+
+def run(task: str, variant: tuple, steps: int) -> tuple[float, float]:
+    """(env steps / s, gradient steps / s) past the warm-up."""
+    from stable_baselines3 import SAC
+
+    n_envs, freq, grad, batch = variant
+    env = make_vec(task, n_envs)
+    model = SAC("MlpPolicy", env, learning_rate=3e-4, buffer_size=steps + 1000, learning_starts=500,
+                batch_size=batch, train_freq=freq, gradient_steps=grad, policy_kwargs={"net_arch": [256, 256]},
+                seed=0, device="cpu", verbose=0)
+    model.learn(500, progress_bar=False)
+    t0 = time.perf_counter()
+    model.learn(steps, reset_num_timesteps=False, progress_bar=False)
+    dt = time.perf_counter() - t0
+    updates = steps / (freq * n_envs) * grad
+    return steps / dt, updates / dt
+
+
+def env_alone(task: str, steps: int) -> float:
+    env = make_vec(task, 1).envs[0]
+    env.reset(seed=0)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        _, _, term, trunc, _ = env.step(env.action_space.sample())
+        if term or trunc:
+            env.reset()
+    return steps / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--task", default="walker_stand")
+    ap.add_argument("--steps", type=int, default=1500)
+    ap.add_argument("--rounds", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    res: dict[str, list[tuple[float, float]]] = {k: [] for k in VARIANTS}
+    for _ in range(args.rounds):
+        for name, v in VARIANTS.items():
+            res[name].append(run(args.task, v, args.steps))
+    model = next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")), "?")
+    print(f"CPU: {model}; 1 torch thread; load average {os.getloadavg()[0]:.2f}; {args.task}, {args.steps} steps "
+          f"past a 500-step warm-up, median of {args.rounds} rounds")
+    print(f"  {'variant':44s} {'UTD':>5s} {'env steps/s':>12s} {'updates/s':>10s}")
+    for name, v in VARIANTS.items():
+        n_envs, freq, grad, _ = v
+        sps = statistics.median(r[0] for r in res[name])
+        ups = statistics.median(r[1] for r in res[name])
+        print(f"  {name:44s} {grad / (freq * n_envs):5.2f} {sps:12.1f} {ups:10.1f}")
+    print(f"  the env alone (random actions): {env_alone(args.task, 3000):.0f} steps/s")
+    np.seterr(all="ignore")
+
+
+if __name__ == "__main__":
+    main()
