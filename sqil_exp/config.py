@@ -221,6 +221,22 @@ class QuantizerConfig:
 
 
 @dataclass
+class IdentityConfig(QuantizerConfig):
+    """No quantization: the PTQ stage passes the FP policy through and the fine-tunes train its FP weights
+    (``quantizer=none``). The control that tells what fine-tuning itself does (a fresh optimiser, the
+    method's objective and budget) from what quantization does."""
+    name: str = "identity"
+    weight_bits: int = 32
+    act_bits: Optional[int] = None
+
+    def check(self, key: str) -> None:
+        _require(self.name == "identity", f"{key}.name", f"got {self.name!r} on the identity schema")
+        _require(self.weight_bits == 32 and self.act_bits is None, f"{key}.weight_bits",
+                 f"got weight_bits={self.weight_bits}, act_bits={self.act_bits}; quantizer=none keeps FP32 "
+                 "(32, null); pick another quantizer to quantize")
+
+
+@dataclass
 class RtnLsqConfig(QuantizerConfig):
     """RTN PTQ of weights and activations (MLP/CNN), LSQ fake quantization for fine-tuning."""
     name: str = "rtn_lsq"
@@ -458,6 +474,7 @@ _SCHEMAS = {
     ("demos", "schema"): DemosConfig,
     ("quantizer", "schema"): QuantizerConfig,
     ("quantizer", "rtn_lsq_schema"): RtnLsqConfig,
+    ("quantizer", "identity_schema"): IdentityConfig,
     ("quantizer", "awq_schema"): AwqConfig,
     ("quantizer", "quarot_schema"): QuaRotConfig,
     ("method", "schema"): MethodConfig,

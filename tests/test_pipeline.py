@@ -255,3 +255,18 @@ def test_the_summary_table_reads_success_rates_and_large_returns_alike():
     dmc = {**run, "evaluate.return_mean": 872.21, "evaluate.return_std": 55.55, "evaluate.episodes": 10}
     rows = results_table(dmc).splitlines()
     assert "success" not in rows[0] and rows[1].split() == ["SQIL", "872.2", "55.5", "10"]
+
+
+def test_quantizer_none_fine_tunes_the_fp_policy_itself(tiny, tmp_path):
+    """The control of a fine-tune: quantizer=none's PTQ stage is the FP policy, bit for bit, and QAT on it
+    continues FP training for the fine-tune's steps."""
+    from sqil_exp.checkpoint import load_policy
+
+    m = pipeline.run(tiny("method=qat", "quantizer=none", "seed=1"), tmp_path / "run")
+    stages = tmp_path / "run" / "stages"
+    fp, ptq = load_policy(stages / "fp" / "policy.pt"), load_policy(stages / "quantize" / "policy.pt")
+    assert all(torch.equal(a, b) for a, b in zip(fp.state_dict().values(), ptq.state_dict().values()))
+    assert m["quantize.action_mse_to_fp"] == 0.0 and m["finetune.steps"] == 60
+    assert m["quantizer"] == "identity" and m["weight_bits"] == 32
+    tuned = load_policy(stages / "finetune" / "policy.pt")
+    assert not all(torch.equal(a, b) for a, b in zip(fp.state_dict().values(), tuned.state_dict().values()))
