@@ -16,7 +16,6 @@ import os
 import statistics
 import time
 
-import numpy as np
 import torch
 
 VARIANTS = {   # name: (n_envs, train_freq, gradient_steps, batch_size)
@@ -86,7 +85,6 @@ def main() -> None:
         ups = statistics.median(r[1] for r in res[name])
         print(f"  {name:44s} {grad / (freq * n_envs):5.2f} {sps:12.1f} {ups:10.1f}")
     print(f"  the env alone (random actions): {env_alone(args.task, 3000):.0f} steps/s")
-    np.seterr(all="ignore")
 
 
 if __name__ == "__main__":
