@@ -49,13 +49,17 @@ def rollout(policy, env, seed: int, options: dict | None = None, frames: list | 
             if frames is not None:
                 frames.append(env.render())
             if not queue:
-                planned = plan(batch_of_one(obs))[0]
-                queue = list(planned) if planned.dim() == 2 else [planned]
+                queue = _to_play(plan(batch_of_one(obs))[0])
             obs, r, term, trunc, info = env.step(queue.pop(0).numpy())
             total += r
             steps += 1
             done = term or trunc
     return _result(total, steps, info)
+
+
+def _to_play(planned):
+    """One env's row of an ``act_batch``: an action (A,), or k actions (k, A) to play in turn."""
+    return list(planned) if planned.dim() == 2 else [planned]
 
 
 def _result(total: float, steps: int, info: dict) -> dict:
@@ -110,7 +114,7 @@ def rollout_lockstep(policy, envs: list, episodes: list[tuple]) -> list[dict]:
                 if ask:
                     planned = policy.act_batch(_stack([obs[i] for i in ask]))   # (B, A), or (B, k, A): k to play
                     for row, i in enumerate(ask):
-                        queue[i] = list(planned[row]) if planned.dim() == 3 else [planned[row]]
+                        queue[i] = _to_play(planned[row])
             except Exception:
                 for i in live:
                     fail(i)
@@ -231,8 +235,9 @@ def _run_episode(job: dict) -> dict:
 
 def episode_jobs(eval_cfg: Any, conds: list | None = None, video_dir: Path | None = None) -> list[dict]:
     """The (condition, seed index, episode index, env seed) list: the same for every policy, so rows
-    are paired, and the same env seeds in every condition; episode indices start at ``eval.first_episode``. The first ``eval.videos`` episodes of each
-    condition also save a video into ``video_dir``."""
+    are paired, and the same env seeds in every condition; episode indices start at
+    ``eval.first_episode``. The first ``eval.videos`` episodes of each condition also save a video
+    into ``video_dir``."""
     jobs, first = [], int(getattr(eval_cfg, "first_episode", 0))
     for c in conds or [None]:
         for s in range(eval_cfg.seeds):

@@ -178,9 +178,6 @@ class FlowVLA(CompactVLA):
         return a[np.minimum(idx, last[:, None])]
 
     # ------------------------------------------------------------------ the network
-    def _device(self) -> torch.device:
-        return self.embed_tokens.weight.device
-
     def prefix(self, obs: dict) -> KVCache:
         """The prefix decoder's per-layer keys and values over [vision (+ proprio); instruction]."""
         vis = self.vision_tokens(obs)

@@ -522,6 +522,9 @@ class CompactVLA(Policy):
         return len(self.cameras) * self.vision.n_patches + bool(self.proprio_keys) + self.max_instr_len + self.action_dim
 
     # ------------------------------------------------------------------ the sequence
+    def _device(self) -> torch.device:
+        return self.embed_tokens.weight.device
+
     def _images(self, obs: dict) -> torch.Tensor:
         imgs = []
         for key in self.cameras:
@@ -532,7 +535,7 @@ class CompactVLA(Policy):
             if x.shape[-2:] != (s, s):
                 x = F.interpolate(x, size=(s, s), mode="bilinear", align_corners=False, antialias=True)
             imgs.append(x * 2 - 1)
-        return torch.stack(imgs).to(self.embed_tokens.weight.device)
+        return torch.stack(imgs).to(self._device())
 
     def _instruction_ids(self, obs: dict) -> torch.Tensor:
         """Token ids from ids, strings, or the pipeline's per-step UTF-8 bytes (uint8, ``INSTRUCTION_BYTES``)."""
@@ -543,7 +546,7 @@ class CompactVLA(Policy):
             ins = self.encode_instructions([str(t) for t in ins])
         elif getattr(ins, "dtype", None) in (torch.uint8, np.uint8) and ins.shape[-1] == INSTRUCTION_BYTES:
             ins = self.encode_instructions([decode_instruction(r) for r in np.asarray(ins)])
-        return torch.as_tensor(ins).long().to(self.embed_tokens.weight.device)
+        return torch.as_tensor(ins).long().to(self._device())
 
     def _prefix(self, obs: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """[vision; instruction; START] embeddings (B, P, dim) and which positions are real tokens (B, P)."""
