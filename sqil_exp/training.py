@@ -98,10 +98,11 @@ class ImitationModule(L.LightningModule):
 
     def training_step(self, batch, batch_idx):
         terms = self.loss(*batch)
-        logged = {f"train/{k}": v.detach() for k, v in terms.items()}
-        if "bc" in terms and "distill" in terms and self._logging_now():
-            logged.update({f"train/{k}": v for k, v in self.term_grad_norms(terms).items()})
-        self.log_dict(logged, prog_bar=True)
+        if self._logging_now():    # Lightning keeps only these steps' values: logging every step costs ~2 ms
+            logged = {f"train/{k}": v.detach() for k, v in terms.items()}
+            if "bc" in terms and "distill" in terms:
+                logged.update({f"train/{k}": v for k, v in self.term_grad_norms(terms).items()})
+            self.log_dict(logged, prog_bar=True)
         return terms["loss"]
 
     def term_grad_norms(self, terms: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -177,7 +178,8 @@ class ImitationModule(L.LightningModule):
             groups = [{"params": [p for p in params if id(p) not in special]},
                       {"params": [p for p in params if id(p) in special], "lr": self.step_lr}]
             params = [g for g in groups if g["params"]]
-        opt = torch.optim.Adam(params, lr=self.lr, weight_decay=self.weight_decay)
+        # fused: one kernel for all parameters instead of ~10 operators each (on CPU ~1 ms of a DMC step)
+        opt = torch.optim.Adam(params, lr=self.lr, weight_decay=self.weight_decay, fused=True)
         if self.schedule[:2] == ("constant", 0):
             return opt
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_factor(*self.schedule))

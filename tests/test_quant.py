@@ -1,6 +1,7 @@
 """RTN (Eq. 2) and LSQ, checked against their formulas written out independently here."""
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -74,6 +75,74 @@ def test_lsq_input_gradient_is_straight_through_inside_the_range():
     x = torch.tensor([-5.0, 0.2, 0.9, 9.0], requires_grad=True)
     LsqQuantizer(3, True, torch.tensor(0.5), per_sample=False)(x).sum().backward()
     torch.testing.assert_close(x.grad, torch.tensor([0.0, 1.0, 1.0, 0.0]))
+
+
+def _composed_lsq(x: torch.Tensor, step: torch.Tensor, g: float, qn: int, qp: int) -> torch.Tensor:
+    """LSQ as composed autograd operators (the paper's formula): round_ste(clamp(x / s)) * s, where s is
+    the step with its gradient scaled by g."""
+    s = (step - step * g).detach() + step * g
+    v = torch.clamp(x / s, -qn, qp)
+    return ((v.round() - v).detach() + v) * s
+
+
+@pytest.mark.parametrize("step_shape", [(), (6, 1)])
+def test_lsq_node_matches_the_composed_operators(step_shape):
+    """The one-node LSQ gives the composed operators' forward bit for bit and their gradients, including
+    values exactly on the range's bounds (where clamp passes the gradient) and outside it."""
+    g = torch.Generator().manual_seed(0)
+    x0 = torch.randn(6, 50, generator=g) * 2
+    step0 = torch.full(step_shape, 0.25) if step_shape == () else torch.rand(step_shape, generator=g) * 0.3 + 0.1
+    x0[:, :4] = torch.tensor([-8.0, 7.0, -9.5, 12.0]) * step0.reshape(-1, 1).expand(6, 1)   # bounds, outside
+    outs = []
+    for fn in (LsqQuantizer.forward, None):
+        x, step = x0.clone().requires_grad_(), step0.clone().requires_grad_()
+        q = LsqQuantizer(4, True, step0, per_sample=False)
+        q.step = nn.Parameter(step)
+        y = q(x) if fn is not None else _composed_lsq(x, q.step, q.grad_scale_factor(x), q.qn, q.qp)
+        (y * torch.linspace(-1, 1, y.numel()).reshape(y.shape)).sum().backward()
+        outs.append((y.detach(), x.grad, q.step.grad))
+    (y1, dx1, ds1), (y2, dx2, ds2) = outs
+    assert torch.equal(y1, y2)
+    torch.testing.assert_close(dx1, dx2, rtol=1e-6, atol=1e-7)
+    torch.testing.assert_close(ds1, ds2, rtol=1e-5, atol=1e-7)
+
+
+def test_lsq_node_trains_like_the_composed_operators(monkeypatch):
+    """300 QAT steps with each form of LSQ from the same start and batches end at the same loss, and
+    the two policies lie much closer to each other than to FP (a fine-tune is chaotic at rounding level,
+    so bit equality after many steps is not to be had)."""
+    from sqil_exp.policies.mlp import GaussianMlpPolicy
+    from sqil_exp.training import ImitationModule, Objective
+
+    torch.manual_seed(0)
+    fp = GaussianMlpPolicy(12, 3, [64, 64], -5.0, 2.0, std="fixed").eval()
+    g = torch.Generator().manual_seed(1)
+    X = torch.randn(4000, 12, generator=g)
+    A = torch.tanh(X[:, :3] + 0.1 * torch.randn(4000, 3, generator=g))
+    q0 = quantize_(copy.deepcopy(fp), QuantizerConfig(weight_bits=4, act_bits=4), X[:256])
+
+    def train(composed: bool):
+        if composed:
+            monkeypatch.setattr(LsqQuantizer, "forward", lambda self, x: _composed_lsq(
+                x, self.step, self.grad_scale_factor(x), self.qn, self.qp))
+        m = ImitationModule(copy.deepcopy(q0), Objective(1.0), 1e-3)
+        opt, draw, losses = m.configure_optimizers(), torch.Generator().manual_seed(2), []
+        for _ in range(300):
+            idx = torch.randint(4000, (128,), generator=draw)
+            opt.zero_grad()
+            loss = m.loss(X[idx], A[idx], torch.ones(128))["loss"]
+            loss.backward()
+            opt.step()
+            losses.append(loss.item())
+        monkeypatch.undo()
+        return np.array(losses), m.student.eval()
+
+    (l_node, p_node), (l_comp, p_comp) = train(False), train(True)
+    assert np.abs(l_node - l_comp).max() < 0.01 * np.abs(l_comp).max()
+    assert abs(l_node[-50:].mean() - l_comp[-50:].mean()) < 0.002 * abs(l_comp[-50:].mean())
+    with torch.no_grad():
+        a_node, a_comp, a_fp = p_node.act(X[:1000]), p_comp.act(X[:1000]), fp.act(X[:1000])
+    assert (a_node - a_comp).pow(2).mean() < 0.2 * (a_comp - a_fp).pow(2).mean()
 
 
 def test_lsq_activation_grad_scale_counts_features_per_sample():

@@ -26,6 +26,42 @@ def round_ste(x: torch.Tensor) -> torch.Tensor:
     return (x.round() - x).detach() + x
 
 
+class LsqFn(torch.autograd.Function):
+    """LSQ's forward and its gradients in one node: the same values as
+    ``round_ste(clamp(x / s, -Qn, Qp)) * s`` with ``s = grad_scale(step, g)``, in a few operators
+    instead of a dozen. Forward bits are those of the composed operators (``s`` is computed the same
+    way); the gradients are the same formulas, in fewer roundings:
+    d/dx = 1 inside [-Qn, Qp] (bounds included, as ``clamp``'s), else 0;
+    d/ds = g * (round(x/s) - x/s) inside, g * (the clipped bound) outside.
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, step: torch.Tensor, g: float, qn: int, qp: int) -> torch.Tensor:
+        s = (step - step * g) + step * g            # grad_scale's value, bit for bit
+        v = x / s
+        c = v.clamp(-qn, qp)
+        q = c.round()
+        if ctx.needs_input_grad[0] or ctx.needs_input_grad[1]:
+            # 1 where clamp left v (inside [-Qn, Qp], bounds included), else 0; in float arithmetic, as
+            # a boolean mask (where, masked_fill, bool * float) costs ~30x a float op on CPU
+            inside = (v - c).abs_().sign_().neg_().add_(1.0)
+            coef = q - c * inside if ctx.needs_input_grad[1] else None   # round(v) - v inside, the bound outside
+            ctx.save_for_backward(inside if ctx.needs_input_grad[0] else None, coef)
+            ctx.g, ctx.step_shape = g, step.shape
+        return q.mul_(s)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        inside, coef = ctx.saved_tensors
+        dx = grad * inside if ctx.needs_input_grad[0] else None
+        ds = None
+        if ctx.needs_input_grad[1]:
+            ds = ((grad.reshape(-1) @ coef.reshape(-1)).reshape(ctx.step_shape) if ctx.step_shape.numel() == 1
+                  else (grad * coef).sum_to_size(ctx.step_shape))
+            ds = ds * ctx.g
+        return dx, ds, None, None, None
+
+
 class LsqQuantizer(nn.Module):
     # for the optimizer (sqil_exp.training): this module's own parameter (the step) goes into the
     # "quant_step" param group (``trainer.<stage>.step_lr``) and is kept >= STEP_FLOOR after each update
@@ -43,7 +79,10 @@ class LsqQuantizer(nn.Module):
         return 1.0 / math.sqrt(n * self.qp)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        s = grad_scale(self.step, self.grad_scale_factor(x))
+        g = self.grad_scale_factor(x)
+        if torch.is_grad_enabled() and not (torch.jit.is_tracing() or torch.compiler.is_compiling()):
+            return LsqFn.apply(x, self.step, g, self.qn, self.qp)
+        s = grad_scale(self.step, g)   # the traced graph (ONNX export) keeps the plain operators
         return round_ste(torch.clamp(x / s, -self.qn, self.qp)) * s
 
     @staticmethod
