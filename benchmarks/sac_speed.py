@@ -26,6 +26,8 @@ VARIANTS = {   # name: (n_envs, train_freq, gradient_steps, batch_size)
     "1 env, 1 update a step, batch 256": (1, 1, 1, 256),
 }
 
+LEAN = "expert=lean_sac: 1 env, 1 update a step"   # the same update in plain torch (sqil_exp/domains/lean_sac.py)
+
 
 def make_vec(task: str, n: int):
     from stable_baselines3.common.vec_env import DummyVecEnv
@@ -53,6 +55,31 @@ def run(task: str, variant: tuple, steps: int) -> tuple[float, float]:
     return steps / dt, updates / dt
 
 
+def run_lean(task: str, steps: int) -> tuple[float, float]:
+    """(env steps / s, updates / s) of ``expert=lean_sac`` (batch 128, 1 update a step) past the same warm-up:
+    the wall time of its training to 500 + ``steps`` minus that to 500 (fresh folders, one eval episode each)."""
+    import tempfile
+    from pathlib import Path
+
+    from omegaconf import OmegaConf
+
+    from sqil_exp.domains.dmc import DmcEnv
+    from sqil_exp.domains.lean_sac import train_lean_sac
+
+    dom, _, name = task.partition("_")
+    times = []
+    for total in (500, 500 + steps):
+        cfg = OmegaConf.create(dict(total_steps=total, learning_starts=500, batch_size=128, learning_rate=3e-4,
+                                    train_freq=1, gradient_steps=1, net_arch=[256, 256], checkpoint_every=10 ** 9,
+                                    eval_episodes=1, seed=0))
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            train_lean_sac(lambda seed: DmcEnv(dom, name, seed=seed), cfg, Path(tmp))
+            times.append(time.perf_counter() - t0)
+    dt = times[1] - times[0]
+    return steps / dt, steps / dt
+
+
 def env_alone(task: str, steps: int) -> float:
     env = make_vec(task, 1).envs[0]
     env.reset(seed=0)
@@ -72,14 +99,16 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     res: dict[str, list[tuple[float, float]]] = {k: [] for k in VARIANTS}
+    res[LEAN] = []
     for _ in range(args.rounds):
         for name, v in VARIANTS.items():
             res[name].append(run(args.task, v, args.steps))
+        res[LEAN].append(run_lean(args.task, args.steps))
     model = next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")), "?")
     print(f"CPU: {model}; 1 torch thread; load average {os.getloadavg()[0]:.2f}; {args.task}, {args.steps} steps "
           f"past a 500-step warm-up, median of {args.rounds} rounds")
     print(f"  {'variant':44s} {'UTD':>5s} {'env steps/s':>12s} {'updates/s':>10s}")
-    for name, v in VARIANTS.items():
+    for name, v in {**VARIANTS, LEAN: (1, 1, 1, 128)}.items():
         n_envs, freq, grad, _ = v
         sps = statistics.median(r[0] for r in res[name])
         ups = statistics.median(r[1] for r in res[name])

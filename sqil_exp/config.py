@@ -138,6 +138,28 @@ class SacExpertConfig:
 
 
 @dataclass
+class LeanSacExpertConfig:
+    kind: str = "lean_sac"        # SB3's SAC update in plain torch (sqil_exp/domains/lean_sac.py)
+    total_steps: int = 100_000    # env steps; the replay buffer keeps every transition
+    learning_starts: int = 5_000  # uniform random actions first
+    batch_size: int = 256
+    learning_rate: float = 3e-4
+    train_freq: int = 1           # env steps between rounds of updates
+    gradient_steps: int = 1       # updates per round
+    net_arch: List[int] = field(default_factory=lambda: [256, 256])
+    checkpoint_every: int = 10_000
+    eval_episodes: int = 5
+    seed: int = 0
+
+    def check(self, key: str) -> None:
+        _require(self.total_steps >= 1, f"{key}.total_steps", "must be >= 1")
+        _require(self.checkpoint_every >= 1, f"{key}.checkpoint_every", "must be >= 1")
+        _require(self.batch_size >= 1, f"{key}.batch_size", "must be >= 1")
+        _require(self.train_freq >= 1 and self.gradient_steps >= 0, f"{key}.train_freq",
+                 "train_freq must be >= 1 and gradient_steps >= 0")
+
+
+@dataclass
 class IdmExpertConfig:
     kind: str = "idm"             # highway-env's IDM + MOBIL twin of the ego (no training)
     eval_episodes: int = 10       # the expert's own record, reported beside the table
@@ -471,6 +493,7 @@ _SCHEMAS = {
     ("expert", "scripted_schema"): ScriptedExpertConfig,
     ("expert", "idm_schema"): IdmExpertConfig,
     ("expert", "sac_schema"): SacExpertConfig,
+    ("expert", "lean_sac_schema"): LeanSacExpertConfig,
     ("demos", "schema"): DemosConfig,
     ("quantizer", "schema"): QuantizerConfig,
     ("quantizer", "rtn_lsq_schema"): RtnLsqConfig,

@@ -20,15 +20,15 @@ log = logging.getLogger("sqil_exp")
 
 # ---------------------------------------------------------------- stages
 def expert(cache: Cache, cfg: Config) -> Stage:
-    from .domains import train_expert
+    from .domains import expert_of, train_expert
 
     def compute(out: Path) -> dict:
         return train_expert(cfg, out)
 
-    # a raised budget continues a shorter expert from its final checkpoint and replay buffer
-    budget = Budget(("expert.total_steps", "env.expert_steps", "expert.buffer_size"),
-                    state=("ckpt.zip", "replay.pkl")) \
-        if hasattr(cfg.expert, "total_steps") else None
+    # a raised budget continues a shorter expert from its resumable state (e.g. checkpoint and replay buffer)
+    state = expert_of(cfg.expert).state
+    budget = Budget(("expert.total_steps", "env.expert_steps", "expert.buffer_size"), state=state) \
+        if state and hasattr(cfg.expert, "total_steps") else None
     return cache.run("expert", {"env": cfg.env, "expert": cfg.expert}, (), compute, budget=budget)
 
 

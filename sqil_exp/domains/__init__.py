@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-from . import sac_expert, dmc, highway, libero_suite  # noqa: F401,I001  (each registers its adapter)
+from . import sac_expert, lean_sac, dmc, highway, libero_suite  # noqa: F401,I001  (each registers its adapter)
 from .base import DOMAINS, EXPERTS, Domain, Expert, ImageSpec, ObsSpec, domain_of, expert_of  # noqa: F401
 
 

@@ -92,6 +92,9 @@ class Expert(ABC):
     """One ``expert.kind``: how it is made into its stage folder and how it acts."""
 
     name: ClassVar[str] = ""
+    # the files / folders of its stage folder a raised budget continues from (``expert.total_steps``);
+    # none: a new budget trains afresh
+    state: ClassVar[tuple[str, ...]] = ()
 
     @abstractmethod
     def train(self, cfg: Any, domain: Domain, out: Path) -> dict:

@@ -115,6 +115,8 @@ from .base import Expert, register_expert  # noqa: E402
 class Sac(Expert):
     """SAC trained on the domain's env (state vectors), resumable in its stage folder."""
 
+    state = ("ckpt.zip", "replay.pkl")
+
     def train(self, cfg, domain, out: Path) -> dict:
         return train_sac(lambda seed: domain.make_env(cfg.env, seed), cfg.expert, out, threads=cfg.trainer.threads)
 

@@ -1,0 +1,16 @@
+# State-based SAC in plain torch (sqil_exp/domains/lean_sac.py): stable-baselines3's SAC update and
+# defaults (expert=sac), several times the env steps per second. The step budget is the task's:
+# env.expert_steps; a raised budget continues the shorter run.
+defaults:
+  - /schema/expert/lean_sac@_here_
+  - _self_
+total_steps: ${env.expert_steps}
+learning_starts: 5000
+batch_size: 128
+learning_rate: 3.0e-4
+train_freq: 1
+gradient_steps: 1
+net_arch: [256, 256]
+checkpoint_every: 10000
+eval_episodes: 5
+seed: 0

@@ -1,0 +1,284 @@
+"""SAC in plain torch for state-based experts: stable-baselines3's SAC update, several times faster.
+
+The algorithm and defaults are SB3's (Haarnoja et al. 2018 with the learned temperature): uniform random
+actions for ``learning_starts`` steps; then per env step one update of batch ``batch_size``: the
+temperature (target entropy -|A|, log alpha from 0), the twin critics (0.5 x the sum of their MSEs to
+r + gamma (1 - terminated) (min Q_target(s', a') - alpha log pi(a'|s'))), the actor (alpha log pi - min Q)
+and the Polyak target (tau 0.005); a tanh-squashed Gaussian actor, log std clipped to [-20, 2], Adam
+3e-4 everywhere, ``net_arch`` hidden layers for the actor and for each critic. What differs is the
+loop, not the learning: the two critics are one batched network (``baddbmm``), Adam is fused, the
+replay buffer is preallocated tensors and there is no callback, logger or wrapper per step.
+
+Resumable and exactly so: the state (networks, optimizers, replay buffer, generators, step) is saved
+under ``ckpt/`` at the end of the first episode after every ``checkpoint_every`` steps, and episode i
+resets from seed (seed, i); so a resumed run, and a raised budget continued from a shorter one's state
+(the buffer keeps every transition), is the run made in one go.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+LOG_STD = (-20.0, 2.0)
+GAMMA, TAU = 0.99, 0.005
+
+
+class Actor(nn.Module):
+    """obs -> tanh-squashed Gaussian over [-1, 1]^A (scaled to the env's bounds by the caller)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: list[int]):
+        super().__init__()
+        layers, d = [], obs_dim
+        for h in hidden:
+            layers += [nn.Linear(d, h), nn.ReLU()]
+            d = h
+        self.body = nn.Sequential(*layers)
+        self.mu, self.log_std = nn.Linear(d, act_dim), nn.Linear(d, act_dim)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.body(obs)
+        return self.mu(h), self.log_std(h).clamp(*LOG_STD)
+
+    def sample(self, obs: torch.Tensor, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        """A squashed sample and its log-probability (the tanh change of variables included)."""
+        mu, log_std = self(obs)
+        u = mu + log_std.exp() * torch.randn(mu.shape, generator=gen)
+        logp = (-0.5 * ((u - mu) / log_std.exp()).pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        logp = logp - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)   # log(1 - tanh(u)^2), stably
+        return torch.tanh(u), logp
+
+    @torch.no_grad()
+    def greedy(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self(obs)[0])
+
+
+class TwinCritic(nn.Module):
+    """``n`` independent Q networks on (obs, action), evaluated together: (B, in) -> (n, B)."""
+
+    def __init__(self, in_dim: int, hidden: list[int], n: int = 2):
+        super().__init__()
+        dims = [in_dim, *hidden, 1]
+        self.weights, self.biases = nn.ParameterList(), nn.ParameterList()
+        for a, b in zip(dims[:-1], dims[1:]):
+            nets = [nn.Linear(a, b) for _ in range(n)]   # each critic initialised as its own nn.Linear
+            self.weights.append(nn.Parameter(torch.stack([m.weight.detach().T for m in nets])))
+            self.biases.append(nn.Parameter(torch.stack([m.bias.detach()[None] for m in nets])))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = x.expand(self.weights[0].shape[0], *x.shape)
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            h = torch.baddbmm(b, h, w)
+            if i < len(self.weights) - 1:
+                h = F.relu(h)
+        return h.squeeze(-1)
+
+
+class LeanSac:
+    """The learner: networks, optimizers, replay buffer and generators; ``state_dict`` is all of it."""
+
+    def __init__(self, obs_dim: int, act_dim: int, cfg: Any, capacity: int):
+        torch.manual_seed(cfg.seed)
+        self.cfg, self.act_dim = cfg, act_dim
+        hidden = list(cfg.net_arch)
+        self.actor = Actor(obs_dim, act_dim, hidden)
+        self.critic = TwinCritic(obs_dim + act_dim, hidden)
+        self.target = TwinCritic(obs_dim + act_dim, hidden).requires_grad_(False)
+        self.target.load_state_dict(self.critic.state_dict())
+        self.log_alpha = torch.zeros((), requires_grad=True)
+        lr = cfg.learning_rate
+        self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr, fused=True)
+        self.opt_critic = torch.optim.Adam(self.critic.parameters(), lr, fused=True)
+        self.opt_alpha = torch.optim.Adam([self.log_alpha], lr)
+        self.gen = torch.Generator().manual_seed(cfg.seed)               # batches and actor noise
+        self.explore = np.random.default_rng([cfg.seed, 1])              # the random warm-up actions
+        self.buf = {k: torch.zeros((capacity, d)) for k, d in
+                    (("obs", obs_dim), ("act", act_dim), ("next", obs_dim))}
+        self.buf |= {"rew": torch.zeros(capacity), "term": torch.zeros(capacity)}
+        self.size, self.steps, self.episodes = 0, 0, 0
+
+    # -- acting and storing
+    def action(self, obs: np.ndarray) -> np.ndarray:
+        """The behaviour action in [-1, 1]: uniform during the warm-up, then a sample of the actor."""
+        if self.steps < self.cfg.learning_starts:
+            return self.explore.uniform(-1, 1, self.act_dim).astype(np.float32)
+        with torch.no_grad():
+            return self.actor.sample(torch.as_tensor(obs, dtype=torch.float32)[None], self.gen)[0][0].numpy()
+
+    def store(self, obs, act, rew: float, nxt, terminated: bool) -> None:
+        if self.size == len(self.buf["rew"]):
+            self.grow(2 * self.size)
+        i = self.size
+        self.buf["obs"][i], self.buf["act"][i], self.buf["next"][i] = (torch.as_tensor(obs), torch.as_tensor(act),
+                                                                        torch.as_tensor(nxt))
+        self.buf["rew"][i], self.buf["term"][i] = float(rew), float(terminated)
+        self.size += 1
+
+    def grow(self, capacity: int) -> None:
+        for k, v in self.buf.items():
+            if capacity > len(v):
+                self.buf[k] = torch.cat([v, v.new_zeros((capacity - len(v), *v.shape[1:]))])
+
+    # -- learning
+    def update(self) -> None:
+        idx = torch.randint(self.size, (self.cfg.batch_size,), generator=self.gen)
+        obs, act, nxt = self.buf["obs"][idx], self.buf["act"][idx], self.buf["next"][idx]
+        rew, term = self.buf["rew"][idx], self.buf["term"][idx]
+        a_pi, logp = self.actor.sample(obs, self.gen)
+        alpha = self.log_alpha.detach().exp()          # this update's temperature: the one before its own step
+        alpha_loss = -(self.log_alpha * (logp.detach() - self.act_dim)).mean()   # target entropy -|A|
+        self.opt_alpha.zero_grad(set_to_none=True)
+        alpha_loss.backward()
+        self.opt_alpha.step()
+        with torch.no_grad():
+            a_next, logp_next = self.actor.sample(nxt, self.gen)
+            q_next = self.target(torch.cat([nxt, a_next], -1)).min(0).values - alpha * logp_next
+            y = rew + (1 - term) * GAMMA * q_next
+        q = self.critic(torch.cat([obs, act], -1))
+        critic_loss = 0.5 * (q - y).pow(2).mean(-1).sum()
+        self.opt_critic.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.opt_critic.step()
+        self.critic.requires_grad_(False)      # the actor's loss moves the actor only
+        actor_loss = (alpha * logp - self.critic(torch.cat([obs, a_pi], -1)).min(0).values).mean()
+        self.opt_actor.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.opt_actor.step()
+        self.critic.requires_grad_(True)
+        with torch.no_grad():
+            torch._foreach_lerp_(list(self.target.parameters()), list(self.critic.parameters()), TAU)
+
+    # -- state
+    def state_dict(self) -> dict:
+        return {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
+                "target": self.target.state_dict(), "log_alpha": self.log_alpha.detach().clone(),
+                "opt": [o.state_dict() for o in (self.opt_actor, self.opt_critic, self.opt_alpha)],
+                "gen": self.gen.get_state(), "explore": self.explore.bit_generator.state,
+                "buf": {k: v[:self.size].clone() for k, v in self.buf.items()},
+                "size": self.size, "steps": self.steps, "episodes": self.episodes}
+
+    def load_state_dict(self, s: dict) -> None:
+        self.actor.load_state_dict(s["actor"])
+        self.critic.load_state_dict(s["critic"])
+        self.target.load_state_dict(s["target"])
+        with torch.no_grad():
+            self.log_alpha.copy_(s["log_alpha"])
+        for o, st in zip((self.opt_actor, self.opt_critic, self.opt_alpha), s["opt"]):
+            o.load_state_dict(st)
+        self.gen.set_state(s["gen"])
+        self.explore.bit_generator.state = s["explore"]
+        self.grow(s["size"])
+        for k, v in s["buf"].items():
+            self.buf[k][:len(v)] = v
+        self.size, self.steps, self.episodes = s["size"], s["steps"], s["episodes"]
+
+
+def episode_seed(seed: int, episode: int) -> int:
+    return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])
+
+
+class Scaled:
+    """The actor's [-1, 1] actions mapped onto the env's action bounds (DMC's are [-1, 1] already)."""
+
+    def __init__(self, space):
+        self.low, self.high = space.low.astype(np.float32), space.high.astype(np.float32)
+
+    def __call__(self, a: np.ndarray) -> np.ndarray:
+        return self.low + (np.asarray(a, np.float32) + 1) * 0.5 * (self.high - self.low)
+
+
+STATE = Path("ckpt") / "sac.pt"
+
+
+def train_lean_sac(env_factory, cfg: Any, out: Path, threads: int = 1) -> dict:
+    """Train to ``cfg.total_steps`` env steps into ``out`` (``expert.pt``), resuming from ``out/ckpt``."""
+    from tqdm.auto import tqdm
+
+    torch.set_num_threads(threads)
+    env = env_factory(cfg.seed)
+    obs_dim, act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
+    sac = LeanSac(obs_dim, act_dim, cfg, capacity=cfg.total_steps)
+    state = out / STATE
+    if state.exists():
+        sac.load_state_dict(torch.load(state, weights_only=False))
+    start, scale = sac.steps, Scaled(env.action_space)
+
+    def save() -> None:
+        state.parent.mkdir(parents=True, exist_ok=True)
+        torch.save(sac.state_dict(), state.with_suffix(".tmp"))
+        state.with_suffix(".tmp").replace(state)
+
+    bar = tqdm(total=cfg.total_steps, initial=sac.steps, desc=f"expert {out.name}", unit="step", mininterval=5)
+    next_save = (sac.steps // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+    while sac.steps < cfg.total_steps:
+        obs, _ = env.reset(seed=episode_seed(cfg.seed, sac.episodes))
+        done = False
+        while not done and sac.steps < cfg.total_steps:
+            a = sac.action(obs)
+            nxt, r, term, trunc, _ = env.step(scale(a))
+            sac.store(obs, a, r, nxt, term)
+            sac.steps += 1
+            if sac.steps >= cfg.learning_starts and sac.steps % cfg.train_freq == 0:
+                for _ in range(cfg.gradient_steps):
+                    sac.update()
+            obs, done = nxt, term or trunc
+            bar.update(1)
+        if done:
+            sac.episodes += 1
+        # the state is kept at episodes' ends only, so a resumed run, or a raised budget continued from this
+        # one (DMC's budgets are whole episodes), starts the next episode as the run made in one go does
+        if done and (sac.steps >= next_save or sac.steps >= cfg.total_steps):
+            save()
+            next_save = (sac.steps // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+    bar.close()
+    torch.save({"actor": sac.actor.state_dict(), "obs_dim": obs_dim, "act_dim": act_dim,
+                "net_arch": list(cfg.net_arch), "low": scale.low, "high": scale.high}, out / "expert.pt")
+    expert = load_lean_sac(out)
+    returns = [_return(expert, env_factory(None), 10_000 + i) for i in range(cfg.eval_episodes)]
+    return {"expert_return_mean": float(np.mean(returns)), "expert_return_std": float(np.std(returns)),
+            "expert_returns": [float(r) for r in returns], "steps": int(sac.steps), "started_at_step": int(start),
+            "episodes": int(sac.episodes)}
+
+
+def _return(act, env, seed: int) -> float:
+    obs, _ = env.reset(seed=seed)
+    total, done = 0.0, False
+    while not done:
+        obs, r, term, trunc, _ = env.step(act(obs))
+        total, done = total + r, term or trunc
+    return total
+
+
+def load_lean_sac(path: Path):
+    """The trained actor's deterministic action, ``act(obs) -> action`` in the env's bounds."""
+    s = torch.load(path / "expert.pt", weights_only=False)
+    actor = Actor(s["obs_dim"], s["act_dim"], s["net_arch"])
+    actor.load_state_dict(s["actor"])
+    actor.eval()
+    low, high = s["low"], s["high"]
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        a = actor.greedy(torch.as_tensor(np.asarray(obs, np.float32).reshape(-1))[None])[0].numpy()
+        return low + (a + 1) * 0.5 * (high - low)
+    return act
+
+
+from .base import Expert, register_expert  # noqa: E402
+
+
+@register_expert("lean_sac")
+class LeanSacExpert(Expert):
+    """SAC in plain torch on the domain's env (state vectors), resumable in its stage folder."""
+
+    state = ("ckpt",)
+
+    def train(self, cfg, domain, out: Path) -> dict:
+        return train_lean_sac(lambda seed: domain.make_env(cfg.env, seed), cfg.expert, out, threads=cfg.trainer.threads)
+
+    def load(self, cfg, path: Path, env):
+        return load_lean_sac(path)

@@ -1,0 +1,96 @@
+"""The plain-torch SAC expert (``expert=lean_sac``): its parts against independent references, and its
+resumability: a run continued from a shorter budget's state is the run made in one go, bit for bit."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from omegaconf import OmegaConf
+from torch import nn
+
+from sqil_exp.domains.dmc import DmcEnv
+from sqil_exp.domains.lean_sac import STATE, Actor, TwinCritic, load_lean_sac, train_lean_sac
+
+
+def _cfg(**kw):
+    base = dict(total_steps=3000, learning_starts=500, batch_size=32, learning_rate=1e-3, train_freq=1,
+                gradient_steps=1, net_arch=[32, 32], checkpoint_every=1000, eval_episodes=1, seed=3)
+    return OmegaConf.create(base | kw)
+
+
+def _cartpole(seed):
+    return DmcEnv("cartpole", "balance", seed=seed)
+
+
+def test_twin_critic_is_two_independent_mlps():
+    torch.manual_seed(0)
+    critic = TwinCritic(7, [16, 16])
+    x = torch.randn(5, 7)
+    for k in range(2):
+        mlp = nn.Sequential(nn.Linear(7, 16), nn.ReLU(), nn.Linear(16, 16), nn.ReLU(), nn.Linear(16, 1))
+        with torch.no_grad():
+            for lin, w, b in zip([mlp[0], mlp[2], mlp[4]], critic.weights, critic.biases):
+                lin.weight.copy_(w[k].T)
+                lin.bias.copy_(b[k, 0])
+        torch.testing.assert_close(critic(x)[k], mlp(x)[:, 0])
+    assert not torch.equal(critic.weights[0][0], critic.weights[0][1])   # initialised independently
+
+
+def test_actor_log_probability_is_the_tanh_squashed_gaussians():
+    torch.manual_seed(0)
+    actor = Actor(4, 3, [8])
+    obs = torch.randn(6, 4)
+    a, logp = actor.sample(obs, torch.Generator().manual_seed(1))
+    mu, log_std = actor(obs)
+    dist = torch.distributions.TransformedDistribution(
+        torch.distributions.Normal(mu, log_std.exp()), [torch.distributions.TanhTransform()])
+    torch.testing.assert_close(logp, dist.log_prob(a.clamp(-1 + 1e-6, 1 - 1e-6)).sum(-1), rtol=1e-4, atol=1e-3)
+    assert a.abs().max() <= 1
+
+
+def test_a_raised_budget_continues_into_the_run_made_in_one_go(tmp_path):
+    """3000 steps at once, and 2000 steps then the budget raised to 3000 in the same folder (as the cache
+    does when it copies a shorter run's state): the same actor, the same buffer, bit for bit."""
+    whole = tmp_path / "whole"
+    meta = train_lean_sac(_cartpole, _cfg(), whole)
+    parts = tmp_path / "parts"
+    first = train_lean_sac(_cartpole, _cfg(total_steps=2000), parts)
+    second = train_lean_sac(_cartpole, _cfg(), parts)
+    assert (first["steps"], second["started_at_step"], second["steps"]) == (2000, 2000, 3000)
+    a, b = torch.load(whole / STATE, weights_only=False), torch.load(parts / STATE, weights_only=False)
+    for k in ("actor", "critic", "target"):
+        for name in a[k]:
+            assert torch.equal(a[k][name], b[k][name]), (k, name)
+    for k in a["buf"]:
+        assert torch.equal(a["buf"][k], b["buf"][k])
+    assert meta["expert_returns"] == second["expert_returns"]
+
+
+def test_the_expert_acts_within_the_env_bounds(tmp_path):
+    train_lean_sac(_cartpole, _cfg(total_steps=1000, learning_starts=200), tmp_path)
+    act = load_lean_sac(tmp_path)
+    env = _cartpole(0)
+    obs, _ = env.reset(seed=0)
+    a = act(obs)
+    assert a.shape == env.action_space.shape and np.all(a >= env.action_space.low) and np.all(a <= env.action_space.high)
+
+
+def test_the_pipeline_continues_a_lean_expert_from_its_state_folder():
+    from sqil_exp.domains import expert_of
+    from sqil_exp.config import compose, to_typed
+
+    cfg = to_typed(compose(["+experiment=dmc_w4a4", "expert=lean_sac"]))
+    assert cfg.expert.kind == "lean_sac" and expert_of(cfg.expert).state == ("ckpt",)
+    assert cfg.expert.total_steps == cfg.env.expert_steps
+
+
+@pytest.mark.slow
+def test_the_lean_expert_learns_to_balance_the_cartpole(tmp_path):
+    """20k steps (the SB3 expert's cartpole reaches ~950 at 40k): well above a random policy's ~0-200."""
+    meta = train_lean_sac(_cartpole, _cfg(total_steps=20_000, learning_starts=2000, batch_size=128,
+                                          learning_rate=3e-4, net_arch=[256, 256], checkpoint_every=10_000,
+                                          eval_episodes=3, seed=0), tmp_path)
+    assert meta["expert_return_mean"] > 700, meta
+    assert math.isfinite(meta["expert_return_std"])
