@@ -283,6 +283,12 @@ class _WeightOnlyConfig(QuantizerConfig):
 
 
 @dataclass
+class RtnGroupConfig(_WeightOnlyConfig):
+    """Round-to-nearest, weight-only, group-wise: no search (``alpha_grid`` and ``clip_search`` are unused)."""
+    name: str = "rtn_group"
+
+
+@dataclass
 class AwqConfig(_WeightOnlyConfig):
     """AWQ: activation-aware scales (``alpha_grid``), optional clipping search (``clip_search``)."""
     name: str = "awq"
@@ -499,6 +505,7 @@ _SCHEMAS = {
     ("quantizer", "rtn_lsq_schema"): RtnLsqConfig,
     ("quantizer", "identity_schema"): IdentityConfig,
     ("quantizer", "awq_schema"): AwqConfig,
+    ("quantizer", "rtn_group_schema"): RtnGroupConfig,
     ("quantizer", "quarot_schema"): QuaRotConfig,
     ("method", "schema"): MethodConfig,
     ("saliency", "schema"): SaliencyConfig,

@@ -140,6 +140,33 @@ def test_awq_w8_is_near_lossless_and_w4_beats_rtn_when_some_input_channels_are_l
     assert not any(p.requires_grad for p in awq4_model.parameters())
 
 
+@pytest.mark.parametrize("parts", ["decoder", "vision", "both"])
+def test_rtn_group_rounds_each_group_of_the_chosen_parts_to_nearest(parts):
+    """``quantizer=rtn_w4``: every target linear's weight becomes its own group-wise round-to-nearest
+    (written out here: each group's [min, max], widened to hold 0, on 2^b - 1 steps), nothing else changes."""
+    from sqil_exp.config import RtnGroupConfig
+    from sqil_exp.quant.registry import handler
+    from sqil_exp.quant.spec import spec_of
+
+    base = tiny_vla()
+    q = handler("rtn_group").ptq(copy.deepcopy(base), RtnGroupConfig(group_size=GROUP, parts=parts), None, {})
+    targets = set(spec_of(base, parts).linears)
+    assert targets
+    for name, layer in base.named_modules():
+        if not isinstance(layer, nn.Linear):
+            continue
+        got = q.get_submodule(name)
+        if name not in targets:
+            assert isinstance(got, nn.Linear) and torch.equal(got.weight, layer.weight)
+            continue
+        w = layer.weight.detach().reshape(layer.out_features, -1, GROUP)
+        lo, hi = w.amin(-1, keepdim=True).clamp(max=0), w.amax(-1, keepdim=True).clamp(min=0)
+        scale = ((hi - lo) / 15).clamp_min(1e-8)
+        zero = torch.round(-lo / scale)
+        want = ((torch.clamp(torch.round(w / scale) + zero, 0, 15) - zero) * scale).reshape(layer.weight.shape)
+        torch.testing.assert_close(got.dequantized_weight(), want, rtol=0, atol=1e-6)
+
+
 def test_awq_on_both_parts_scales_the_vit_through_its_gelu_and_saves():
     policy = tiny_vla()
     batch = calib(policy)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from sqil_exp.config import AwqConfig, QuaRotConfig, RtnLsqConfig
+from sqil_exp.config import AwqConfig, QuaRotConfig, RtnGroupConfig, RtnLsqConfig
 from sqil_exp.errors import UserError
 from sqil_exp.policies import make_policy
 from sqil_exp.policies.base import known_kinds
@@ -29,6 +29,7 @@ AWQ = AwqConfig(group_size=32, alpha_grid=4, lora_rank=4, lora_alpha=8.0)
 AWQ_BOTH = AwqConfig(group_size=32, alpha_grid=4, parts="both", clip_search=True, lora_rank=4)
 QUAROT = QuaRotConfig(group_size=32, rotation_seed=3, lora_rank=4)
 QUAROT_GPTQ = QuaRotConfig(group_size=32, rounding="gptq", lora_rank=4)
+RTN_GROUP = RtnGroupConfig(group_size=32, lora_rank=4)
 
 # (policy kind, quantizer config or None, whether the fine-tune's preparation (and a training step) follows)
 CASES = {f"fp-{k}": (k, None, False) for k in known_kinds()}
@@ -40,6 +41,7 @@ CASES.update({
     "quarot-rtn-vla": ("vla", QUAROT, False), "quarot-rtn-vla-lora": ("vla", QUAROT, True),
     "quarot-gptq-vla": ("vla", QUAROT_GPTQ, False), "quarot-gptq-vla-lora": ("vla", QUAROT_GPTQ, True),
     "awq-flow": ("flow", AWQ, False), "awq-flow-lora": ("flow", AWQ, True),
+    "rtn-group-vla": ("vla", RTN_GROUP, False), "rtn-group-vla-lora": ("vla", RTN_GROUP, True),
 })
 
 
