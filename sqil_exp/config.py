@@ -74,6 +74,10 @@ class HighwayEnvConfig:
     scaling: float = 1.75         # pixels per metre
     train_town: TownConfig = field(default_factory=TownConfig)
     new_town: TownConfig = field(default_factory=lambda: TownConfig(lanes=3, amplitude=4.0))
+    # more layouts of the train town: an episode of a train-town condition (tt, tn) with seed s plays layout
+    # (s // len(its weathers)) mod count of [train_town, *train_towns], so with the weathers every pairing
+    # recurs; the new town stays one layout none of them is
+    train_towns: List[TownConfig] = field(default_factory=list, metadata=KEYED_IF_SET)
     train_weathers: List[WeatherConfig] = field(default_factory=lambda: [WeatherConfig()])
     new_weathers: List[WeatherConfig] = field(default_factory=lambda: [WeatherConfig(contrast=0.6)])
     navigator: NavigatorConfig = field(default_factory=NavigatorConfig)
@@ -88,6 +92,10 @@ class HighwayEnvConfig:
         _require(self.route_length > 0 and self.max_steps >= 1, key, "route_length > 0 and max_steps >= 1")
         for t in ("train_town", "new_town"):
             _require(getattr(self, t).lanes >= 2, f"{key}.{t}.lanes", "a town needs >= 2 lanes")
+        for i, t in enumerate(self.train_towns):
+            _require(t.lanes >= 2, f"{key}.train_towns[{i}].lanes", "a town needs >= 2 lanes")
+            _require(t != self.new_town, f"{key}.train_towns[{i}]", "is the new town's layout; the new town must "
+                     "stay one the policy never trained on")
         for w in ("train_weathers", "new_weathers"):
             _require(len(getattr(self, w)) >= 1, f"{key}.{w}", "needs at least one weather")
         _require(min(self.navigator.tau_heading, self.navigator.tau_lateral) > 0, f"{key}.navigator",

@@ -88,6 +88,30 @@ def test_episodes_cycle_through_the_weathers_of_their_side():
     assert info["episode_metrics"]["weather"] == 1               # the per-episode results name the weather
 
 
+def test_more_train_town_layouts_take_turns_with_the_weathers_and_the_new_town_stays_one():
+    """``env.train_towns``: episode seed s of a train-town condition plays layout (s // 4) mod 3 of
+    [train_town, *train_towns]; the new-town conditions keep their one layout."""
+    cfg = _cfg("env.train_towns=[{lanes: 3, amplitude: 2.0, wavelength: 300.0},"
+               "{lanes: 5, amplitude: 5.0, wavelength: 600.0}]").env
+    tt, nt = make_env(cfg, condition="tt"), make_env(cfg, condition="nt")
+    lanes = {}
+    for seed in (0, 4, 8, 12, 13):
+        _, info = tt.reset(seed=seed)
+        assert info["town"] == (seed // 4) % 3 and info["weather"] == seed % 4
+        lanes[seed] = len(tt._env.road.network.graph["0"]["1"])
+    assert [lanes[s] for s in (0, 4, 8, 12, 13)] == [4, 3, 5, 4, 4]
+    for seed in (0, 4, 8):
+        _, info = nt.reset(seed=seed)
+        assert info["town"] == 0 and len(nt._env.road.network.graph["0"]["1"]) == 3
+    _, info, _ = _drive(tt, seed=4)
+    assert info["episode_metrics"]["town"] == 1
+
+
+def test_a_train_town_layout_equal_to_the_new_town_is_refused():
+    with pytest.raises(ConfigError, match="train_towns"):
+        _cfg("env.train_towns=[{lanes: 3, amplitude: 4.0, wavelength: 400.0}]")
+
+
 def test_the_navigator_steers_with_the_configured_time_constants():
     """Slower lateral time constants give the 5 Hz expert a gentler correction of the same offset."""
     def correction(*overrides):

@@ -143,9 +143,10 @@ class HighwayDriving(gym.Env):
             raise ValueError(f"highway condition {condition!r}: two letters town+weather from t/n "
                              "(tt, tn, nt, nn)")
         self.cfg, self.condition = cfg, condition
-        town = cfg.train_town if condition[0] == "t" else cfg.new_town
+        self.towns = [cfg.train_town, *getattr(cfg, "train_towns", [])] if condition[0] == "t" else [cfg.new_town]
+        town = self.towns[0]
         self.weathers = list(cfg.train_weathers if condition[1] == "t" else cfg.new_weathers)
-        self.weather_index = 0
+        self.weather_index, self.town_index = 0, 0
         config = {
             "observation": {"type": "GrayscaleObservation", "observation_shape": tuple(cfg.image),
                             "stack_size": cfg.stack, "weights": list(self.weather.grey_weights),
@@ -195,6 +196,10 @@ class HighwayDriving(gym.Env):
             self._noise = np.random.default_rng(seed + 7_919)
             self.weather_index = seed % len(self.weathers)
             self._env.config["observation"]["weights"] = list(self.weather.grey_weights)  # read by reset
+            self.town_index = (seed // len(self.weathers)) % len(self.towns)
+            town = self.towns[self.town_index]
+            self._env.config["lanes_count"] = town.lanes                                   # read by reset
+            self._env.config["town"] = {"lanes": town.lanes, "amplitude": town.amplitude, "wavelength": town.wavelength}
         frames, _ = self._env.reset(seed=seed)
         ego = self._env.vehicle
         self._s0 = float(ego.lane.local_coordinates(ego.position)[0])
@@ -203,7 +208,7 @@ class HighwayDriving(gym.Env):
                                     nav.tau_heading, nav.tau_lateral, nav.max_heading)
         self._t = 0
         self._commands = np.zeros(3, int)
-        return self._obs(frames), {"condition": self.condition, "weather": self.weather_index}
+        return self._obs(frames), {"condition": self.condition, "weather": self.weather_index, "town": self.town_index}
 
     def step(self, action):
         frames, reward, term, trunc, info = self._env.step(np.clip(np.asarray(action, np.float32), -1, 1))
@@ -230,7 +235,7 @@ class HighwayDriving(gym.Env):
                 "infractions_per_km": (int(collided) + int(offroad)) / km, "km": progress / 1000.0,
                 "mean_speed": progress / max(self._t / self.cfg.policy_frequency, 1e-9),
                 "lane_changes_commanded": int(self._commands[LEFT] + self._commands[RIGHT]),
-                "weather": self.weather_index}
+                "weather": self.weather_index, "town": self.town_index}
 
     def render(self):
         return self._env.render()
