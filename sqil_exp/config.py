@@ -155,7 +155,8 @@ class LeanSacExpertConfig:
     train_freq: int = 1           # env steps between rounds of updates
     gradient_steps: int = 1       # updates per round
     net_arch: List[int] = field(default_factory=lambda: [256, 256])
-    checkpoint_every: int = 10_000
+    # env steps between saved states (at an episode's end); not keyed: a resumed run is the uninterrupted one
+    checkpoint_every: int = field(default=25_000, metadata=NOT_KEYED)
     eval_episodes: int = 5
     seed: int = 0
 

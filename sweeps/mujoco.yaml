@@ -5,7 +5,7 @@ name: mujoco
 title: "DeepMind Control, W4A4 (paper Table \"mujoco\")"
 experiment: dmc_w4a4
 params:
-  env: dmc/cartpole_balance,dmc/walker_stand,dmc/cheetah_run,dmc/finger_spin
+  env: dmc/cartpole_balance,dmc/walker_stand,dmc/hopper_stand,dmc/cheetah_run,dmc/finger_spin,dmc/humanoid_stand,dmc/humanoid_walk
   method: fp,ptq,qat,lppd,qrd,sqil
   seed: 0,1,2,3,4
 prefetch:                       # shared stages first, in parallel: every task's expert, every FP policy

@@ -94,3 +94,12 @@ def test_the_lean_expert_learns_to_balance_the_cartpole(tmp_path):
                                           eval_episodes=3, seed=0), tmp_path)
     assert meta["expert_return_mean"] > 700, meta
     assert math.isfinite(meta["expert_return_std"])
+
+
+def test_how_often_the_state_is_saved_is_not_part_of_the_experts_key():
+    from sqil_exp.config import compose, to_typed
+    from sqil_exp.pipeline import plan
+
+    keys = [plan(to_typed(compose(["+experiment=dmc_w4a4", f"expert.checkpoint_every={n}"])))["expert"]
+            for n in (1000, 25000)]
+    assert keys[0] == keys[1]

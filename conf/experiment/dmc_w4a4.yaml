@@ -1,7 +1,9 @@
 # @package _global_
 # The paper's physics setting (Table "mujoco"): W4A4 tensor-wise RTN PTQ, LSQ fine-tuning,
 # beta=2, p=20 %, D=L2, lr 3e-4, at a budget sized for a 2-core CPU. trainer=paper: 1M steps.
+# Experts: SAC on the state vector, env.expert_steps env steps per task.
 defaults:
+  - override /expert: lean_sac     # SB3's SAC update in plain torch: expert=sac is stable-baselines3's own
   - override /quantizer: w4a4
   - override /saliency: gaussian
   - override /trainer: dmc

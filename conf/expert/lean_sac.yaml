@@ -11,6 +11,6 @@ learning_rate: 3.0e-4
 train_freq: 1
 gradient_steps: 1
 net_arch: [256, 256]
-checkpoint_every: 10000
+checkpoint_every: 25000   # env steps; the state holds the whole replay buffer
 eval_episodes: 5
 seed: 0

@@ -4,4 +4,4 @@ defaults:
 name: cartpole_balance
 dmc_domain: cartpole
 dmc_task: balance
-expert_steps: 40000   # SAC budget (batch 128, 1 update per step) sized for this CPU
+expert_steps: 40000   # SAC env steps (batch 128, 1 update per step); a raised budget continues

@@ -4,4 +4,4 @@ defaults:
 name: cheetah_run
 dmc_domain: cheetah
 dmc_task: run
-expert_steps: 100000   # SAC budget (batch 128, 1 update per step) sized for this CPU
+expert_steps: 500000   # SAC env steps (expert=lean_sac, ~200 a second on one core here); a raised budget continues

@@ -4,4 +4,4 @@ defaults:
 name: finger_spin
 dmc_domain: finger
 dmc_task: spin
-expert_steps: 80000   # SAC budget (batch 128, 1 update per step) sized for this CPU
+expert_steps: 300000   # SAC env steps (expert=lean_sac, ~200 a second on one core here); a raised budget continues

@@ -4,4 +4,4 @@ defaults:
 name: humanoid_walk
 dmc_domain: humanoid
 dmc_task: walk
-expert_steps: 500000   # SAC budget that reaches a usable expert on this CPU
+expert_steps: 2000000   # SAC env steps (expert=lean_sac, ~200 a second on one core here); a raised budget continues

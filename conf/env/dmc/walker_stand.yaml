@@ -4,4 +4,4 @@ defaults:
 name: walker_stand
 dmc_domain: walker
 dmc_task: stand
-expert_steps: 80000   # SAC budget (batch 128, 1 update per step) sized for this CPU
+expert_steps: 80000   # SAC env steps (batch 128, 1 update per step); a raised budget continues
