@@ -1,4 +1,5 @@
-# make run    - install into .venv, then the main job: the DMC table (sweeps/mujoco.yaml) -> reports/mujoco.*
+# make run    - install into .venv, then the main job: the DMC table on two tasks (sweeps/mujoco_quick.yaml, ~30 min)
+# make mujoco - the seven-task DMC table (sweeps/mujoco.yaml) -> reports/mujoco.* (hours: the humanoid experts)
 # make test   - install into .venv, then the test suite (the long tests are marked slow and skipped)
 # make smoke  - the whole pipeline on cartpole-balance with tiny budgets (~2 minutes)
 # make driving - the NoCrash-style driving table (sweeps/cilrs_main.yaml) -> reports/cilrs_main.*
@@ -7,7 +8,7 @@
 PY := .venv/bin/python
 STAMP := .venv/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
 
-.PHONY: install run test test-all smoke report bench driving libero libero-experts deploy-bench clean-cache
+.PHONY: install run mujoco test test-all smoke report bench driving libero libero-experts deploy-bench clean-cache
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv .venv
@@ -19,6 +20,9 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 run: install
+	$(PY) -m sqil_exp.sweep sweeps/mujoco_quick.yaml
+
+mujoco: install
 	$(PY) -m sqil_exp.sweep sweeps/mujoco.yaml
 
 test: install
@@ -31,7 +35,7 @@ smoke: install
 	$(PY) -m sqil_exp +experiment=smoke
 
 report: install
-	$(PY) -m sqil_exp.report sweeps/mujoco.yaml
+	$(PY) -m sqil_exp.report sweeps/mujoco_quick.yaml
 
 bench: install
 	$(PY) benchmarks/objective_cost.py
