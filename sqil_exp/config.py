@@ -172,9 +172,15 @@ class LeanSacExpertConfig:
 class IdmExpertConfig:
     kind: str = "idm"             # highway-env's IDM + MOBIL twin of the ego (no training)
     eval_episodes: int = 10       # the expert's own record, reported beside the table
+    # the conditions its record is measured in beside the demo condition (e.g. [nt]: can the navigator
+    # itself drive the new town?), each reported beside the policies' row
+    conditions: List[str] = field(default_factory=list, metadata=KEYED_IF_SET)
 
     def check(self, key: str) -> None:
         _require(self.eval_episodes >= 1, f"{key}.eval_episodes", "must be >= 1")
+        for c in self.conditions:
+            _require(len(c) == 2 and not set(c) - {"t", "n"}, f"{key}.conditions",
+                     f"got {c!r}; a condition is town+weather from t (train) / n (new): tt, tn, nt, nn")
 
 
 @dataclass

@@ -157,7 +157,12 @@ def render_conditions(spec: TableSpec, runs: pd.DataFrame, failed: list[Path],
     if "expert.expert_success_rate" in runs:
         e = runs["expert.expert_success_rate"].dropna()
         expert = f"Expert (IDM) on the demonstration condition: success {100 * e.iloc[0]:.0f} % " \
-                 f"over {int(runs['expert.expert_episodes'].dropna().iloc[0])} episodes." if len(e) else ""
+                 f"over {int(runs['expert.expert_episodes'].dropna().iloc[0])} episodes" if len(e) else ""
+        others = [(c, runs[f"expert.expert_success_rate_{c}"].dropna()) for c in table.conditions
+                  if f"expert.expert_success_rate_{c}" in runs]
+        others = [f"{c} {100 * v.iloc[0]:.0f} %" for c, v in others if len(v)]
+        expert += (f"; in {', '.join(others)} (the navigator's own driving, privileged state, no images)"
+                   if others and expert else "") + ("." if expert else "")
     else:
         expert = ""
     metrics = ", ".join(f"{m.label or m.name} = {m.doc or m.name}" for m in table.metrics)

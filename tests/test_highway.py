@@ -242,6 +242,21 @@ def test_the_cilrs_report_has_success_and_driving_score_per_condition(tmp_path):
     assert (tmp_path / "r" / "cilrs_main.png").stat().st_size > 1000
 
 
+def test_the_navigators_record_in_other_conditions_is_measured_and_reported(tmp_path):
+    """``expert.conditions=[nt]``: the expert stage drives the new town too; the report names it."""
+    from sqil_exp.domains import expert_of
+
+    cfg = _cfg("expert.eval_episodes=2", "expert.conditions=[nt]")
+    meta = expert_of(cfg.expert).train(cfg, None, tmp_path)
+    assert {"expert_success_rate", "expert_success_rate_nt", "expert_driving_score_nt"} <= set(meta)
+    assert 0.0 <= meta["expert_success_rate_nt"] <= 1.0
+    _metrics(tmp_path / "runs", "fp", 0, {"tt": 0.9, "tn": 0.8, "nt": 0.7, "nn": 0.6})
+    m = tmp_path / "runs" / "highway" / "method=fp,seed=0" / "metrics.json"
+    m.write_text(json.dumps(json.loads(m.read_text()) | {"expert.expert_success_rate_nt": 0.5}))
+    _, md = write_report(load_spec(ROOT / "sweeps" / "cilrs_main.yaml"), tmp_path / "runs", tmp_path / "r", command="x")
+    assert "in nt 50 %" in md.read_text()
+
+
 def test_camera_images_stored_channels_last_are_perturbed_patch_by_patch_too():
     pert = PatchPerturbation("mean", grid=2, key="agentview_rgb", channels_last=True)
     obs = {"agentview_rgb": torch.randint(0, 255, (1, 6, 6, 3), dtype=torch.uint8)}

@@ -251,9 +251,10 @@ class IdmExpert:
         return self.env.expert_action
 
 
-def measure_idm(env_cfg: Any, episodes: int, seed: int = 10_000) -> dict:
-    """The expert's own record on the demonstration condition (seeds disjoint from demos and evaluation)."""
-    env = HighwayDriving(env_cfg, env_cfg.demo_condition)
+def measure_idm(env_cfg: Any, episodes: int, seed: int = 10_000, condition: str | None = None) -> dict:
+    """The expert's own record on a condition, the demonstration one by default (seeds disjoint from demos
+    and evaluation)."""
+    env = HighwayDriving(env_cfg, condition or env_cfg.demo_condition)
     expert = IdmExpert(env)
     rets, succ, ds = [], [], []
     for i in range(episodes):
@@ -290,7 +291,12 @@ class Idm(Expert):
     """The navigator's own action; nothing to train, its record measured on the demo condition."""
 
     def train(self, cfg, domain, out) -> dict:
-        return measure_idm(cfg.env, episodes=cfg.expert.eval_episodes)
+        meta = measure_idm(cfg.env, episodes=cfg.expert.eval_episodes)
+        for c in getattr(cfg.expert, "conditions", []):
+            if c != cfg.env.demo_condition:
+                meta |= {f"{k}_{c}": v for k, v in measure_idm(cfg.env, cfg.expert.eval_episodes, condition=c).items()
+                         if k in ("expert_success_rate", "expert_driving_score")}
+        return meta
 
     def load(self, cfg, path, env):
         return IdmExpert(env).act
