@@ -238,6 +238,11 @@ class QuantizerConfig:
     lora_rank: int = field(default=32, metadata=KEYED_IF_SET)        # QLoRA adapters on the frozen base
     lora_alpha: float = field(default=16.0, metadata=KEYED_IF_SET)
 
+    def setting(self) -> str:
+        """How a report names this quantizer's setting (a table's ``setting`` pivot): its name, and where a
+        weight-only quantizer picks them, the parts and the group size (bits are their own pivot)."""
+        return self.name
+
     def check(self, key: str) -> None:
         from .quant.registry import handler   # noqa: PLC0415
 
@@ -289,6 +294,9 @@ class RtnLsqConfig(QuantizerConfig):
 @dataclass
 class _WeightOnlyConfig(QuantizerConfig):
     """Weight-only group-wise PTQ of the policy's ``quant_spec`` linears; QLoRA fine-tuning."""
+
+    def setting(self) -> str:
+        return f"{self.name} {self.parts} {'per-channel' if self.group_size == -1 else f'g{self.group_size}'}"
 
     def check(self, key: str) -> None:
         super().check(key)

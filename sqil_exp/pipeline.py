@@ -198,6 +198,7 @@ def _metrics(cfg: Config, stages: dict[str, Stage], cache: Cache) -> dict:
     m = {
         "task": cfg.env.name, "domain": cfg.env.domain, "method": cfg.method.name, "seed": cfg.seed,
         "quantizer": q.name if cfg.method.quantized else "none",
+        "setting": q.setting() if cfg.method.quantized else "none",
         "weight_bits": q.weight_bits if cfg.method.quantized else 32,
         "act_bits": (q.act_bits or 32) if cfg.method.quantized else 32,
         "beta": cfg.method.beta, "p": cfg.method.p, "distance": cfg.method.distance,

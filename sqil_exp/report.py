@@ -22,7 +22,20 @@ from .table import REQUIRED_FOR_REPORT, SpecError, TableSpec, exit_with, load_ta
 from .table import pairs as table_pairs
 
 KEYS = ["task", "method", "quantizer", "weight_bits", "act_bits", "beta", "p", "distance", "weighting",
-        "every_k", "perturbation"]
+        "every_k", "perturbation", "setting"]
+
+
+def _with_setting(runs: pd.DataFrame) -> pd.DataFrame:
+    """``setting`` (the quantizer with its parts and group size, see QuantizerConfig.setting) on every run;
+    runs from before it have their quantizer's name."""
+    if "quantizer" not in runs:
+        return runs
+    setting = runs["setting"] if "setting" in runs else pd.Series(None, index=runs.index, dtype=object)
+    return runs.assign(setting=setting.where(setting.notna(), runs["quantizer"]))
+
+
+def _bits(runs: pd.DataFrame) -> pd.Series:
+    return "W" + runs["weight_bits"].astype(str) + "A" + runs["act_bits"].astype(str)
 
 
 def _fp_key(run_dir: str) -> str | None:
@@ -39,7 +52,7 @@ def collect(root: Path) -> tuple[pd.DataFrame, list[Path]]:
         m["run_dir"], m["fp_key"] = str(f.parent), _fp_key(f.parent)
         rows.append(m)
     failed = sorted(p.parent for p in root.rglob("error.txt") if not (p.parent / "metrics.json").exists())
-    return pd.DataFrame(rows), failed
+    return _with_setting(pd.DataFrame(rows)), failed
 
 
 def aggregate(runs: pd.DataFrame, metric: str, prefix: str = "evaluate.", scale: float = 1.0) -> pd.DataFrame:
@@ -58,7 +71,7 @@ def aggregate(runs: pd.DataFrame, metric: str, prefix: str = "evaluate.", scale:
                 n_seeds=("seed", "nunique")).reset_index()
     out["std"] = out["std"].fillna(0.0)
     out.insert(keys.index("act_bits") + 1, "metric", metric)
-    out["bits"] = "W" + out["weight_bits"].astype(str) + "A" + out["act_bits"].astype(str)
+    out["bits"] = _bits(out)
     return out
 
 
@@ -175,6 +188,21 @@ def render_conditions(spec: TableSpec, runs: pd.DataFrame, failed: list[Path],
     return agg[cols], "\n".join(lines) + "\n", pairs
 
 
+def _fp_reference(runs: pd.DataFrame, metric: str, scale: float) -> list[str]:
+    """A table without an FP row (a PTQ map): the FP policy's figure from the reference evaluation its runs
+    made of the same episodes (one per task and training seed)."""
+    col = next((c for c in (f"evaluate_fp.{metric}_mean", f"evaluate_fp.{metric}") if c in runs), None)
+    if "fp" in set(runs["method"]) or col is None:
+        return []
+    ref = runs.dropna(subset=[col]).drop_duplicates(["task", "seed"])
+    if ref.empty:
+        return []
+    cells = ", ".join(f"{task} {g[col].mean() * scale:.1f} ({int(g['evaluate_fp.episodes'].sum())} ep)"
+                      if "evaluate_fp.episodes" in g else f"{task} {g[col].mean() * scale:.1f}"
+                      for task, g in ref.groupby("task", sort=False))
+    return ["", f"FP (the policy every cell quantizes, on the same episodes, evaluated in its runs): {cells}."]
+
+
 def binomial_se(agg: pd.DataFrame, scale: float) -> pd.DataFrame:
     """Where one seed stands behind a success rate, its spread is the binomial standard error of the
     episodes, sqrt(p (1 - p) / n), not a (zero) std over seeds; ``error`` says which one a cell shows."""
@@ -202,7 +230,7 @@ def render(spec: TableSpec, runs: pd.DataFrame, failed: list[Path], command: str
     cell = agg.assign(cell=[f"{m:.1f} ± {s:.1f}" + (f" ({p:g})" if pd.notna(p) else "")
                             for m, s, p in zip(agg["mean"], agg["std"], agg["paper"])])
     rows, cols = table.rows, table.columns
-    wide = cell.pivot_table(index=rows, columns=cols, values="cell", aggfunc="first", sort=False)
+    wide = cell.pivot_table(index=rows, columns=cols, values="cell", aggfunc="first", sort=False).fillna("-")
     if order and cols == "method":
         wide = wide[[c for c in order if c in wide.columns]]
     if order and rows == "method":
@@ -215,7 +243,7 @@ def render(spec: TableSpec, runs: pd.DataFrame, failed: list[Path], command: str
         else "std over seeds"
     lines = _header(spec, runs, command, f"{metric}{' (%)' if scale == 100 else ''} mean ± {spread} (the "
                                          "paper's figure in parentheses where it has one)")
-    lines += [wide.to_markdown(), "", _counts(agg)]
+    lines += [wide.to_markdown(), "", _counts(agg)] + _fp_reference(runs, metric, scale)
     if table.per_condition:
         lines += ["", per_condition(runs, metric, scale, order, table.condition_label)]
     pairs, notes = comparisons(spec, runs)
@@ -226,7 +254,10 @@ def render(spec: TableSpec, runs: pd.DataFrame, failed: list[Path], command: str
         lines += ["", stage_times(runs)]
     lines += _footer(spec, failed, runs)
     cols_out = ["task", "method", "quantizer", "bits", "weight_bits", "act_bits", "metric", "mean", "std",
-                "n_episodes", "n_seeds", "paper"] + (["error"] if rate else []) + [k for k in KEYS[5:] if k in agg]
+                "n_episodes", "n_seeds", "paper"] + (["error"] if rate else []) + [k for k in KEYS[5:] if k in agg
+                                                                                   and k != "setting"]
+    if "setting" in agg and (agg["setting"] != agg["quantizer"]).any():   # parts and group size: when they say more
+        cols_out.append("setting")
     return agg[cols_out], "\n".join(lines) + "\n", pairs
 
 
@@ -304,6 +335,36 @@ def _same_fp(x, y) -> bool:
     return x == y or (pd.isna(x) and pd.isna(y))
 
 
+def _variants(runs: pd.DataFrame, keys: list[str]) -> pd.Series:
+    """Each run's values of the table's pivots other than task and method (e.g. setting and bits in a PTQ map),
+    as one label; "" when the table has none: then a method is one row of the table."""
+    if not keys:
+        return pd.Series("", index=runs.index)
+    cols = [(_bits(runs) if k == "bits" else runs[k].astype(str)) for k in keys]
+    return pd.Series([" ".join(v) for v in zip(*cols)], index=runs.index)
+
+
+REFERENCE = "\0reference"   # b's side of a pair is each a-run's own evaluation of the FP policy (evaluate_fp)
+
+
+def _variant_pairs(runs: pd.DataFrame, pairs: list[tuple[str, str]]) -> list[tuple[str, str, str, str]]:
+    """(a, b, a's variant, b's variant): each variant of a against b's same variant, or against b's only one
+    (the FP policy of a PTQ map is one row however many quantizer settings the map has). A table that runs
+    no FP row (a PTQ map) pairs each method with the FP evaluation its runs made of the same episodes."""
+    out, methods = [], set(runs["method"])
+    for a, b in pairs:
+        vb_all = list(dict.fromkeys(runs.loc[runs["method"] == b, "_variant"]))
+        for va in dict.fromkeys(runs.loc[runs["method"] == a, "_variant"]):
+            if va in vb_all:
+                out.append((a, b, va, va))
+            elif len(vb_all) == 1:
+                out.append((a, b, va, vb_all[0]))
+    if "fp" not in methods:
+        out += [(a, "fp", va, REFERENCE) for a in sorted(methods, key=str)
+                for va in dict.fromkeys(runs.loc[runs["method"] == a, "_variant"])]
+    return out
+
+
 def comparisons(spec: TableSpec, runs: pd.DataFrame) -> tuple[pd.DataFrame, list[str]]:
     """Every pair of :func:`sqil_exp.table.pairs` on the same episodes (same task, training seed, condition,
     eval seed and episode; two runs from different FP policies are not paired, see _mixed_fp), for each task
@@ -317,15 +378,19 @@ def comparisons(spec: TableSpec, runs: pd.DataFrame) -> tuple[pd.DataFrame, list
         cells = [(None, t.metric, _field(t.metric), t.scale, t.rate or t.metric == "success_rate", t.effect)]
     logs = {d: stats.read_episodes(d) for d in runs["run_dir"]}            # each run's episodes, read once
     missing = runs[[logs[d] is None for d in runs["run_dir"]]]
+    runs = runs.assign(_variant=_variants(runs, [k for k in (t.rows, t.columns) if k not in ("task", "method")]))
     rows, dropped = [], 0
-    for a, b in table_pairs(_methods(spec, runs), t.paired):
+    for a, b, va, vb in _variant_pairs(runs, table_pairs(_methods(spec, runs), t.paired)):
         for task, g in runs.groupby("task", sort=False):
             data = {cell[:2]: ([], [], [], []) for cell in cells}         # seed, stratum, a, b
             for seed, gs in g.groupby("seed"):
-                ra, rb = gs[gs["method"] == a], gs[gs["method"] == b]
+                ra = gs[(gs["method"] == a) & (gs["_variant"] == va)]
+                rb = ra if vb == REFERENCE else gs[(gs["method"] == b) & (gs["_variant"] == vb)]
                 if ra.empty or rb.empty or not _same_fp(ra["fp_key"].iloc[0], rb["fp_key"].iloc[0]):
                     continue
-                la, lb = logs[ra["run_dir"].iloc[0]], logs[rb["run_dir"].iloc[0]]
+                la = logs[ra["run_dir"].iloc[0]]
+                lb = stats.read_episodes(ra["run_dir"].iloc[0], "evaluate_fp") if vb == REFERENCE \
+                    else logs[rb["run_dir"].iloc[0]]
                 if la is None or lb is None:
                     continue
                 for cond, label, fld, scale, *_ in cells:
@@ -342,7 +407,9 @@ def comparisons(spec: TableSpec, runs: pd.DataFrame) -> tuple[pd.DataFrame, list
                     continue
                 c = stats.compare(seeds, strata, xa, xb, rate=rate)
                 verdict = "resolved" if c.resolved else f"not resolved at n = {c.n} (MDE {c.mde:.1f})"
-                rows.append({"pair": f"{a} vs {b}", "first": a, "second": b, "task": task, "condition": cond,
+                shown_b = "" if vb in ("", va, REFERENCE) else f" ({vb})"
+                name = f"{a}{f' ({va})' if va else ''} vs {b}{shown_b}"
+                rows.append({"pair": name, "first": a, "second": b, "task": task, "condition": cond,
                              "metric": label, "seeds": c.seeds, "episodes": c.n, "both": c.both,
                              "first_only": c.first_only, "second_only": c.second_only, "neither": c.neither,
                              "sign_p": c.sign_p, "difference": c.difference, "ci_low": c.ci_low,

@@ -68,13 +68,14 @@ def sign_test(a: int, b: int) -> float:
 
 
 # ---------------------------------------------------------------- episodes and pairing
-def episodes_file(run_dir: str | Path) -> Path | None:
-    """A run's own evaluation log: the ``evaluate`` stage named in ``stages.json``, else the run folder's
-    ``stages/evaluate/episodes.jsonl`` link; None when there is none."""
+def episodes_file(run_dir: str | Path, stage_name: str = "evaluate") -> Path | None:
+    """A run's evaluation log (``stage_name``: its own ``evaluate``, or a reference's, ``evaluate_fp``): the
+    stage named in ``stages.json``, else the run folder's ``stages/<stage_name>/episodes.jsonl`` link; None
+    when there is none."""
     run_dir = Path(run_dir)
     f = run_dir / "stages.json"
-    stage = json.loads(f.read_text()).get("evaluate") if f.exists() else None
-    for log in ([Path(stage["path"]) / "episodes.jsonl"] if stage else []) + [run_dir / "stages/evaluate/episodes.jsonl"]:
+    stage = json.loads(f.read_text()).get(stage_name) if f.exists() else None
+    for log in ([Path(stage["path"]) / "episodes.jsonl"] if stage else []) + [run_dir / f"stages/{stage_name}/episodes.jsonl"]:
         if log.exists():
             return log
     return None
@@ -87,9 +88,9 @@ def episode_values(rows: list[dict], field: str, scale: float = 1.0) -> dict[tup
     return {(r.get("condition"), r["eval_seed"], r["episode"]): scale * float(r.get(field, 0.0) or 0.0) for r in rows}
 
 
-def read_episodes(run_dir: str | Path) -> list[dict] | None:
-    """The episodes of a run's evaluation log (None: no log)."""
-    log = episodes_file(run_dir)
+def read_episodes(run_dir: str | Path, stage_name: str = "evaluate") -> list[dict] | None:
+    """The episodes of a run's evaluation log (None: no log); ``stage_name`` as in :func:`episodes_file`."""
+    log = episodes_file(run_dir, stage_name)
     if log is None:
         return None
     rows = []

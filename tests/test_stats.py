@@ -164,3 +164,43 @@ def test_the_report_warns_of_unmatched_episodes_and_says_how_many(tmp_path):
     assert "2 episodes that only one run of a pair has were left out of its pair." in md.read_text()
     row = pd.read_csv(tmp_path / "reports" / "mujoco_pairs.csv").iloc[0]
     assert row["episodes"] == 8 and row["difference"] == pytest.approx(-10.0) and row["resolved"]
+
+
+def _map_run(root: Path, setting: str, bits: int, seed: int, success: list[int], fp: list[int]) -> None:
+    """A PTQ-map run: method ptq at one quantizer setting, its own evaluation and its FP reference's."""
+    d = root / "libero_object" / f"{setting.replace(' ', '_')},bits={bits},seed={seed}"
+    for stage, s in (("evaluate", success), ("evaluate_fp", fp)):
+        (d / "stages" / stage).mkdir(parents=True)
+        (d / "stages" / stage / "episodes.jsonl").write_text("".join(
+            json.dumps({"eval_seed": 0, "episode": e, "task_id": e % 10, "init_state": e // 10, "success": bool(v),
+                        "ok": True}) + "\n" for e, v in enumerate(s)))
+    (d / "metrics.json").write_text(json.dumps({
+        "task": "libero_object", "method": "ptq", "seed": seed, "quantizer": setting.split()[0],
+        "setting": setting, "weight_bits": bits, "act_bits": 32, "evaluate.episodes": len(success),
+        "evaluate.success_rate": float(np.mean(success)), "evaluate_fp.episodes": len(fp),
+        "evaluate_fp.success_rate": float(np.mean(fp))}))
+
+
+def test_a_ptq_map_pairs_every_setting_with_the_fp_evaluation_of_its_runs(tmp_path):
+    """sweeps/libero_ptq_map.yaml runs PTQ only: each (setting, bits) cell is paired with the FP policy's
+    evaluation on the same episodes, which each of its runs made; the table has one row per setting."""
+    rng = np.random.default_rng(0)
+    fp = list((rng.random(60) < 0.8).astype(int))
+    lossless = list(fp)
+    broken = [v if i % 3 else 0 for i, v in enumerate(fp)]             # loses a third of FP's successes
+    _map_run(tmp_path / "runs", "awq decoder g128", 4, 0, lossless, fp)
+    _map_run(tmp_path / "runs", "rtn_group both g32", 2, 0, broken, fp)
+    _, md = write_report(load_spec(ROOT / "sweeps" / "libero_ptq_map.yaml"), tmp_path / "runs",
+                         tmp_path / "reports", command="x")
+    text = md.read_text()
+    df = pd.read_csv(tmp_path / "reports" / "libero_ptq_map_pairs.csv").set_index("pair")
+    assert set(df.index) == {"ptq (awq decoder g128 W4A32) vs fp", "ptq (rtn_group both g32 W2A32) vs fp"}
+    assert df.loc["ptq (awq decoder g128 W4A32) vs fp", "difference"] == 0
+    bad = df.loc["ptq (rtn_group both g32 W2A32) vs fp"]
+    assert bad["difference"] == pytest.approx(-100 * (np.array(fp) - np.array(broken)).mean())
+    assert bad["ci_high"] < 0 and bad["resolved"] and bad["second_only"] == sum(fp) - sum(broken)
+    table = [line for line in text.splitlines() if line.startswith("| ")]
+    assert any(line.startswith("| awq decoder g128 ") for line in table)
+    assert any(line.startswith("| rtn_group both g32 ") for line in table)
+    assert f"FP (the policy every cell quantizes, on the same episodes, evaluated in its runs): " \
+           f"libero_object {100 * np.mean(fp):.1f} (60 ep)." in text
