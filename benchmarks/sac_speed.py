@@ -4,7 +4,8 @@
 
 Each variant trains stable-baselines3's SAC as ``sqil_exp.domains.sac_expert.train_sac`` does (MlpPolicy
 [256, 256], lr 3e-4, batch 128, one torch thread) for ``--steps`` env steps past a 500-step warm-up,
-and prints env steps per second, gradient steps per second and the update-to-data ratio (UTD): what a
+and prints env steps per CPU-second (this process's CPU time: another load on the machine costs wall
+time, not this), gradient steps per CPU-second and the update-to-data ratio (UTD): what a
 variant buys in speed, and what it changes in the learning (a lower UTD or a larger batch is another
 learning curve, to be checked on returns before it becomes a default). Variants alternate in rounds,
 so drift of the machine hits them alike; medians are printed, with the time of the env alone.
@@ -48,16 +49,16 @@ def run(task: str, variant: tuple, steps: int) -> tuple[float, float]:
                 batch_size=batch, train_freq=freq, gradient_steps=grad, policy_kwargs={"net_arch": [256, 256]},
                 seed=0, device="cpu", verbose=0)
     model.learn(500, progress_bar=False)
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     model.learn(steps, reset_num_timesteps=False, progress_bar=False)
-    dt = time.perf_counter() - t0
+    dt = time.process_time() - t0
     updates = steps / (freq * n_envs) * grad
     return steps / dt, updates / dt
 
 
 def run_lean(task: str, steps: int) -> tuple[float, float]:
     """(env steps / s, updates / s) of ``expert=lean_sac`` (batch 128, 1 update a step) past the same warm-up:
-    the wall time of its training to 500 + ``steps`` minus that to 500 (fresh folders, one eval episode each)."""
+    the CPU time of its training to 500 + ``steps`` minus that to 500 (fresh folders, one eval episode each)."""
     import tempfile
     from pathlib import Path
 
@@ -73,9 +74,9 @@ def run_lean(task: str, steps: int) -> tuple[float, float]:
                                     train_freq=1, gradient_steps=1, net_arch=[256, 256], checkpoint_every=10 ** 9,
                                     eval_episodes=1, seed=0))
         with tempfile.TemporaryDirectory() as tmp:
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             train_lean_sac(lambda seed: DmcEnv(dom, name, seed=seed), cfg, Path(tmp))
-            times.append(time.perf_counter() - t0)
+            times.append(time.process_time() - t0)
     dt = times[1] - times[0]
     return steps / dt, steps / dt
 
@@ -83,12 +84,12 @@ def run_lean(task: str, steps: int) -> tuple[float, float]:
 def env_alone(task: str, steps: int) -> float:
     env = make_vec(task, 1).envs[0]
     env.reset(seed=0)
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for _ in range(steps):
         _, _, term, trunc, _ = env.step(env.action_space.sample())
         if term or trunc:
             env.reset()
-    return steps / (time.perf_counter() - t0)
+    return steps / (time.process_time() - t0)
 
 
 def main() -> None:
@@ -107,12 +108,12 @@ def main() -> None:
     model = next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")), "?")
     print(f"CPU: {model}; 1 torch thread; load average {os.getloadavg()[0]:.2f}; {args.task}, {args.steps} steps "
           f"past a 500-step warm-up, median of {args.rounds} rounds")
-    print(f"  {'variant':44s} {'UTD':>5s} {'env steps/s':>12s} {'updates/s':>10s}")
+    print(f"  {'variant':44s} {'UTD':>5s} {'env steps/CPU-s':>15s} {'updates/CPU-s':>13s}")
     for name, v in {**VARIANTS, LEAN: (1, 1, 1, 128)}.items():
         n_envs, freq, grad, _ = v
         sps = statistics.median(r[0] for r in res[name])
         ups = statistics.median(r[1] for r in res[name])
-        print(f"  {name:44s} {grad / (freq * n_envs):5.2f} {sps:12.1f} {ups:10.1f}")
+        print(f"  {name:44s} {grad / (freq * n_envs):5.2f} {sps:15.1f} {ups:13.1f}")
     print(f"  the env alone (random actions): {env_alone(args.task, 3000):.0f} steps/s")
 
 
