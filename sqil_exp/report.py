@@ -38,10 +38,15 @@ def _bits(runs: pd.DataFrame) -> pd.Series:
     return "W" + runs["weight_bits"].astype(str) + "A" + runs["act_bits"].astype(str)
 
 
-def _fp_key(run_dir: str) -> str | None:
-    """The cache key of the FP policy a run used (None for a run folder from before stages.json)."""
+def _stage_key(run_dir: str, stage: str) -> str | None:
+    """The cache key of a run's stage, e.g. the FP policy it used (None for a run folder from before
+    stages.json)."""
     f = Path(run_dir) / "stages.json"
-    return json.loads(f.read_text()).get("fp", {}).get("key") if f.exists() else None
+    return json.loads(f.read_text()).get(stage, {}).get("key") if f.exists() else None
+
+
+def _fp_key(run_dir: str) -> str | None:
+    return _stage_key(run_dir, "fp")
 
 
 def collect(root: Path) -> tuple[pd.DataFrame, list[Path]]:
@@ -49,13 +54,23 @@ def collect(root: Path) -> tuple[pd.DataFrame, list[Path]]:
     rows = []
     for f in sorted(root.rglob("metrics.json")):
         m = json.loads(f.read_text())
-        m["run_dir"], m["fp_key"] = str(f.parent), _fp_key(f.parent)
+        m["run_dir"], m["fp_key"], m["eval_key"] = str(f.parent), _fp_key(f.parent), _stage_key(f.parent, "evaluate")
         rows.append(m)
     failed = sorted(p.parent for p in root.rglob("error.txt") if not (p.parent / "metrics.json").exists())
-    return _with_setting(pd.DataFrame(rows)), failed
+    runs = _with_setting(pd.DataFrame(rows))
+    if "eval_key" in runs:   # two run folders of one evaluation (e.g. FP under every swept budget) count once
+        runs = runs[runs["eval_key"].isna() | ~runs["eval_key"].duplicated()].reset_index(drop=True)
+    return runs, failed
 
 
-def aggregate(runs: pd.DataFrame, metric: str, prefix: str = "evaluate.", scale: float = 1.0) -> pd.DataFrame:
+def _with_steps(runs: pd.DataFrame) -> pd.DataFrame:
+    """``steps``: the fine-tune's step budget of each run, 0 for a policy without one (FP, PTQ)."""
+    steps = runs["finetune.steps"] if "finetune.steps" in runs else pd.Series(0, index=runs.index)
+    return runs.assign(steps=steps.fillna(0).astype(int))
+
+
+def aggregate(runs: pd.DataFrame, metric: str, prefix: str = "evaluate.", scale: float = 1.0,
+              extra: list[str] = ()) -> pd.DataFrame:
     """Mean and std over seeds of each run's mean; episode and seed counts.
 
     ``prefix`` picks the evaluation (``evaluate.tt.`` is condition tt's); ``scale`` e.g. 100 for percent.
@@ -64,7 +79,7 @@ def aggregate(runs: pd.DataFrame, metric: str, prefix: str = "evaluate.", scale:
     if col not in runs:
         raise SystemExit(f"report: no column {col!r} in the runs' metrics.json (check the sweep's table.metric "
                          f"and table.conditions; available: {sorted(c for c in runs if c.startswith(prefix))[:12]})")
-    keys = [k for k in KEYS if k in runs]
+    keys = [k for k in [*KEYS, *extra] if k in runs]
     runs = runs.assign(_value=runs[col] * scale)
     g = runs.groupby(keys, dropna=False)
     out = g.agg(mean=("_value", "mean"), std=("_value", "std"), n_episodes=(f"{prefix}episodes", "sum"),
@@ -218,7 +233,10 @@ def render(spec: TableSpec, runs: pd.DataFrame, failed: list[Path], command: str
     if table.conditions:
         return render_conditions(spec, runs, failed, command)
     metric, scale = table.metric, table.scale
-    agg = aggregate(runs, metric, scale=scale)
+    extra = [k for k in ("steps",) if k in (table.rows, table.columns)]
+    if extra:
+        runs = _with_steps(runs)
+    agg = aggregate(runs, metric, scale=scale, extra=extra)
     rate = table.rate      # a success rate: one seed's spread is the binomial s.e.
     if rate:
         agg = binomial_se(agg, scale)
@@ -230,12 +248,18 @@ def render(spec: TableSpec, runs: pd.DataFrame, failed: list[Path], command: str
     cell = agg.assign(cell=[f"{m:.1f} ± {s:.1f}" + (f" ({p:g})" if pd.notna(p) else "")
                             for m, s, p in zip(agg["mean"], agg["std"], agg["paper"])])
     rows, cols = table.rows, table.columns
-    wide = cell.pivot_table(index=rows, columns=cols, values="cell", aggfunc="first", sort=False).fillna("-")
+    # a table of several tasks that pivots on neither: a row per task and row value
+    index = rows if "task" in (rows, cols) or agg["task"].nunique() == 1 else ["task", rows]
+    if cols == "steps":
+        cell = cell.sort_values("steps", kind="stable")
+    wide = cell.pivot_table(index=index, columns=cols, values="cell", aggfunc="first", sort=False).fillna("-")
+    if cols == "steps":
+        wide = wide.rename(columns={0: "no fine-tune"})
     if order and cols == "method":
         wide = wide[[c for c in order if c in wide.columns]]
-    if order and rows == "method":
+    if order and rows == "method" and index == rows:
         wide = wide.loc[[r for r in order if r in wide.index]]
-    if rows == "method":
+    if rows == "method" and index == rows:
         wide.insert(0, "episodes", agg.groupby("method")["n_episodes"].min().reindex(wide.index).astype(int))
     if "expert.expert_return_mean" in runs and rows == "task":
         wide.insert(0, "expert", runs.groupby("task")["expert.expert_return_mean"].first().round(1))
@@ -258,6 +282,7 @@ def render(spec: TableSpec, runs: pd.DataFrame, failed: list[Path], command: str
                                                                                    and k != "setting"]
     if "setting" in agg and (agg["setting"] != agg["quantizer"]).any():   # parts and group size: when they say more
         cols_out.append("setting")
+    cols_out += [k for k in extra if k in agg]
     return agg[cols_out], "\n".join(lines) + "\n", pairs
 
 
@@ -340,7 +365,8 @@ def _variants(runs: pd.DataFrame, keys: list[str]) -> pd.Series:
     as one label; "" when the table has none: then a method is one row of the table."""
     if not keys:
         return pd.Series("", index=runs.index)
-    cols = [(_bits(runs) if k == "bits" else runs[k].astype(str)) for k in keys]
+    label = {"bits": _bits, "steps": lambda r: r["steps"].map(lambda n: f"{n} steps" if n else "no fine-tune")}
+    cols = [label[k](runs) if k in label else runs[k].astype(str) for k in keys]
     return pd.Series([" ".join(v) for v in zip(*cols)], index=runs.index)
 
 
@@ -519,6 +545,37 @@ def plot(agg: pd.DataFrame, path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def plot_budget(agg: pd.DataFrame, path: Path, title: str) -> None:
+    """One panel per task: each fine-tuned method's metric against its fine-tune steps (log axis), std over
+    seeds as error bars; the policies without a fine-tune (FP, PTQ) as horizontal lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(dict.fromkeys(agg["task"]))
+    fig, axes = plt.subplots(1, len(tasks), figsize=(0.6 + 3.6 * len(tasks), 3.4), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        sub = agg[agg["task"] == task]
+        for m, g in sub.groupby("method", sort=False):
+            g = g.sort_values("steps")
+            if (g["steps"] == 0).all():
+                ax.axhline(g["mean"].iloc[0], lw=0.8, ls="--" if m == "fp" else ":", color="k" if m == "fp" else "grey",
+                           label=m)
+            else:
+                g = g[g["steps"] > 0]
+                ax.errorbar(g["steps"], g["mean"], yerr=g["std"], marker="o", ms=3, capsize=2, label=m)
+        ax.set_xscale("log")
+        ax.set_xlabel("fine-tune steps")
+        ax.set_title(task, fontsize=9)
+    axes[0][0].set_ylabel(str(agg["metric"].iloc[0]))
+    axes[0][-1].legend(fontsize=7, frameon=False)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def plot_conditions(agg: pd.DataFrame, path: Path, title: str) -> None:
     """One panel per metric: each condition's methods as grouped bars, std over seeds as error bars."""
     import matplotlib
@@ -569,7 +626,8 @@ def write_report(spec: TableSpec | Mapping, root: Path, out_dir: Path, command: 
     pairs.to_csv(out_dir / f"{spec.name}_pairs.csv", index=False)     # the paired comparisons, one row a pair
     if spec.table.plot and "fp" in set(tidy["method"]):
         png = out_dir / f"{spec.name}.png"
-        (plot_conditions if spec.table.conditions else plot)(tidy, png, spec.title or spec.name)
+        draw = plot_conditions if spec.table.conditions else plot_budget if spec.table.columns == "steps" else plot
+        draw(tidy, png, spec.title or spec.name)
         md += f"\n![{spec.name}]({png.name})\n"
     mdf.write_text(md)
     return csv, mdf

@@ -204,3 +204,37 @@ def test_a_ptq_map_pairs_every_setting_with_the_fp_evaluation_of_its_runs(tmp_pa
     assert any(line.startswith("| rtn_group both g32 ") for line in table)
     assert f"FP (the policy every cell quantizes, on the same episodes, evaluated in its runs): " \
            f"libero_object {100 * np.mean(fp):.1f} (60 ep)." in text
+
+
+def test_a_budget_table_has_a_column_per_fine_tune_budget_and_counts_a_shared_evaluation_once(tmp_path):
+    """sweeps/mujoco_budget.yaml sweeps trainer.finetune.steps: FP runs once per budget, all of them one
+    cached evaluation (counted once); each method's budgets are their own columns, variants and pairs."""
+    rng = np.random.default_rng(1)
+    for seed in (0, 1):
+        fp = 900 + 10 * rng.standard_normal(10)
+        for steps in (3000, 10000):
+            for method, shift in (("fp", 0.0), ("qat", -200.0 if steps == 3000 else -20.0)):
+                name = f"{method}_{steps}"
+                _dmc_run(tmp_path / "runs", "walker_stand", name, seed, list(fp + shift))
+                d = tmp_path / "runs" / "walker_stand" / f"method={name},seed={seed}"
+                m = json.loads((d / "metrics.json").read_text())
+                m["method"] = method
+                if method != "fp":
+                    m["finetune.steps"] = steps
+                (d / "metrics.json").write_text(json.dumps(m))
+                key = f"fp{seed}" if method == "fp" else f"{name}{seed}"      # FP: one evaluation per seed
+                (d / "stages.json").write_text(json.dumps({"evaluate": {"key": key, "path": str(d / "stages" / "evaluate")},
+                                                          "fp": {"key": f"f{seed}", "path": "x"}}))
+    _, md = write_report(load_spec(ROOT / "sweeps" / "mujoco_budget.yaml"), tmp_path / "runs",
+                         tmp_path / "reports", command="x")
+    text = md.read_text()
+    df = pd.read_csv(tmp_path / "reports" / "mujoco_budget_pairs.csv").set_index("pair")
+    assert set(df.index) == {"qat (3000 steps) vs fp (no fine-tune)", "qat (10000 steps) vs fp (no fine-tune)"}
+    assert df.loc["qat (3000 steps) vs fp (no fine-tune)", "difference"] == pytest.approx(-200)
+    assert df.loc["qat (10000 steps) vs fp (no fine-tune)", "difference"] == pytest.approx(-20)
+    assert (df["episodes"] == 20).all()
+    header = next(line for line in text.splitlines() if line.startswith("| method"))
+    assert [c.strip() for c in header.strip("|").split("|")] == ["method", "episodes", "no fine-tune", "3000", "10000"]
+    tidy = pd.read_csv(tmp_path / "reports" / "mujoco_budget.csv")
+    assert tidy.loc[tidy["method"] == "fp", "n_episodes"].tolist() == [20]        # not 40: one evaluation a seed
+    assert (tmp_path / "reports" / "mujoco_budget.png").stat().st_size > 1000
