@@ -6,7 +6,8 @@ Rows: the default compact token VLA (FP, and AWQ-layout INT4 weight-only of its 
 PTQ / QAT / SQIL row evaluates), each at batch sizes B of ``act_batch`` (the lockstep call: B envs a
 worker steps together; every row's tokens are the batch-1 ones), in ms per env; and the default
 pi0-style flow policy's ``plan`` (prefix + ``integration_steps`` action-expert passes for one chunk) at
-batch 1. Random weights (a step's cost does not depend on them) and random 128x128 camera images;
+batch 1: FP and INT4 (RTN of the prefix decoder and the action expert) in torch, and both exported to
+ONNX Runtime (``sqil_exp.deploy.flow_export``; INT4 as MatMulNBits from the codes, int8 compute). Random weights (a step's cost does not depend on them) and random 128x128 camera images;
 the variants alternate in rounds so drift of the machine hits them alike; medians are printed.
 """
 from __future__ import annotations
@@ -66,7 +67,15 @@ def main() -> None:
 
     cases = {f"token VLA {name}, act_batch B={b}": (p.act_batch, b) for name, p in (("FP", fp), ("INT4", w4))
              for b in batches}
-    cases[f"flow policy FP, plan of {flow.horizon} actions ({flow.integration_steps} Euler steps), B=1"] = (flow.plan, 1)
+    flow_w4 = rtn_quantize_(copy.deepcopy(flow), 4, 128, "decoder")      # the prefix decoder and the action expert
+    from sqil_exp.deploy.flow_export import OrtFlow, export_flow
+
+    plan = f"plan of {flow.horizon} actions ({flow.integration_steps} Euler steps), B=1"
+    cases[f"flow policy FP, {plan}"] = (flow.plan, 1)
+    cases[f"flow policy INT4 (torch), {plan}"] = (flow_w4.plan, 1)
+    cases[f"flow policy FP on ORT, {plan}"] = (OrtFlow(export_flow(flow, "float").graphs, flow).plan, 1)
+    cases[f"flow policy INT4 on ORT (MatMulNBits, accuracy 4), {plan}"] = (
+        OrtFlow(export_flow(flow_w4, "nbits", 4).graphs, flow_w4).plan, 1)
     times: dict[str, list[float]] = {k: [] for k in cases}
     obs = {b: observations(b, 2) for b in set(batches) | {1}}
     for _ in range(args.rounds):
@@ -76,9 +85,9 @@ def main() -> None:
     model = next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")), "?")
     print(f"CPU: {model}; 1 torch thread; load average {os.getloadavg()[0]:.2f}; median of {args.rounds} rounds "
           f"x {args.calls} calls")
-    print(f"  {'policy call':70s} {'ms per env':>10s}")
+    print(f"  {'policy call':84s} {'ms per env':>10s}")
     for name, ts in times.items():
-        print(f"  {name:70s} {statistics.median(ts):10.1f}")
+        print(f"  {name:84s} {statistics.median(ts):10.1f}")
     counts = {k: round(v / 1e6, 2) for k, v in flow.param_counts().items()}
     print(f"flow policy parameters (M): {counts}")
 

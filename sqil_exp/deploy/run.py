@@ -18,7 +18,7 @@ import sys
 import time
 from dataclasses import asdict
 
-from . import onnx_int8, vla_ort  # noqa: F401 - registers the exporters
+from . import flow_ort, onnx_int8, vla_ort  # noqa: F401 - registers the exporters
 from .common import (MODES, DeployConfig, Exporter, Job, RunFolder, exporter_for, load_policies, open_run,
                      rollout_jobs)
 from .onnx_export import DeployError

@@ -110,7 +110,7 @@ class FlowVLA(CompactVLA):
     not built; everything else of :class:`CompactVLA` (tokenizing instructions, the proprioception
     statistics, the quantizable parts' names) is shared."""
 
-    export_kind = "none"      # no exporter yet (sqil_exp.deploy refuses it by name)
+    export_kind = "flow_ort"  # sqil_exp.deploy: three ORT graphs (vision, prefix, velocity), MatMulNBits from the codes
 
     def __init__(self, cameras: list[str], *, horizon: int = 8, execute: int = 1, expert_width: int = 128,
                  integration_steps: int = 10, time_sampling: str = "beta", noise_seed: int = 0,
