@@ -298,7 +298,8 @@ def policy_fit(runs: pd.DataFrame, order: list | None) -> str:
             rows.append({"task": r["task"], "method": r["method"], "policy": stage,
                          "action MSE": r[f"{stage}.action_mse"], "action MSE to FP": r.get(f"{stage}.action_mse_to_fp"),
                          "final BC": r.get(f"{stage}.final_bc"), "final distill": r.get(f"{stage}.final_distill"),
-                         "grad distill / BC": r.get(f"{stage}.final_grad_ratio")})
+                         "grad distill / BC": r.get(f"{stage}.final_grad_ratio"),
+                         "model MB": r.get(f"{stage}.model_bytes", float("nan")) / 1e6})
     if not rows:
         return ""
     keys = (["task"] if runs["task"].nunique() > 1 else []) + ["method", "policy"]
@@ -308,6 +309,8 @@ def policy_fit(runs: pd.DataFrame, order: list | None) -> str:
     t = t.astype(object).where(t.notna(), None)          # "-" where a stage has no such figure
     ratio = ("; grad distill / BC: the L2 norms of the two terms' gradients on the trainable weights, their loss "
              "weights applied" if "grad distill / BC" in t.columns else "")
+    ratio += ("; model MB: the weights as a deployment stores them (weight-only codes at their bit width, the "
+              "rest at its dtype)" if "model MB" in t.columns else "")
     return ("Each method's policy on the demo states (mean over seeds; each training stage's losses over its last "
             f"tenth{ratio}):\n\n" + t.to_markdown(index=False, floatfmt=".4g", missingval="-"))
 

@@ -334,6 +334,25 @@ def train_fp(cfg: Any, demo_file: Path, out: Path) -> dict:
     return {**meta, **action_errors(policy, d)}
 
 
+def model_bytes(policy: nn.Module) -> int:
+    """The policy's weight bytes as a deployment stores them (the paper's model size): weight-only codes at
+    their bit width (two 4-bit codes a byte), their zero points likewise, scales, biases and every other
+    parameter and buffer at their own dtype. Fake-quant (LSQ) layers count their FP32 weights: what they
+    store until an export rounds them."""
+    from .quant.awq import WeightOnlyQuantLinear
+
+    total, seen = 0, set()
+    for m in policy.modules():
+        if isinstance(m, WeightOnlyQuantLinear):
+            total += -(-m.codes.numel() * m.bits // 8) + -(-m.zeros.numel() * m.bits // 8) + m.scales.numel() * 4
+            seen |= {id(t) for t in (m.codes, m.zeros, m.scales)}
+    for t in [*policy.parameters(), *policy.buffers()]:
+        if id(t) not in seen and t.is_floating_point():
+            total += t.numel() * t.element_size()
+            seen.add(id(t))
+    return int(total)
+
+
 @torch.no_grad()
 def action_errors(policy: nn.Module, d, reference: nn.Module | None = None, max_states: int = 4096) -> dict:
     """Mean squared action error on (at most ``max_states`` evenly spaced) demo states: ``action_mse``
@@ -341,7 +360,8 @@ def action_errors(policy: nn.Module, d, reference: nn.Module | None = None, max_
     idx = np.unique(np.linspace(0, len(d) - 1, min(len(d), max_states)).round().astype(int))
     obs = take(d.obs, idx)
     actions = batched_act(policy, obs, 64, desc="action error")
-    out = {"action_mse": float((actions - torch.as_tensor(d.actions[idx])).pow(2).mean())}
+    out = {"action_mse": float((actions - torch.as_tensor(d.actions[idx])).pow(2).mean()),
+           "model_bytes": model_bytes(policy)}
     if reference is not None:
         out["action_mse_to_fp"] = float((actions - batched_act(reference, obs, 64, desc="FP actions")).pow(2).mean())
     return out

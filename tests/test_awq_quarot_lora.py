@@ -339,3 +339,19 @@ def test_the_ptq_stage_runs_quarot_with_gptq_rounding_through_the_registry(tmp_p
     student = handler("quarot").prepare_finetune(out["gptq"], q)
     assert isinstance(student.get_submodule(name), LoraLinear)
     assert to_typed(compose(["quantizer=quarot_gptq_w4"])).quantizer.rounding == "gptq"     # the option
+
+
+def test_model_bytes_count_4_bit_codes_at_half_a_byte():
+    """The report's model size: FP32 weights at 4 bytes, a weight-only layer's codes and zero points at
+    their bit width, its scales at 4 bytes; the rest of the policy unchanged."""
+    from sqil_exp.training import model_bytes
+
+    fp = tiny_vla()
+    floats = sum(t.numel() * 4 for t in [*fp.parameters(), *fp.buffers()] if t.is_floating_point())
+    assert model_bytes(fp) == floats
+    q = rtn_quantize_(copy.deepcopy(fp), bits=4, group_size=GROUP)
+    saved = 0
+    for n in fp.decoder_linears():
+        w, m = fp.get_submodule(n).weight, q.get_submodule(n)
+        saved += w.numel() * 4 - (w.numel() // 2 + m.zeros.numel() // 2 + m.scales.numel() * 4)
+    assert model_bytes(q) == floats - saved and model_bytes(q) < 0.8 * floats
