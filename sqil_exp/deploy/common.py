@@ -229,6 +229,23 @@ class Exporter(ABC):
         return entry
 
 
+class WeightOnlyExporter(Exporter):
+    """What the weight-only exporters (token VLA, flow policy) share: the paired simulator episodes of the
+    deployed runner and the torch quantized policy, the entry's time, ``check.json``, the printed part."""
+
+    def finish(self, job: "Job", out: Path, entry: dict, q, deployed, label: str) -> dict:
+        if job.cfg.rollout:
+            entry["rollout"] = rollout_check(job, q, "torch_quantized", deployed, label, noise_control=False)
+        entry["seconds"] = job.seconds()
+        job.write_check(out, entry)
+        return entry
+
+    def printable(self, entry: dict) -> dict:
+        c = entry["action_check"]
+        return {k: entry[k] for k in ("mode", "run_dir", "method", "env", "quantizer", "bytes", "seconds")} | {
+            "action_check": {k: v for k, v in c.items() if isinstance(v, dict)}}
+
+
 EXPORTERS: dict[str, type[Exporter]] = {}
 
 

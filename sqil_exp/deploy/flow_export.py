@@ -14,7 +14,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
@@ -22,7 +21,7 @@ from torch import nn
 
 from .onnx_export import DeployError
 from .vla_export import (META_FILE, OrtVla, VisionGraph, _expand, _finish, _Rope, _trace, example_inputs, export_form,
-                         kv_names, ort_session, quantized_layers, save_graphs)
+                         kv_names, quantized_layers, save_graphs)
 
 GRAPHS = ("vision", "prefix", "velocity")
 
@@ -177,27 +176,12 @@ class OrtFlow(OrtVla):
     """``plan`` / ``act`` / ``act_batch`` of a FlowVLA over its three ORT sessions; the inputs are prepared
     as the token VLA's runner prepares them (images, instruction ids, raw proprioception)."""
 
-    def __init__(self, graphs: dict[str, Any], policy=None, meta: dict | None = None, threads: int = 1,
-                 optimize: bool = True, optimized_dir: Path | None = None):
-        meta = meta if meta is not None else _meta(policy)
-        self.meta = meta
-        self.instruction_tokenizer = meta["instruction_tokenizer"]
-        self.cameras, self.image_size = meta["cameras"], meta["image_size"]
-        self.action_dim, self.depth = meta["action_dim"], meta["depth"]
-        self.proprio_keys = list(meta.get("proprio_keys", []))
-        self.sessions = {}
-        for name in GRAPHS:
-            opt = None if optimized_dir is None else Path(optimized_dir) / f"{name}.optimized.onnx"
-            self.sessions[name] = ort_session(graphs[name], threads, optimize, opt)
-        self.prefix_names = kv_names(self.depth, "prefix")
+    graph_names = GRAPHS
+    policy_meta = staticmethod(_meta)
 
-    @classmethod
-    def load(cls, folder: str | Path, threads: int = 1, optimize: bool = True,
-             optimized_dir: Path | None = None) -> "OrtFlow":
-        folder = Path(folder)
-        meta = torch.load(folder / META_FILE, weights_only=False)
-        return cls({n: folder / f"{n}.onnx" for n in GRAPHS}, meta=meta, threads=threads, optimize=optimize,
-                   optimized_dir=optimized_dir)
+    @property
+    def prefix_names(self) -> list[str]:
+        return kv_names(self.depth, "prefix")
 
     def plan_np(self, obs: dict) -> np.ndarray:
         """(B, H, A) in action units: vision, prefix once, then the Euler steps through the velocity graph."""

@@ -14,14 +14,14 @@ import numpy as np
 
 from ..obs import take
 from ..quant.lora import LoraLinear
-from .common import Exporter, Job, demo_states, register_exporter, rollout_check, versions
+from .common import Job, WeightOnlyExporter, demo_states, register_exporter, versions
 from .flow_export import OrtFlow, check_flow, export_flow, save_flow
 from .onnx_export import DeployError
 from .vla_export import container_bits, quantized_layers, set_accuracy_level
 
 
 @register_exporter("flow_ort")
-class FlowOrt(Exporter):
+class FlowOrt(WeightOnlyExporter):
     def export(self, job: Job) -> dict:
         cfg, run, fp, q = job.cfg, job.run, job.fp, job.q
         if cfg.mode != "learned":
@@ -61,14 +61,4 @@ class FlowOrt(Exporter):
                  "fake_quant_policy": str(run.q_policy), "fp_policy": str(run.fp_policy), "demos": str(run.demos),
                  "check_states": int(len(idx)), "export": q_exp.info, "action_check": checks,
                  "versions": versions(), "files": files, "bytes": size}
-        if cfg.rollout:
-            entry["rollout"] = rollout_check(job, q, "torch_quantized", deployed, f"{q_dir.name}_ort",
-                                             noise_control=False)
-        entry["seconds"] = job.seconds()
-        job.write_check(out, entry)
-        return entry
-
-    def printable(self, entry: dict) -> dict:
-        c = entry["action_check"]
-        return {k: entry[k] for k in ("mode", "run_dir", "method", "env", "quantizer", "bytes", "seconds")} | {
-            "action_check": {k: v for k, v in c.items() if isinstance(v, dict)}}
+        return self.finish(job, out, entry, q, deployed, f"{q_dir.name}_ort")

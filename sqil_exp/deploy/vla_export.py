@@ -737,13 +737,19 @@ class OrtVla:
     (``OrtVla.load(dir)``).
     """
 
+    graph_names = GRAPHS
+
+    @staticmethod
+    def policy_meta(policy) -> dict:
+        """What the runner needs besides the graphs (``save_meta`` writes it beside them)."""
+        return {"action_tokenizer": policy.action_tokenizer, "instruction_tokenizer": policy.instruction_tokenizer,
+                "cameras": list(policy.cameras), "image_size": int(policy.vision.image_size),
+                "max_instr_len": int(policy.max_instr_len), "action_dim": int(policy.action_dim),
+                "depth": len(policy.decoder.layers), "proprio_keys": list(policy.proprio_keys)}
+
     def __init__(self, graphs: dict[str, Any], policy=None, meta: dict | None = None, threads: int = 1,
                  optimize: bool = True, optimized_dir: Path | None = None):
-        if meta is None:
-            meta = {"action_tokenizer": policy.action_tokenizer, "instruction_tokenizer": policy.instruction_tokenizer,
-                    "cameras": list(policy.cameras), "image_size": int(policy.vision.image_size),
-                    "max_instr_len": int(policy.max_instr_len), "action_dim": int(policy.action_dim),
-                    "depth": len(policy.decoder.layers), "proprio_keys": list(policy.proprio_keys)}
+        meta = meta if meta is not None else self.policy_meta(policy)
         self.meta = meta
         self.action_tokenizer = meta["action_tokenizer"]
         self.instruction_tokenizer = meta["instruction_tokenizer"]
@@ -751,17 +757,16 @@ class OrtVla:
         self.action_dim, self.depth = meta["action_dim"], meta["depth"]
         self.proprio_keys = list(meta.get("proprio_keys", []))
         self.sessions = {}
-        for name in GRAPHS:
+        for name in self.graph_names:
             opt = None if optimized_dir is None else Path(optimized_dir) / f"{name}.optimized.onnx"
             self.sessions[name] = ort_session(graphs[name], threads, optimize, opt)
         self.past_names = kv_names(self.depth, "past")
 
     @classmethod
-    def load(cls, folder: str | Path, threads: int = 1, optimize: bool = True,
-             optimized_dir: Path | None = None) -> "OrtVla":
+    def load(cls, folder: str | Path, threads: int = 1, optimize: bool = True, optimized_dir: Path | None = None):
         folder = Path(folder)
         meta = torch.load(folder / META_FILE, weights_only=False)
-        return cls({n: folder / f"{n}.onnx" for n in GRAPHS}, meta=meta, threads=threads, optimize=optimize,
+        return cls({n: folder / f"{n}.onnx" for n in cls.graph_names}, meta=meta, threads=threads, optimize=optimize,
                    optimized_dir=optimized_dir)
 
     # -- inputs, as CompactVLA._images / _instruction_ids

@@ -15,14 +15,14 @@ import numpy as np
 
 from ..obs import take
 from ..quant.lora import LoraLinear
-from .common import Exporter, Job, demo_states, register_exporter, rollout_check, versions
+from .common import Job, WeightOnlyExporter, demo_states, register_exporter, versions
 from .onnx_export import DeployError
 from .vla_export import (GRAPHS, OrtVla, check_vla, compare_tokens, container_bits, export_vla, kernel_counts,
                          quantized_layers, save_vla, set_accuracy_level, torch_tokens)
 
 
 @register_exporter("vla_ort")
-class VlaOrt(Exporter):
+class VlaOrt(WeightOnlyExporter):
     def export(self, job: Job) -> dict:
         cfg, run, fp, q = job.cfg, job.run, job.fp, job.q
         if cfg.mode != "learned":
@@ -89,14 +89,4 @@ class VlaOrt(Exporter):
                  "files": files, "bytes": {"fp32": sum(v for k, v in files.items() if k.startswith("fp32/")),
                                            q_dir.name: sum(v for k, v in files.items() if k.startswith(q_dir.name))}}
         entry["bytes"]["ratio"] = entry["bytes"][q_dir.name] / entry["bytes"]["fp32"]
-        if cfg.rollout:
-            entry["rollout"] = rollout_check(job, q, "torch_quantized", deployed, f"{q_dir.name}_ort",
-                                             noise_control=False)
-        entry["seconds"] = job.seconds()
-        job.write_check(out, entry)
-        return entry
-
-    def printable(self, entry: dict) -> dict:
-        c = entry["action_check"]
-        return {k: entry[k] for k in ("mode", "run_dir", "method", "env", "quantizer", "bytes", "seconds")} | {
-            "action_check": {k: v for k, v in c.items() if isinstance(v, dict)}}
+        return self.finish(job, out, entry, q, deployed, f"{q_dir.name}_ort")
