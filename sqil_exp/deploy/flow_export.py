@@ -17,22 +17,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch import nn
 
 from .onnx_export import DeployError
-from .vla_export import (META_FILE, OrtVla, VisionGraph, _expand, _finish, _Rope, _trace, example_inputs, export_form,
-                         kv_names, quantized_layers, save_graphs)
+from .vla_export import (META_FILE, OrtVla, RopeGraph, VisionGraph, _expand, _finish, _trace, example_inputs, export_form,
+                         kv_names, quantized_layers, run_decoder, save_graphs)
 
 GRAPHS = ("vision", "prefix", "velocity")
 
 
-class PrefixGraph(nn.Module):
+class PrefixGraph(RopeGraph):
     """[vision (+ proprio); instruction] through the decoder: which slots are real, how many, the kv cache."""
-
-    def __init__(self, policy, max_pos: int):
-        super().__init__()
-        self.p = policy
-        self.rope = _Rope(policy, max_pos)
 
     def forward(self, vision_tokens, instruction_ids):
         p = self.p
@@ -40,24 +34,12 @@ class PrefixGraph(nn.Module):
         x = torch.cat([vision_tokens, p.embed_tokens(ids)], 1)
         valid = torch.cat([torch.ones_like(vision_tokens[:, :, 0], dtype=torch.bool),
                            ids != p.instruction_tokenizer.pad_id], 1)
-        slots = torch.arange(x.shape[1], device=x.device)
-        mask = (slots[None, :] <= slots[:, None])[None, None] & valid[:, None, None, :]
-        pos = (valid.long().cumsum(1) - 1).clamp_min(0)
-        cos, sin = self.rope.cos[pos][:, None], self.rope.sin[pos][:, None]
-        kvs = []
-        for layer in p.decoder.layers:
-            x, (k, v) = layer(x, cos, sin, mask)
-            kvs += [k, v]
+        _, kvs = run_decoder(p, self.rope, x, valid)
         return (valid, valid.long().sum(1), *kvs)
 
 
-class VelocityGraph(nn.Module):
+class VelocityGraph(RopeGraph):
     """``FlowVLA.velocity`` on explicit tensors: the chunk's tokens after the prefix's real ones."""
-
-    def __init__(self, policy, max_pos: int):
-        super().__init__()
-        self.p = policy
-        self.rope = _Rope(policy, max_pos)
 
     def forward(self, x_t, t, key_valid, n_real, *kv):
         from ..policies.flow.model import time_embedding

@@ -327,13 +327,17 @@ class VisionGraph(nn.Module):
         return torch.cat([vis, p.proprio_embed(proprio)], 1)
 
 
-class PrefillGraph(nn.Module):
-    """[vision; instruction; START] -> a_0's logits, the KV cache, which slots are real, how many are."""
+class RopeGraph(nn.Module):
+    """A graph over the policy's decoder: the policy and its RoPE tables up to ``max_pos``."""
 
     def __init__(self, policy, max_pos: int):
         super().__init__()
         self.p = policy
         self.rope = _Rope(policy, max_pos)
+
+
+class PrefillGraph(RopeGraph):
+    """[vision; instruction; START] -> a_0's logits, the KV cache, which slots are real, how many are."""
 
     def forward(self, vision_tokens, instruction_ids):
         p = self.p
@@ -344,19 +348,26 @@ class PrefillGraph(nn.Module):
         valid = torch.cat([torch.ones_like(vision_tokens[:, :, 0], dtype=torch.bool),
                            ids != p.instruction_tokenizer.pad_id,
                            torch.ones_like(ids[:, :1], dtype=torch.bool)], 1)
-        slots = torch.arange(x.shape[1], device=x.device)
-        mask = (slots[None, :] <= slots[:, None])[None, None] & valid[:, None, None, :]
-        pos = (valid.long().cumsum(1) - 1).clamp_min(0)
-        cos, sin = self.rope.cos[pos][:, None], self.rope.sin[pos][:, None]
-        kvs = []
-        for layer in p.decoder.layers:
-            x, (k, v) = layer(x, cos, sin, mask)
-            kvs += [k, v]
+        x, kvs = run_decoder(p, self.rope, x, valid)
         logits = p.lm_head(p.decoder.norm(x[:, -1]))
         return (logits, valid, valid.long().sum(1), *kvs)
 
 
-class DecodeGraph(nn.Module):
+def run_decoder(p, rope: "_Rope", x: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """The policy's decoder over a whole sequence ``x`` whose real slots are ``valid``: causal, padding masked
+    as keys and skipped by the RoPE positions (as ``CompactVLA._decode``). (hidden states, [k_0, v_0, ...])."""
+    slots = torch.arange(x.shape[1], device=x.device)
+    mask = (slots[None, :] <= slots[:, None])[None, None] & valid[:, None, None, :]
+    pos = (valid.long().cumsum(1) - 1).clamp_min(0)
+    cos, sin = rope.cos[pos][:, None], rope.sin[pos][:, None]
+    kvs = []
+    for layer in p.decoder.layers:
+        x, (k, v) = layer(x, cos, sin, mask)
+        kvs += [k, v]
+    return x, kvs
+
+
+class DecodeGraph(RopeGraph):
     """One KV-cache step: the previous action token at ``position`` attends to the cache and itself.
 
     The policy's own projections, norms, MLPs, embeddings and ``lm_head``; its attention written
@@ -367,9 +378,7 @@ class DecodeGraph(nn.Module):
     """
 
     def __init__(self, policy, max_pos: int):
-        super().__init__()
-        self.p = policy
-        self.rope = _Rope(policy, max_pos)
+        super().__init__(policy, max_pos)
         at = policy.decoder.layers[0].self_attn
         hd = at.head_dim
         perm = torch.zeros(hd, hd)
