@@ -218,6 +218,18 @@ def _fp_reference(runs: pd.DataFrame, metric: str, scale: float) -> list[str]:
     return ["", f"FP (the policy every cell quantizes, on the same episodes, evaluated in its runs): {cells}."]
 
 
+def render_scan(spec: TableSpec, runs: pd.DataFrame, failed: list[Path], command: str):
+    """A table's runs that stopped before their evaluation (e.g. ``stop_after=quantize``, a PTQ map's scan):
+    the fit section alone, each policy's action error on the demo states."""
+    table = spec.table
+    lines = _header(spec, runs, command, "none yet: these runs stopped before their evaluation")
+    lines += ["No evaluation in these runs (they stopped before it, e.g. `stop_after=quantize`): the table's "
+              f"{table.metric} and its paired comparisons come once the sweep runs in full.", "",
+              policy_fit(runs, table.order, _variant_keys(table))]
+    lines += _footer(spec, failed)
+    return pd.DataFrame(), "\n".join(lines) + "\n", pd.DataFrame(columns=PAIR_COLUMNS)
+
+
 def binomial_se(agg: pd.DataFrame, scale: float) -> pd.DataFrame:
     """Where one seed stands behind a success rate, its spread is the binomial standard error of the
     episodes, sqrt(p (1 - p) / n), not a (zero) std over seeds; ``error`` says which one a cell shows."""
@@ -236,6 +248,8 @@ def render(spec: TableSpec, runs: pd.DataFrame, failed: list[Path], command: str
     extra = [k for k in ("steps",) if k in (table.rows, table.columns)]
     if extra:
         runs = _with_steps(runs)
+    if not any(c in runs for c in (f"evaluate.{metric}", f"evaluate.{metric}_mean")) and table.fit:
+        return render_scan(spec, runs, failed, command)
     agg = aggregate(runs, metric, scale=scale, extra=extra)
     rate = table.rate      # a success rate: one seed's spread is the binomial s.e.
     if rate:
@@ -273,7 +287,7 @@ def render(spec: TableSpec, runs: pd.DataFrame, failed: list[Path], command: str
     pairs, notes = comparisons(spec, runs)
     lines += ["", paired_section(spec, pairs, notes)]
     if table.fit:
-        lines += ["", policy_fit(runs, order)]
+        lines += ["", policy_fit(runs, order, _variant_keys(table))]
     if table.stage_times:
         lines += ["", stage_times(runs)]
     lines += _footer(spec, failed, runs)
@@ -286,26 +300,28 @@ def render(spec: TableSpec, runs: pd.DataFrame, failed: list[Path], command: str
     return agg[cols_out], "\n".join(lines) + "\n", pairs
 
 
-def policy_fit(runs: pd.DataFrame, order: list | None) -> str:
+def policy_fit(runs: pd.DataFrame, order: list | None, variants: list[str] = ()) -> str:
     """Each method's final policy offline, on the demo states: its action error against the demos and
     against the FP policy, its training losses (a fine-tune's last tenth) and, where both terms train it
     (SQIL), the ratio of the distillation term's gradient norm to the BC term's. Precise where tens of
     rollouts are not: it shows whether a fine-tune moved the quantized policy towards FP or away."""
     rows = []
-    for r in runs.to_dict("records"):
+    labels = _variants(runs, list(variants)) if variants else pd.Series("", index=runs.index)
+    for r, v in zip(runs.to_dict("records"), labels):
         stage = next((s for s in ("finetune", "quantize", "fp") if pd.notna(r.get(f"{s}.action_mse"))), None)
         if stage is not None:
-            rows.append({"task": r["task"], "method": r["method"], "policy": stage,
+            rows.append({"task": r["task"], "method": r["method"], "variant": v, "policy": stage,
                          "action MSE": r[f"{stage}.action_mse"], "action MSE to FP": r.get(f"{stage}.action_mse_to_fp"),
                          "final BC": r.get(f"{stage}.final_bc"), "final distill": r.get(f"{stage}.final_distill"),
                          "grad distill / BC": r.get(f"{stage}.final_grad_ratio"),
                          "model MB": r.get(f"{stage}.model_bytes", float("nan")) / 1e6})
     if not rows:
         return ""
-    keys = (["task"] if runs["task"].nunique() > 1 else []) + ["method", "policy"]
+    keys = (["task"] if runs["task"].nunique() > 1 else []) + ["method"] + (["variant"] if variants else []) + ["policy"]
     t = pd.DataFrame(rows).groupby(keys, sort=False).mean(numeric_only=True).dropna(axis=1, how="all").reset_index()
     rank = {m: i for i, m in enumerate(order or [])}
     t = t.sort_values(keys[:-1], key=lambda c: c.map(rank) if c.name == "method" else c, kind="stable")
+    t = t.rename(columns={"variant": " ".join(variants)})
     t = t.astype(object).where(t.notna(), None)          # "-" where a stage has no such figure
     ratio = ("; grad distill / BC: the L2 norms of the two terms' gradients on the trainable weights, their loss "
              "weights applied" if "grad distill / BC" in t.columns else "")
@@ -363,6 +379,11 @@ def _same_fp(x, y) -> bool:
     return x == y or (pd.isna(x) and pd.isna(y))
 
 
+def _variant_keys(layout) -> list[str]:
+    """A table's pivots other than task and method: each value of them is its own variant of a method."""
+    return [k for k in (layout.rows, layout.columns) if k not in ("task", "method")]
+
+
 def _variants(runs: pd.DataFrame, keys: list[str]) -> pd.Series:
     """Each run's values of the table's pivots other than task and method (e.g. setting and bits in a PTQ map),
     as one label; "" when the table has none: then a method is one row of the table."""
@@ -407,7 +428,7 @@ def comparisons(spec: TableSpec, runs: pd.DataFrame) -> tuple[pd.DataFrame, list
         cells = [(None, t.metric, _field(t.metric), t.scale, t.rate or t.metric == "success_rate", t.effect)]
     logs = {d: stats.read_episodes(d) for d in runs["run_dir"]}            # each run's episodes, read once
     missing = runs[[logs[d] is None for d in runs["run_dir"]]]
-    runs = runs.assign(_variant=_variants(runs, [k for k in (t.rows, t.columns) if k not in ("task", "method")]))
+    runs = runs.assign(_variant=_variants(runs, _variant_keys(t)))
     rows, dropped = [], 0
     for a, b, va, vb in _variant_pairs(runs, table_pairs(_methods(spec, runs), t.paired)):
         for task, g in runs.groupby("task", sort=False):
@@ -627,7 +648,7 @@ def write_report(spec: TableSpec | Mapping, root: Path, out_dir: Path, command: 
     csv, mdf = out_dir / f"{spec.name}.csv", out_dir / f"{spec.name}.md"
     tidy.to_csv(csv, index=False)
     pairs.to_csv(out_dir / f"{spec.name}_pairs.csv", index=False)     # the paired comparisons, one row a pair
-    if spec.table.plot and "fp" in set(tidy["method"]):
+    if spec.table.plot and "method" in tidy and "fp" in set(tidy["method"]):
         png = out_dir / f"{spec.name}.png"
         draw = plot_conditions if spec.table.conditions else plot_budget if spec.table.columns == "steps" else plot
         draw(tidy, png, spec.title or spec.name)

@@ -238,3 +238,21 @@ def test_a_budget_table_has_a_column_per_fine_tune_budget_and_counts_a_shared_ev
     tidy = pd.read_csv(tmp_path / "reports" / "mujoco_budget.csv")
     assert tidy.loc[tidy["method"] == "fp", "n_episodes"].tolist() == [20]        # not 40: one evaluation a seed
     assert (tmp_path / "reports" / "mujoco_budget.png").stat().st_size > 1000
+
+
+def test_a_ptq_maps_scan_without_evaluations_reports_each_cells_action_error(tmp_path):
+    """``python -m sqil_exp.sweep sweeps/libero_ptq_map.yaml stop_after=quantize``: no episodes yet, so the
+    report is each (setting, bits) cell's action error to FP on the demo states."""
+    for i, (setting, bits, mse) in enumerate((("awq decoder g128", 4, 0.0013), ("rtn_group both g32", 2, 0.21))):
+        d = tmp_path / "runs" / "libero_object" / f"cell{i}"
+        d.mkdir(parents=True)
+        (d / "metrics.json").write_text(json.dumps({
+            "task": "libero_object", "method": "ptq", "seed": 0, "quantizer": setting.split()[0], "setting": setting,
+            "weight_bits": bits, "act_bits": 32, "quantize.action_mse": 0.01 + mse, "quantize.action_mse_to_fp": mse}))
+    _, md = write_report(load_spec(ROOT / "sweeps" / "libero_ptq_map.yaml"), tmp_path / "runs",
+                         tmp_path / "reports", command="x")
+    text = md.read_text()
+    assert "No evaluation in these runs" in text
+    rows = {line.split("|")[2].strip(): line for line in text.splitlines() if line.startswith("| ptq ")}
+    assert set(rows) == {"awq decoder g128 W4A32", "rtn_group both g32 W2A32"}
+    assert "0.21" in rows["rtn_group both g32 W2A32"] and "0.0013" in rows["awq decoder g128 W4A32"]
