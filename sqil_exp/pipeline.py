@@ -202,6 +202,7 @@ def _metrics(cfg: Config, stages: dict[str, Stage], cache: Cache) -> dict:
         "weight_bits": q.weight_bits if cfg.method.quantized else 32,
         "act_bits": (q.act_bits or 32) if cfg.method.quantized else 32,
         "beta": cfg.method.beta, "p": cfg.method.p, "distance": cfg.method.distance,
+        "distill_weight": cfg.method.distill_weight,
         "weighting": cfg.method.weighting, "every_k": cfg.saliency.every_k,
         "perturbation": cfg.saliency.perturbation, "demo_episodes": cfg.demos.episodes, "tag": cfg.tag,
         "cache_hits": cache.hits, "computed": cache.misses,

@@ -245,8 +245,8 @@ def render(spec: TableSpec, runs: pd.DataFrame, failed: list[Path], command: str
     if table.conditions:
         return render_conditions(spec, runs, failed, command)
     metric, scale = table.metric, table.scale
-    extra = [k for k in ("steps",) if k in (table.rows, table.columns)]
-    if extra:
+    extra = [k for k in ("steps", "distill_weight") if k in (table.rows, table.columns)]
+    if "steps" in extra:
         runs = _with_steps(runs)
     if not any(c in runs for c in (f"evaluate.{metric}", f"evaluate.{metric}_mean")) and table.fit:
         return render_scan(spec, runs, failed, command)
@@ -262,10 +262,11 @@ def render(spec: TableSpec, runs: pd.DataFrame, failed: list[Path], command: str
     cell = agg.assign(cell=[f"{m:.1f} ± {s:.1f}" + (f" ({p:g})" if pd.notna(p) else "")
                             for m, s, p in zip(agg["mean"], agg["std"], agg["paper"])])
     rows, cols = table.rows, table.columns
-    # a table of several tasks that pivots on neither: a row per task and row value
-    index = rows if "task" in (rows, cols) or agg["task"].nunique() == 1 else ["task", rows]
-    if cols == "steps":
-        cell = cell.sort_values("steps", kind="stable")
+    # a table of several tasks (methods) that pivots on neither: a row per task (method) and row value
+    index = [k for k in ("task", "method") if k not in (rows, cols) and agg[k].nunique() > 1] + [rows]
+    index = index[0] if len(index) == 1 else index
+    if cols in ("steps", "distill_weight"):                 # numbers: their columns in order
+        cell = cell.sort_values(cols, kind="stable")
     wide = cell.pivot_table(index=index, columns=cols, values="cell", aggfunc="first", sort=False).fillna("-")
     if cols == "steps":
         wide = wide.rename(columns={0: "no fine-tune"})
@@ -394,13 +395,15 @@ def _variants(runs: pd.DataFrame, keys: list[str]) -> pd.Series:
     return pd.Series([" ".join(v) for v in zip(*cols)], index=runs.index)
 
 
-REFERENCE = "\0reference"   # b's side of a pair is each a-run's own evaluation of the FP policy (evaluate_fp)
+REFERENCE = "\0reference"   # b's side of a pair is each a-run's own evaluation of b's policy (see REFERENCES)
+REFERENCES = {"fp": "evaluate_fp", "ptq": "evaluate_quantize"}   # the reference evaluations a run makes
 
 
 def _variant_pairs(runs: pd.DataFrame, pairs: list[tuple[str, str]]) -> list[tuple[str, str, str, str]]:
     """(a, b, a's variant, b's variant): each variant of a against b's same variant, or against b's only one
     (the FP policy of a PTQ map is one row however many quantizer settings the map has). A table that runs
-    no FP row (a PTQ map) pairs each method with the FP evaluation its runs made of the same episodes."""
+    no FP (or PTQ) row, e.g. a PTQ map or a sweep of SQIL's settings, pairs each method with the FP (PTQ)
+    evaluation its own runs made of the same episodes."""
     out, methods = [], set(runs["method"])
     for a, b in pairs:
         vb_all = list(dict.fromkeys(runs.loc[runs["method"] == b, "_variant"]))
@@ -409,9 +412,10 @@ def _variant_pairs(runs: pd.DataFrame, pairs: list[tuple[str, str]]) -> list[tup
                 out.append((a, b, va, va))
             elif len(vb_all) == 1:
                 out.append((a, b, va, vb_all[0]))
-    if "fp" not in methods:
-        out += [(a, "fp", va, REFERENCE) for a in sorted(methods, key=str)
-                for va in dict.fromkeys(runs.loc[runs["method"] == a, "_variant"])]
+    for b in REFERENCES:
+        if b not in methods:
+            out += [(a, b, va, REFERENCE) for a in sorted(methods, key=str) if a not in ("fp", b)
+                    for va in dict.fromkeys(runs.loc[runs["method"] == a, "_variant"])]
     return out
 
 
@@ -439,7 +443,7 @@ def comparisons(spec: TableSpec, runs: pd.DataFrame) -> tuple[pd.DataFrame, list
                 if ra.empty or rb.empty or not _same_fp(ra["fp_key"].iloc[0], rb["fp_key"].iloc[0]):
                     continue
                 la = logs[ra["run_dir"].iloc[0]]
-                lb = stats.read_episodes(ra["run_dir"].iloc[0], "evaluate_fp") if vb == REFERENCE \
+                lb = stats.read_episodes(ra["run_dir"].iloc[0], REFERENCES[b]) if vb == REFERENCE \
                     else logs[rb["run_dir"].iloc[0]]
                 if la is None or lb is None:
                     continue

@@ -256,3 +256,31 @@ def test_a_ptq_maps_scan_without_evaluations_reports_each_cells_action_error(tmp
     rows = {line.split("|")[2].strip(): line for line in text.splitlines() if line.startswith("| ptq ")}
     assert set(rows) == {"awq decoder g128 W4A32", "rtn_group both g32 W2A32"}
     assert "0.21" in rows["rtn_group both g32 W2A32"] and "0.0013" in rows["awq decoder g128 W4A32"]
+
+
+def test_a_table_of_sqils_settings_pairs_each_with_its_runs_fp_and_ptq_evaluations(tmp_path):
+    """sweeps/libero_distance.yaml runs SQIL only, at each (D, weight): every cell is paired with the FP and
+    the PTQ policy on the same episodes, from the reference evaluations its own run made."""
+    rng = np.random.default_rng(2)
+    fp = list((rng.random(30) < 0.7).astype(int))
+    ptq = [v if i % 4 else 0 for i, v in enumerate(fp)]
+    for i, (distance, weight, s) in enumerate((("l2", 1.0, ptq), ("kl", 100.0, fp))):
+        d = tmp_path / "runs" / "libero_object" / f"cell{i}"
+        for stage, v in (("evaluate", s), ("evaluate_fp", fp), ("evaluate_quantize", ptq)):
+            (d / "stages" / stage).mkdir(parents=True)
+            (d / "stages" / stage / "episodes.jsonl").write_text("".join(
+                json.dumps({"eval_seed": 0, "episode": e, "task_id": e % 10, "success": bool(x), "ok": True}) + "\n"
+                for e, x in enumerate(v)))
+        (d / "metrics.json").write_text(json.dumps({
+            "task": "libero_object", "method": "sqil", "seed": 0, "quantizer": "awq", "weight_bits": 4,
+            "act_bits": 32, "distance": distance, "distill_weight": weight, "evaluate.episodes": 30,
+            "evaluate.success_rate": float(np.mean(s))}))
+    _, md = write_report(load_spec(ROOT / "sweeps" / "libero_distance.yaml"), tmp_path / "runs",
+                         tmp_path / "reports", command="x")
+    df = pd.read_csv(tmp_path / "reports" / "libero_distance_pairs.csv").set_index("pair")
+    assert set(df.index) == {"sqil (l2 1.0) vs fp", "sqil (l2 1.0) vs ptq", "sqil (kl 100.0) vs fp",
+                             "sqil (kl 100.0) vs ptq"}
+    assert df.loc["sqil (l2 1.0) vs ptq", "difference"] == 0 and df.loc["sqil (kl 100.0) vs fp", "difference"] == 0
+    assert df.loc["sqil (kl 100.0) vs ptq", "difference"] == pytest.approx(100 * (np.mean(fp) - np.mean(ptq)))
+    header = next(line for line in md.read_text().splitlines() if line.startswith("| distance"))
+    assert [c.strip() for c in header.strip("|").split("|")] == ["distance", "1.0", "100.0"]
