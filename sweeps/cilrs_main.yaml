@@ -6,7 +6,7 @@ title: "Driving (NoCrash-dense on highway-env), CILRS-style policy at W4A4 (pape
 experiment: highway_w4a4
 params:
   method: fp,ptq,qat,qrd,sqil
-  seed: 0,1
+  seed: 0,1,2                   # 3 training seeds: the seed level of the CIs rests on k - 1 degrees of freedom
 prefetch:                       # the demos once, then one FP policy per seed, in parallel
   - {stop_after: fp, keys: [seed]}
 launcher: {name: joblib, n_jobs: 2}

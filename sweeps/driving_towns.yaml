@@ -1,4 +1,4 @@
-# Issue "DMC and driving at the paper's shape": a new town a policy can reach. The FP policy trained on a
+# A new town a policy can reach: the FP policy trained on a
 # train town of four layouts (env=highway/nocrash_varied) instead of one, on the same four conditions,
 # with the navigator's own record in each (expert.conditions); set its row beside Table "cilrs_main"'s
 # FP row (one train layout). The goal: >= 50 % success in nt, >= 40 % in nn, tt kept >= 70 %.

@@ -1,4 +1,4 @@
-# Issue "LIBERO: a regime where quantization hurts", part 2: does SQIL's term carry weight? SQIL with each
+# Does SQIL's distillation term carry weight on LIBERO? SQIL with each
 # distillation distance D (the paper's l2 between the action-token distributions, kl, the authors'
 # logits_mse) and a distillation weight (the paper's lambda = 1, and 100), at equal steps, the same demos,
 # FP policy, PTQ model and episodes; each cell paired with its runs' own FP and PTQ evaluations, and
