@@ -1,6 +1,7 @@
-# A new town a policy can reach: the FP policy trained on a train town of four layouts (env=highway/nocrash_varied) instead of one, on the same four conditions,
-# with the navigator's own record in each (expert.conditions); set its row beside Table "cilrs_main"'s
-# FP row (one train layout). The goal: >= 50 % success in nt, >= 40 % in nn, tt kept >= 70 %.
+# A new town a policy can reach: the FP policy trained on a train town of four layouts
+# (env=highway/nocrash_varied) instead of one, on the same four conditions, with the navigator's own
+# record in each (expert.conditions); set its row beside Table "cilrs_main"'s FP row (one train layout).
+# The goal: >= 50 % success in nt, >= 40 % in nn, tt kept >= 70 %.
 # Run:     python -m sqil_exp.sweep sweeps/driving_towns.yaml
 # Report:  python -m sqil_exp.sweep sweeps/driving_towns.yaml --report-only
 name: driving_towns

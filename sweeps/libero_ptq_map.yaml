@@ -1,7 +1,8 @@
 # Where does quantization hurt the compact VLA? A PTQ-only map: RTN, AWQ and QuaRot x 4 / 3 / 2 bits x
-# the parts quantized (decoder / vision / both) x a coarse and a fine group size, each cell's success paired with the FP policy on the same initial states, and its
-# action MSE to FP on the demo states in the fit section. Costly at rollouts: run the MSE scan first
-# (stop_after=quantize: every cell's action MSE to FP, no episode), then the cells it picks.
+# the parts quantized (decoder / vision / both) x a coarse and a fine group size. Each cell's success is
+# paired with the FP policy on the same initial states; its action MSE to FP on the demo states is in
+# the fit section. Costly at rollouts: run the MSE scan first (stop_after=quantize: every cell's action
+# MSE to FP, no episode), then the cells it picks.
 # Run:     python -m sqil_exp.sweep sweeps/libero_ptq_map.yaml [quantizer=awq_w4 quantizer.parts=both ...]
 # Scan:    python -m sqil_exp.sweep sweeps/libero_ptq_map.yaml stop_after=quantize
 # Report:  python -m sqil_exp.report sweeps/libero_ptq_map.yaml
