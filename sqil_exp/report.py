@@ -64,9 +64,11 @@ def collect(root: Path) -> tuple[pd.DataFrame, list[Path]]:
 
 
 def _with_steps(runs: pd.DataFrame) -> pd.DataFrame:
-    """``steps``: the fine-tune's step budget of each run, 0 for a policy without one (FP, PTQ)."""
-    steps = runs["finetune.steps"] if "finetune.steps" in runs else pd.Series(0, index=runs.index)
-    return runs.assign(steps=steps.fillna(0).astype(int))
+    """``steps``: the fine-tune's step budget of each run, 0 for a policy without one (FP, PTQ); ``fp_steps``:
+    the FP policy's."""
+    zero = pd.Series(0, index=runs.index)
+    steps, fp_steps = (runs[c] if c in runs else zero for c in ("finetune.steps", "fp.steps"))
+    return runs.assign(steps=steps.fillna(0).astype(int), fp_steps=fp_steps.fillna(0).astype(int))
 
 
 def aggregate(runs: pd.DataFrame, metric: str, prefix: str = "evaluate.", scale: float = 1.0,
@@ -245,8 +247,8 @@ def render(spec: TableSpec, runs: pd.DataFrame, failed: list[Path], command: str
     if table.conditions:
         return render_conditions(spec, runs, failed, command)
     metric, scale = table.metric, table.scale
-    extra = [k for k in ("steps", "distill_weight") if k in (table.rows, table.columns)]
-    if "steps" in extra:
+    extra = [k for k in ("steps", "fp_steps", "distill_weight") if k in (table.rows, table.columns)]
+    if {"steps", "fp_steps"} & set(extra):
         runs = _with_steps(runs)
     if not any(c in runs for c in (f"evaluate.{metric}", f"evaluate.{metric}_mean")) and table.fit:
         return render_scan(spec, runs, failed, command)
@@ -265,7 +267,7 @@ def render(spec: TableSpec, runs: pd.DataFrame, failed: list[Path], command: str
     # a table of several tasks (methods) that pivots on neither: a row per task (method) and row value
     index = [k for k in ("task", "method") if k not in (rows, cols) and agg[k].nunique() > 1] + [rows]
     index = index[0] if len(index) == 1 else index
-    if cols in ("steps", "distill_weight"):                 # numbers: their columns in order
+    if cols in ("steps", "fp_steps", "distill_weight"):     # numbers: their columns in order
         cell = cell.sort_values(cols, kind="stable")
     wide = cell.pivot_table(index=index, columns=cols, values="cell", aggfunc="first", sort=False).fillna("-")
     if cols == "steps":
@@ -390,7 +392,8 @@ def _variants(runs: pd.DataFrame, keys: list[str]) -> pd.Series:
     as one label; "" when the table has none: then a method is one row of the table."""
     if not keys:
         return pd.Series("", index=runs.index)
-    label = {"bits": _bits, "steps": lambda r: r["steps"].map(lambda n: f"{n} steps" if n else "no fine-tune")}
+    label = {"bits": _bits, "steps": lambda r: r["steps"].map(lambda n: f"{n} steps" if n else "no fine-tune"),
+             "fp_steps": lambda r: r["fp_steps"].map(lambda n: f"FP {n} steps")}
     cols = [label[k](runs) if k in label else runs[k].astype(str) for k in keys]
     return pd.Series([" ".join(v) for v in zip(*cols)], index=runs.index)
 

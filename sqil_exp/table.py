@@ -28,7 +28,8 @@ ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
 SWEEPS = ROOT / "sweeps"
 STAGES = ("expert", "demos", "fp", "saliency", "quantize", "finetune", "evaluate")
-PIVOTS = ("task", "method", "quantizer", "setting", "bits", "steps", "distance", "distill_weight")  # rows, columns
+PIVOTS = ("task", "method", "quantizer", "setting", "bits", "steps", "fp_steps", "distance",
+          "distill_weight")   # what a table's rows and columns can be
 
 
 class SpecError(UserError):
@@ -69,7 +70,7 @@ class Launcher:
 
 @dataclass
 class Layout:
-    rows: str = "task"              # task | method | quantizer | setting (quantizer, parts, group) | bits | steps (fine-tune) | distance | distill_weight
+    rows: str = "task"              # one of PIVOTS, e.g. task
     columns: str = "method"
     metric: str = "return"          # evaluate.<metric> of each run
     scale: float = 1.0              # e.g. 100 for percent
