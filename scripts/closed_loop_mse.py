@@ -63,10 +63,11 @@ def main() -> None:
           f"env seeds {seeds[0]}..{seeds[-1]}; {len(demo)} demo states")
     print(f"  {'policy':9s} {'return':>8s} {'MSE to FP, demo states':>23s} {'MSE to FP, own states':>22s} "
           f"{'MSE to FP, FP states':>21s} {'visited std / demo std':>23s}")
-    fp_states = np.concatenate([visited(fp, env, s)[0] for s in seeds])
+    fp_runs = [visited(fp, env, s) for s in seeds]
+    fp_states = np.concatenate([r[0] for r in fp_runs])
     for name in ["fp"] + [p for p in args.policies.split(",") if p]:
         policy = fp if name == "fp" else load_policy(stages / name / "policy.pt").eval()
-        runs = [visited(policy, env, s) for s in seeds]
+        runs = fp_runs if name == "fp" else [visited(policy, env, s) for s in seeds]
         own = np.concatenate([r[0] for r in runs])
         print(f"  {name:9s} {np.mean([r[1] for r in runs]):8.1f} {mse(policy, demo):23.2e} {mse(policy, own):22.2e} "
               f"{mse(policy, fp_states):21.2e} {float((own.std(0) / demo_std).mean()):23.2f}", flush=True)

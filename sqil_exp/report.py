@@ -38,15 +38,11 @@ def _bits(runs: pd.DataFrame) -> pd.Series:
     return "W" + runs["weight_bits"].astype(str) + "A" + runs["act_bits"].astype(str)
 
 
-def _stage_key(run_dir: str, stage: str) -> str | None:
-    """The cache key of a run's stage, e.g. the FP policy it used (None for a run folder from before
+def _stage_keys(run_dir: str | Path) -> dict[str, str]:
+    """The cache key of each of a run's stages, e.g. the FP policy it used ({} for a run folder from before
     stages.json)."""
     f = Path(run_dir) / "stages.json"
-    return json.loads(f.read_text()).get(stage, {}).get("key") if f.exists() else None
-
-
-def _fp_key(run_dir: str) -> str | None:
-    return _stage_key(run_dir, "fp")
+    return {k: v.get("key") for k, v in json.loads(f.read_text()).items()} if f.exists() else {}
 
 
 def collect(root: Path) -> tuple[pd.DataFrame, list[Path]]:
@@ -54,7 +50,8 @@ def collect(root: Path) -> tuple[pd.DataFrame, list[Path]]:
     rows = []
     for f in sorted(root.rglob("metrics.json")):
         m = json.loads(f.read_text())
-        m["run_dir"], m["fp_key"], m["eval_key"] = str(f.parent), _fp_key(f.parent), _stage_key(f.parent, "evaluate")
+        keys = _stage_keys(f.parent)
+        m["run_dir"], m["fp_key"], m["eval_key"] = str(f.parent), keys.get("fp"), keys.get("evaluate")
         rows.append(m)
     failed = sorted(p.parent for p in root.rglob("error.txt") if not (p.parent / "metrics.json").exists())
     runs = _with_setting(pd.DataFrame(rows))

@@ -8,8 +8,9 @@ import torch
 from sqil_exp.deploy.common import exporter_for
 from sqil_exp.deploy.flow_export import GRAPHS, OrtFlow, check_flow, dead_linears, export_flow, save_flow
 from sqil_exp.quant.awq import rtn_quantize_
-from sqil_exp.quant.lora import LoraLinear, add_lora_
+from sqil_exp.quant.lora import LoraLinear
 
+from .test_deploy_vla import fine_tuned_adapters
 from .test_flow import _flow
 
 
@@ -48,14 +49,7 @@ def test_int4_graphs_run_the_codes_and_give_the_quantized_policys_chunks(tmp_pat
 
 def test_a_fine_tuned_adapter_exports_as_a_side_path_and_matters():
     policy, demos = _flow(steps=3)
-    q = rtn_quantize_(policy, bits=4, group_size=32, parts="decoder")
-    add_lora_(q, r=4, alpha=8.0, targets=q.expert_linears())
-    g = torch.Generator().manual_seed(0)
-    with torch.no_grad():                       # a "fine-tuned" adapter: B is no longer zero
-        for m in q.modules():
-            if isinstance(m, LoraLinear):
-                m.lora_B.copy_(torch.randn(m.lora_B.shape, generator=g) * 0.05)
-    q.eval()
+    q = fine_tuned_adapters(rtn_quantize_(policy, bits=4, group_size=32, parts="decoder"), policy.expert_linears())
     exp = export_flow(q, "nbits", accuracy_level=0)
     assert "expert.layers.0.self_attn.q_proj/lora_B" in [n.name for n in exp.graphs["velocity"].graph.node]
     obs = _states(q, demos)

@@ -199,15 +199,20 @@ def test_an_int8_prefill_runs_int8_gemms_over_the_codes_on_a_finer_grid_and_keep
 
 
 # ---------------------------------------------------------------- 3. LoRA, QuaRot, AWQ
-def test_lora_on_the_quantized_base_exports_as_a_side_path_and_matches_torch():
-    q = rtn_quantize_(tiny_vla(seed=2), bits=4, group_size=64)
-    add_lora_(q, r=4, alpha=8.0, targets=q.decoder_linears())
+def fine_tuned_adapters(q, targets: list[str]):
+    """``q`` with LoRA adapters (r 4, alpha 8) on ``targets`` as a fine-tune leaves them: B is no longer zero."""
+    add_lora_(q, r=4, alpha=8.0, targets=targets)
     g = torch.Generator().manual_seed(0)
-    with torch.no_grad():                     # a "fine-tuned" adapter: B is no longer zero
+    with torch.no_grad():
         for m in q.modules():
             if isinstance(m, LoraLinear):
                 m.lora_B.copy_(torch.randn(m.lora_B.shape, generator=g) * 0.05)
-    q.eval()
+    return q.eval()
+
+
+def test_lora_on_the_quantized_base_exports_as_a_side_path_and_matches_torch():
+    q = rtn_quantize_(tiny_vla(seed=2), bits=4, group_size=64)
+    fine_tuned_adapters(q, q.decoder_linears())
     exp = export_vla(q, "nbits", accuracy_level=0, lora="side")
     assert exp.info["lora"] == "side"
     ops = [n.name for n in exp.graphs["decode"].graph.node]

@@ -183,10 +183,10 @@ def episode_seed(seed: int, episode: int) -> int:
 
 
 class Scaled:
-    """The actor's [-1, 1] actions mapped onto the env's action bounds (DMC's are [-1, 1] already)."""
+    """The actor's [-1, 1] actions mapped onto the action bounds ``low``, ``high`` (DMC's are [-1, 1] already)."""
 
-    def __init__(self, space):
-        self.low, self.high = space.low.astype(np.float32), space.high.astype(np.float32)
+    def __init__(self, low: np.ndarray, high: np.ndarray):
+        self.low, self.high = np.asarray(low, np.float32), np.asarray(high, np.float32)
 
     def __call__(self, a: np.ndarray) -> np.ndarray:
         return self.low + (np.asarray(a, np.float32) + 1) * 0.5 * (self.high - self.low)
@@ -206,7 +206,7 @@ def train_lean_sac(env_factory, cfg: Any, out: Path, threads: int = 1) -> dict:
     state = out / STATE
     if state.exists():
         sac.load_state_dict(torch.load(state, weights_only=False))
-    start, scale = sac.steps, Scaled(env.action_space)
+    start, scale = sac.steps, Scaled(env.action_space.low, env.action_space.high)
 
     def save() -> None:
         state.parent.mkdir(parents=True, exist_ok=True)
@@ -239,19 +239,10 @@ def train_lean_sac(env_factory, cfg: Any, out: Path, threads: int = 1) -> dict:
     torch.save({"actor": sac.actor.state_dict(), "obs_dim": obs_dim, "act_dim": act_dim,
                 "net_arch": list(cfg.net_arch), "low": scale.low, "high": scale.high}, out / "expert.pt")
     expert = load_lean_sac(out)
-    returns = [_return(expert, env_factory(None), 10_000 + i) for i in range(cfg.eval_episodes)]
+    returns = [episode_return(expert, env_factory(None), 10_000 + i) for i in range(cfg.eval_episodes)]
     return {"expert_return_mean": float(np.mean(returns)), "expert_return_std": float(np.std(returns)),
             "expert_returns": [float(r) for r in returns], "steps": int(sac.steps), "started_at_step": int(start),
             "episodes": int(sac.episodes)}
-
-
-def _return(act, env, seed: int) -> float:
-    obs, _ = env.reset(seed=seed)
-    total, done = 0.0, False
-    while not done:
-        obs, r, term, trunc, _ = env.step(act(obs))
-        total, done = total + r, term or trunc
-    return total
 
 
 def load_lean_sac(path: Path):
@@ -260,15 +251,15 @@ def load_lean_sac(path: Path):
     actor = Actor(s["obs_dim"], s["act_dim"], s["net_arch"])
     actor.load_state_dict(s["actor"])
     actor.eval()
-    low, high = s["low"], s["high"]
+    scale = Scaled(s["low"], s["high"])
 
     def act(obs: np.ndarray) -> np.ndarray:
-        a = actor.greedy(torch.as_tensor(np.asarray(obs, np.float32).reshape(-1))[None])[0].numpy()
-        return low + (a + 1) * 0.5 * (high - low)
+        return scale(actor.greedy(torch.as_tensor(np.asarray(obs, np.float32).reshape(-1))[None])[0].numpy())
     return act
 
 
 from .base import Expert, register_expert  # noqa: E402
+from .sac_expert import episode_return  # noqa: E402
 
 
 @register_expert("lean_sac")

@@ -8,12 +8,12 @@ from typing import Any
 import numpy as np
 
 
-def _rollout_return(model, env, seed: int) -> float:
+def episode_return(act, env, seed: int) -> float:
+    """The return of one episode of ``act(obs) -> action`` from ``env.reset(seed=seed)``."""
     obs, _ = env.reset(seed=seed)
     total, done = 0.0, False
     while not done:
-        action, _ = model.predict(obs, deterministic=True)
-        obs, r, term, trunc, _ = env.step(action)
+        obs, r, term, trunc, _ = env.step(act(obs))
         total += r
         done = term or trunc
     return total
@@ -97,7 +97,7 @@ def train_sac(env_factory, cfg: Any, out: Path, threads: int = 1) -> dict:
         model.learn(remaining, callback=Checkpoint(), reset_num_timesteps=False, progress_bar=False)
     save_state()
     model.save(out / "expert.zip")
-    returns = [_rollout_return(model, env_factory(None), seed=10_000 + i) for i in range(cfg.eval_episodes)]
+    returns = [episode_return(SacExpert(model).act, env_factory(None), seed=10_000 + i) for i in range(cfg.eval_episodes)]
     return {"expert_return_mean": float(np.mean(returns)), "expert_return_std": float(np.std(returns)),
             "expert_returns": [float(r) for r in returns], "steps": int(model.num_timesteps),
             "started_at_step": int(start)}
