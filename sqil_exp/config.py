@@ -205,6 +205,12 @@ class DemosConfig:
     action_noise: List[float] = field(default_factory=list, metadata=KEYED_IF_SET)
     noise_correlation: float = field(default=0.8, metadata=KEYED_IF_SET)   # OU: x' = c x + sqrt(1 - c^2) sigma e
 
+    def noise(self) -> str:
+        """How a report names the demos' noise injection (a table's ``demo_noise`` pivot)."""
+        if not any(self.action_noise):
+            return "noise-free"
+        return f"noise {'/'.join(f'{x:g}' for x in self.action_noise)}"
+
     def check(self, key: str) -> None:
         _require(self.episodes >= 1, f"{key}.episodes", f"got {self.episodes}; must be >= 1 (N, the number of demo episodes)")
         _require(all(x >= 0 for x in self.action_noise) and 0 <= self.noise_correlation < 1, key,

@@ -204,7 +204,7 @@ def _metrics(cfg: Config, stages: dict[str, Stage], cache: Cache) -> dict:
         "beta": cfg.method.beta, "p": cfg.method.p, "distance": cfg.method.distance,
         "distill_weight": cfg.method.distill_weight,
         "weighting": cfg.method.weighting, "every_k": cfg.saliency.every_k,
-        "perturbation": cfg.saliency.perturbation, "demo_episodes": cfg.demos.episodes, "tag": cfg.tag,
+        "perturbation": cfg.saliency.perturbation, "demo_episodes": cfg.demos.episodes, "demo_noise": cfg.demos.noise(), "tag": cfg.tag,
         "cache_hits": cache.hits, "computed": cache.misses,
     }
     for name, st in stages.items():

@@ -22,7 +22,7 @@ from .table import REQUIRED_FOR_REPORT, SpecError, TableSpec, exit_with, load_ta
 from .table import pairs as table_pairs
 
 KEYS = ["task", "method", "quantizer", "weight_bits", "act_bits", "beta", "p", "distance", "weighting",
-        "every_k", "perturbation", "setting"]
+        "every_k", "perturbation", "setting", "demo_noise"]
 
 
 def _with_setting(runs: pd.DataFrame) -> pd.DataFrame:
@@ -269,6 +269,8 @@ def render(spec: TableSpec, runs: pd.DataFrame, failed: list[Path], command: str
     wide = cell.pivot_table(index=index, columns=cols, values="cell", aggfunc="first", sort=False).fillna("-")
     if cols == "steps":
         wide = wide.rename(columns={0: "no fine-tune"})
+    if cols == "demo_noise":      # the noise-free demos first, the reference the noisy ones are read against
+        wide = wide[sorted(wide.columns, key=lambda c: c != "noise-free")]
     if order and cols == "method":
         wide = wide[[c for c in order if c in wide.columns]]
     if order and rows == "method" and index == rows:

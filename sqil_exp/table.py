@@ -29,7 +29,7 @@ CONF = ROOT / "conf"
 SWEEPS = ROOT / "sweeps"
 STAGES = ("expert", "demos", "fp", "saliency", "quantize", "finetune", "evaluate")
 PIVOTS = ("task", "method", "quantizer", "setting", "bits", "steps", "fp_steps", "distance",
-          "distill_weight")   # what a table's rows and columns can be
+          "distill_weight", "demo_noise")   # what a table's rows and columns can be
 
 
 class SpecError(UserError):

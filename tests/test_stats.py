@@ -240,6 +240,30 @@ def test_a_budget_table_has_a_column_per_fine_tune_budget_and_counts_a_shared_ev
     assert (tmp_path / "reports" / "mujoco_budget.png").stat().st_size > 1000
 
 
+def test_a_demo_noise_table_pairs_each_method_with_the_fp_policy_of_its_own_demos(tmp_path):
+    """sweeps/dmc_demo_noise.yaml: a column per demo set (noise-free, noise 0.3); QAT is paired with the FP
+    policy trained on the same demos, never with the other demos' FP policy."""
+    rng = np.random.default_rng(3)
+    for seed in (0, 1):
+        for noise, fp_mean, loss in (("noise-free", 950.0, -240.0), ("noise 0.3", 990.0, -2.0)):
+            fp = fp_mean + 5 * rng.standard_normal(10)
+            for method, shift in (("fp", 0.0), ("qat", loss)):
+                name = f"{method}_{noise.replace(' ', '')}"
+                _dmc_run(tmp_path / "runs", "cartpole_balance", name, seed, list(fp + shift))
+                d = tmp_path / "runs" / "cartpole_balance" / f"method={name},seed={seed}"
+                m = json.loads((d / "metrics.json").read_text())
+                (d / "metrics.json").write_text(json.dumps(m | {"method": method, "demo_noise": noise}))
+                (d / "stages.json").write_text(json.dumps({"fp": {"key": f"{noise}{seed}", "path": "x"}}))
+    _, md = write_report(load_spec(ROOT / "sweeps" / "dmc_demo_noise.yaml"), tmp_path / "runs",
+                         tmp_path / "reports", command="x")
+    df = pd.read_csv(tmp_path / "reports" / "dmc_demo_noise_pairs.csv").set_index("pair")
+    assert set(df.index) == {"qat (noise-free) vs fp", "qat (noise 0.3) vs fp"}
+    assert df.loc["qat (noise-free) vs fp", "difference"] == pytest.approx(-240)
+    assert df.loc["qat (noise 0.3) vs fp", "difference"] == pytest.approx(-2)
+    header = next(line for line in md.read_text().splitlines() if line.startswith("| method"))
+    assert [c.strip() for c in header.strip("|").split("|")] == ["method", "episodes", "noise-free", "noise 0.3"]
+
+
 def test_a_ptq_maps_scan_without_evaluations_reports_each_cells_action_error(tmp_path):
     """``python -m sqil_exp.sweep sweeps/libero_ptq_map.yaml stop_after=quantize``: no episodes yet, so the
     report is each (setting, bits) cell's action error to FP on the demo states."""

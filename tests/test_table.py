@@ -108,7 +108,7 @@ BAD = [
     ("a prefetch stage that does not exist", _edit(prefetch__0__stop_after="training"), "prefetch[0].stop_after",
      "one of expert, demos, fp"),
     ("an override without =", _edit(overrides=["eval"]), "overrides[0]", "an override is key=value"),
-    ("rows that are no column", _edit(table__rows="tasks"), "table.rows", "one of task, method, quantizer, setting, bits, steps, fp_steps, distance, distill_weight"),
+    ("rows that are no column", _edit(table__rows="tasks"), "table.rows", "one of task, method, quantizer, setting, bits, steps, fp_steps, distance, distill_weight, demo_noise"),
     ("conditions without metrics", _edit(table={"conditions": ["tt"]}), "table.metrics", "missing; a table over"),
     ("a metric without its name", _edit(table={**CONDITIONS["table"], "metrics": [{"label": "SR"}]}),
      "table.metrics[0].name", "missing; the metric in metrics.json"),
