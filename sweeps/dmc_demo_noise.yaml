@@ -4,9 +4,9 @@
 # expert's own), on the same tasks, seeds and evaluation episodes; each method is paired with the FP
 # policy of its own demos. The noise-free cells are those of sweeps/mujoco_quick.yaml (cache hits).
 # The rule, fixed before the runs: the noisy demos become the DMC default (conf/experiment/dmc_w4a4.yaml)
-# if, on a task here, a fine-tune on the noise-free demos loses return against their FP policy (the
-# 95 % CI of QAT - FP or SQIL - FP below -50, the table's effect) and the same method on the noisy
-# demos does not; otherwise the default stays noise-free.
+# if, on a task here, QAT or SQIL on the noise-free demos loses more than the table's effect (50) against
+# the FP policy of those demos, with a 95 % CI that excludes 0, and the same method on the noisy demos
+# does not; otherwise the default stays noise-free.
 # Run:     python -m sqil_exp.sweep sweeps/dmc_demo_noise.yaml
 # Report:  python -m sqil_exp.report sweeps/dmc_demo_noise.yaml
 name: dmc_demo_noise
