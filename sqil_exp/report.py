@@ -18,7 +18,7 @@ import pandas as pd
 
 from . import stats
 from .stats import sign_test  # noqa: F401  (the name the tests know)
-from .table import REQUIRED_FOR_REPORT, SpecError, TableSpec, exit_with, load_table, parse
+from .table import PIVOTS, REQUIRED_FOR_REPORT, SpecError, TableSpec, exit_with, load_table, parse
 from .table import pairs as table_pairs
 
 KEYS = ["task", "method", "quantizer", "weight_bits", "act_bits", "beta", "p", "distance", "weighting",
@@ -66,6 +66,45 @@ def _with_steps(runs: pd.DataFrame) -> pd.DataFrame:
     zero = pd.Series(0, index=runs.index)
     steps, fp_steps = (runs[c] if c in runs else zero for c in ("finetune.steps", "fp.steps"))
     return runs.assign(steps=steps.fillna(0).astype(int), fp_steps=fp_steps.fillna(0).astype(int))
+
+
+NUMBERED = ("steps", "fp_steps", "distill_weight")   # named pivots whose values are numbers, in their order
+
+
+def config_pivots(layout) -> list[str]:
+    """The table's rows / columns that are config keys (e.g. ``saliency.every_k``) rather than named pivots."""
+    return [k for k in (layout.rows, layout.columns) if k not in PIVOTS]
+
+
+def _config_value(run_dir: str, key: str):
+    """``key``'s value in the config a run composed (its ``.hydra/config.yaml``): a number as it is, anything
+    else as the override would spell it (``[agentview_rgb]``); None when the run has no such file or key."""
+    from omegaconf import OmegaConf
+
+    f = Path(run_dir) / ".hydra" / "config.yaml"
+    if not f.exists():
+        return None
+    v = OmegaConf.select(OmegaConf.load(f), key, default=None)
+    if OmegaConf.is_config(v):
+        v = OmegaConf.to_container(v)
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        v = None if v is None else str(v).replace("'", "").replace(" ", "")
+    return v
+
+
+def with_pivots(layout, runs: pd.DataFrame) -> pd.DataFrame:
+    """``runs`` with a column for each of the table's pivots that metrics.json does not hold: the budgets
+    (``steps``, ``fp_steps``) and any config key the table pivots on, read from the runs' configs."""
+    if {"steps", "fp_steps"} & {layout.rows, layout.columns}:
+        runs = _with_steps(runs)
+    for k in config_pivots(layout):
+        runs = runs.assign(**{k: [_config_value(d, k) for d in runs["run_dir"]]})
+    return runs
+
+
+def _numbered(layout, agg: pd.DataFrame, k: str) -> bool:
+    """Whether pivot ``k``'s columns go in numeric order (budgets, weights, a numeric config key)."""
+    return k in NUMBERED or (k in config_pivots(layout) and pd.api.types.is_numeric_dtype(agg[k]))
 
 
 def aggregate(runs: pd.DataFrame, metric: str, prefix: str = "evaluate.", scale: float = 1.0,
@@ -244,9 +283,8 @@ def render(spec: TableSpec, runs: pd.DataFrame, failed: list[Path], command: str
     if table.conditions:
         return render_conditions(spec, runs, failed, command)
     metric, scale = table.metric, table.scale
-    extra = [k for k in ("steps", "fp_steps", "distill_weight") if k in (table.rows, table.columns)]
-    if {"steps", "fp_steps"} & set(extra):
-        runs = _with_steps(runs)
+    extra = [k for k in (table.rows, table.columns) if k in NUMBERED or k in config_pivots(table)]
+    runs = with_pivots(table, runs)
     if not any(c in runs for c in (f"evaluate.{metric}", f"evaluate.{metric}_mean")) and table.fit:
         return render_scan(spec, runs, failed, command)
     agg = aggregate(runs, metric, scale=scale, extra=extra)
@@ -264,7 +302,7 @@ def render(spec: TableSpec, runs: pd.DataFrame, failed: list[Path], command: str
     # a table of several tasks (methods) that pivots on neither: a row per task (method) and row value
     index = [k for k in ("task", "method") if k not in (rows, cols) and agg[k].nunique() > 1] + [rows]
     index = index[0] if len(index) == 1 else index
-    if cols in ("steps", "fp_steps", "distill_weight"):     # numbers: their columns in order
+    if _numbered(table, agg, cols):     # numbers: their columns in order
         cell = cell.sort_values(cols, kind="stable")
     wide = cell.pivot_table(index=index, columns=cols, values="cell", aggfunc="first", sort=False).fillna("-")
     if cols == "steps":
@@ -393,7 +431,8 @@ def _variants(runs: pd.DataFrame, keys: list[str]) -> pd.Series:
         return pd.Series("", index=runs.index)
     label = {"bits": _bits, "steps": lambda r: r["steps"].map(lambda n: f"{n} steps" if n else "no fine-tune"),
              "fp_steps": lambda r: r["fp_steps"].map(lambda n: f"FP {n} steps")}
-    cols = [label[k](runs) if k in label else runs[k].astype(str) for k in keys]
+    named = lambda k: runs[k].astype(str) if k in PIVOTS else k + "=" + runs[k].astype(str)   # noqa: E731
+    cols = [label[k](runs) if k in label else named(k) for k in keys]
     return pd.Series([" ".join(v) for v in zip(*cols)], index=runs.index)
 
 

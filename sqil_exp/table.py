@@ -29,7 +29,7 @@ CONF = ROOT / "conf"
 SWEEPS = ROOT / "sweeps"
 STAGES = ("expert", "demos", "fp", "saliency", "quantize", "finetune", "evaluate")
 PIVOTS = ("task", "method", "quantizer", "setting", "bits", "steps", "fp_steps", "distance",
-          "distill_weight", "demo_noise")   # what a table's rows and columns can be
+          "distill_weight", "demo_noise")   # the named rows and columns; any swept config key can be one too
 
 
 class SpecError(UserError):
@@ -348,8 +348,11 @@ def _check(spec: TableSpec, file: str, full: bool = True) -> None:
 
     t = spec.table
     for k in ("rows", "columns"):
-        if getattr(t, k) not in PIVOTS:
-            fail(f"table.{k}", f"got {getattr(t, k)!r}; one of {', '.join(PIVOTS)}")
+        v = getattr(t, k)
+        if v not in PIVOTS and not (v in spec.params and "." in v):
+            swept = [p for p in spec.params if "." in p]
+            fail(f"table.{k}", f"got {v!r}; one of {', '.join(PIVOTS)}, or a config key the spec sweeps"
+                 + (f" ({', '.join(swept)})" if swept else " (none here: add it under params)"))
     if t.rows == t.columns and not t.conditions:
         fail("table.columns", f"the same as table.rows ({t.rows}); one of them is method, the other task")
     if t.scale <= 0:

@@ -14,7 +14,7 @@ from scipy import stats as st
 
 from sqil_exp import stats
 from sqil_exp.report import load_spec, write_report
-from sqil_exp.table import pairs
+from sqil_exp.table import SpecError, pairs, parse
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -262,6 +262,42 @@ def test_a_demo_noise_table_pairs_each_method_with_the_fp_policy_of_its_own_demo
     assert df.loc["qat (noise 0.3) vs fp", "difference"] == pytest.approx(-2)
     header = next(line for line in md.read_text().splitlines() if line.startswith("| method"))
     assert [c.strip() for c in header.strip("|").split("|")] == ["method", "episodes", "noise-free", "noise 0.3"]
+
+
+def test_a_table_can_pivot_on_any_config_key_it_sweeps(tmp_path):
+    """An ablation is one spec: ``table.columns: method.beta`` with ``method.beta`` under params. Each run's
+    value comes from the config it composed (.hydra/config.yaml); numbers are ordered as numbers, and each
+    value is its own variant, paired with the FP evaluation of its run."""
+    rng = np.random.default_rng(4)
+    spec = tmp_path / "ablation.yaml"
+    spec.write_text("name: ablation\nexperiment: dmc_w4a4\nparams: {method: sqil, method.beta: '1.5,2,10', seed: '0,1'}\n"
+                    "table: {rows: method, columns: method.beta, metric: return, effect: 50}\n")
+    for seed in (0, 1):
+        fp = 900 + 10 * rng.standard_normal(10)
+        for beta, loss in ((10.0, -100.0), (2.0, -20.0), (1.5, -30.0)):
+            name = f"sqil{beta}"
+            _dmc_run(tmp_path / "runs", "walker_stand", name, seed, list(fp + loss))
+            d = tmp_path / "runs" / "walker_stand" / f"method={name},seed={seed}"
+            m = json.loads((d / "metrics.json").read_text())
+            (d / "metrics.json").write_text(json.dumps(m | {"method": "sqil"}))
+            (d / ".hydra").mkdir()
+            (d / ".hydra" / "config.yaml").write_text(f"method:\n  name: sqil\n  beta: {beta}\n")
+            (d / "stages" / "evaluate_fp").mkdir(parents=True)
+            (d / "stages" / "evaluate_fp" / "episodes.jsonl").write_text("".join(
+                json.dumps({"eval_seed": 0, "episode": e, "env_seed": 1000 + e, "return": r, "ok": True}) + "\n"
+                for e, r in enumerate(fp)))
+    _, md = write_report(load_spec(spec), tmp_path / "runs", tmp_path / "reports", command="x")
+    header = next(line for line in md.read_text().splitlines() if line.startswith("| method"))
+    assert [c.strip() for c in header.strip("|").split("|")] == ["method", "episodes", "1.5", "2.0", "10.0"]
+    df = pd.read_csv(tmp_path / "reports" / "ablation_pairs.csv").set_index("pair")
+    assert df.loc["sqil (method.beta=10.0) vs fp", "difference"] == pytest.approx(-100)
+    assert df.loc["sqil (method.beta=2.0) vs fp", "difference"] == pytest.approx(-20)
+
+
+def test_a_table_pivoting_on_a_key_it_does_not_sweep_is_refused_with_the_keys_it_could_use():
+    with pytest.raises(SpecError, match=r"table.columns: got 'method.p'.*a config key the spec sweeps \(method.beta\)"):
+        parse({"name": "x", "experiment": "dmc_w4a4", "params": {"method": "sqil", "method.beta": "1,2"},
+               "table": {"rows": "method", "columns": "method.p"}}, "x.yaml")
 
 
 def test_a_ptq_maps_scan_without_evaluations_reports_each_cells_action_error(tmp_path):

@@ -1,0 +1,23 @@
+# The paper's Table "hyperparameter", saliency threshold p (the top-p states SQIL weighs by beta), on
+# walker-stand at W4A4, the DMC regime with a PTQ loss to recover (see sweeps/ablation_beta.yaml).
+# Run:     python -m sqil_exp.sweep sweeps/ablation_p.yaml
+# Report:  python -m sqil_exp.report sweeps/ablation_p.yaml
+name: ablation_p
+title: "SQIL's saliency threshold p, walker-stand W4A4 (paper Table \"hyperparameter\")"
+experiment: dmc_w4a4
+overrides: [env=dmc/walker_stand]
+params:
+  method: sqil
+  method.p: 0.1,0.15,0.2,0.3
+  seed: 0,1,2,3,4
+prefetch:
+  - {stop_after: fp, keys: [seed]}
+launcher: {name: basic}
+table:
+  rows: method
+  columns: method.p
+  metric: return
+  effect: 50
+  fit: true
+notes: |
+  The paper (LIBERO-Long, OpenVLA, success %): p 10 %: 48.8, 15 %: 49.3, 20 %: 49.2, 30 %: 48.5.
