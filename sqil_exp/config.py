@@ -29,6 +29,8 @@ class DmcEnvConfig:
     dmc_task: str = MISSING      # dm_control suite task, e.g. balance
     episode_length: int = 1000   # control steps of one episode (DMC default: 1000)
     expert_steps: int = 100_000  # the expert budget this task needs (read by expert/sac.yaml)
+    # the expert return the task needs (read by expert/lean_sac.yaml): training stops once it is reached
+    expert_target: Optional[float] = field(default=None, metadata=KEYED_IF_SET)
 
     def check(self, key: str) -> None:
         _require(self.episode_length >= 1, f"{key}.episode_length", "must be >= 1")
@@ -138,6 +140,9 @@ class SacExpertConfig:
     checkpoint_every: int = 10_000
     eval_episodes: int = 5
     seed: int = 0
+    # stop before total_steps once the greedy return at a saved state (eval_episodes episodes of their own
+    # seeds, logged in curve.csv with every saved state) reaches this; null: train to total_steps
+    target_return: Optional[float] = field(default=None, metadata=KEYED_IF_SET)
 
     def check(self, key: str) -> None:
         _require(self.total_steps >= 1, f"{key}.total_steps", "must be >= 1")
@@ -159,6 +164,9 @@ class LeanSacExpertConfig:
     checkpoint_every: int = field(default=25_000, metadata=NOT_KEYED)
     eval_episodes: int = 5
     seed: int = 0
+    # stop before total_steps once the greedy return at a saved state (eval_episodes episodes of their own
+    # seeds, logged in curve.csv with every saved state) reaches this; null: train to total_steps
+    target_return: Optional[float] = field(default=None, metadata=KEYED_IF_SET)
 
     def check(self, key: str) -> None:
         _require(self.total_steps >= 1, f"{key}.total_steps", "must be >= 1")

@@ -103,3 +103,18 @@ def test_how_often_the_state_is_saved_is_not_part_of_the_experts_key():
     keys = [plan(to_typed(compose(["+experiment=dmc_w4a4", f"expert.checkpoint_every={n}"])))["expert"]
             for n in (1000, 25000)]
     assert keys[0] == keys[1]
+
+
+def test_training_logs_its_learning_curve_and_stops_at_the_target_return(tmp_path):
+    """Every saved state's greedy return goes to curve.csv; with ``target_return`` the run stops at the first
+    saved state whose return reaches it (here any return does: the first episode's end)."""
+    from sqil_exp.domains.lean_sac import read_curve
+
+    full = train_lean_sac(_cartpole, _cfg(), tmp_path / "full")
+    curve = read_curve(tmp_path / "full")
+    assert [r["steps"] for r in curve] == [1000, 2000, 3000] and not full["reached_target"]
+    assert all(0 <= r["return_mean"] <= 1000 for r in curve)
+    stopped = train_lean_sac(_cartpole, _cfg(target_return=-1.0), tmp_path / "stopped")
+    assert stopped["steps"] == 1000 and stopped["reached_target"]
+    assert [r["steps"] for r in read_curve(tmp_path / "stopped")] == [1000]
+    assert read_curve(tmp_path / "stopped")[0]["return_mean"] == pytest.approx(curve[0]["return_mean"])

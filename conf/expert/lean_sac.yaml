@@ -13,4 +13,5 @@ gradient_steps: 1
 net_arch: [256, 256]
 checkpoint_every: 25000   # env steps; the state holds the whole replay buffer
 eval_episodes: 5
+target_return: ${oc.select:env.expert_target,null}   # stop once the greedy return reaches the task's need (null: the whole budget)
 seed: 0

@@ -17,6 +17,7 @@ resets from seed (seed, i); so a resumed run, and a raised budget continued from
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
 from typing import Any
 
@@ -193,6 +194,29 @@ class Scaled:
 
 
 STATE = Path("ckpt") / "sac.pt"
+CURVE = "curve.csv"       # steps, episodes, seconds, return_mean, return_std: the greedy return at each saved state
+CURVE_SEED = 20_000       # its episodes' seeds (the final record's are 10_000 + i): a stop on them leaves it unbiased
+
+
+def greedy_return(sac: LeanSac, env_factory, scale, episodes: int) -> tuple[float, float]:
+    """The deterministic actor's mean and std return over ``episodes`` episodes of the curve's own seeds."""
+    def act(obs):
+        return scale(sac.actor.greedy(torch.as_tensor(np.asarray(obs, np.float32).reshape(-1))[None])[0].numpy())
+    r = [episode_return(act, env_factory(None), CURVE_SEED + i) for i in range(episodes)]
+    return float(np.mean(r)), float(np.std(r))
+
+
+def read_curve(out: Path) -> list[dict]:
+    """The learning curve of a training in ``out``: one row per saved state, a resumed run's repeats dropped."""
+    f = out / CURVE
+    if not f.exists():
+        return []
+    rows = {}
+    for line in f.read_text().splitlines()[1:]:
+        steps, episodes, seconds, mean, std = line.split(",")
+        rows[int(steps)] = {"steps": int(steps), "episodes": int(episodes), "seconds": float(seconds),
+                            "return_mean": float(mean), "return_std": float(std)}
+    return [rows[k] for k in sorted(rows)]
 
 
 def train_lean_sac(env_factory, cfg: Any, out: Path, threads: int = 1) -> dict:
@@ -213,9 +237,24 @@ def train_lean_sac(env_factory, cfg: Any, out: Path, threads: int = 1) -> dict:
         torch.save(sac.state_dict(), state.with_suffix(".tmp"))
         state.with_suffix(".tmp").replace(state)
 
+    curve = read_curve(out)
+    t0 = time.perf_counter() - (curve[-1]["seconds"] if curve else 0.0)     # seconds of training, resumes included
+
+    def log_curve() -> float:
+        """The greedy return at this state, appended to curve.csv (evaluated on envs of its own: training's
+        env, generators and buffer are untouched, so the run is the one made without it)."""
+        mean, std = greedy_return(sac, env_factory, scale, cfg.eval_episodes)
+        f = out / CURVE
+        head = "" if f.exists() else "steps,episodes,seconds,return_mean,return_std\n"
+        with f.open("a") as fh:
+            fh.write(head + f"{sac.steps},{sac.episodes},{time.perf_counter() - t0:.1f},{mean:.3f},{std:.3f}\n")
+        return mean
+
     bar = tqdm(total=cfg.total_steps, initial=sac.steps, desc=f"expert {out.name}", unit="step", mininterval=5)
     next_save = (sac.steps // cfg.checkpoint_every + 1) * cfg.checkpoint_every
-    while sac.steps < cfg.total_steps:
+    target = getattr(cfg, "target_return", None)
+    reached = target is not None and any(r["return_mean"] >= target for r in curve)
+    while sac.steps < cfg.total_steps and not reached:
         obs, _ = env.reset(seed=episode_seed(cfg.seed, sac.episodes))
         done = False
         while not done and sac.steps < cfg.total_steps:
@@ -234,6 +273,8 @@ def train_lean_sac(env_factory, cfg: Any, out: Path, threads: int = 1) -> dict:
         # one (DMC's budgets are whole episodes), starts the next episode as the run made in one go does
         if done and (sac.steps >= next_save or sac.steps >= cfg.total_steps):
             save()
+            mean = log_curve()
+            reached = target is not None and mean >= target
             next_save = (sac.steps // cfg.checkpoint_every + 1) * cfg.checkpoint_every
     bar.close()
     torch.save({"actor": sac.actor.state_dict(), "obs_dim": obs_dim, "act_dim": act_dim,
@@ -242,7 +283,7 @@ def train_lean_sac(env_factory, cfg: Any, out: Path, threads: int = 1) -> dict:
     returns = [episode_return(expert, env_factory(None), 10_000 + i) for i in range(cfg.eval_episodes)]
     return {"expert_return_mean": float(np.mean(returns)), "expert_return_std": float(np.std(returns)),
             "expert_returns": [float(r) for r in returns], "steps": int(sac.steps), "started_at_step": int(start),
-            "episodes": int(sac.episodes)}
+            "episodes": int(sac.episodes), "reached_target": bool(reached)}
 
 
 def load_lean_sac(path: Path):

@@ -4,4 +4,5 @@ defaults:
 name: hopper_stand
 dmc_domain: hopper
 dmc_task: stand
-expert_steps: 500000   # SAC env steps (expert=lean_sac, ~200 a second on one core here); a raised budget continues
+expert_steps: 500000   # SAC env steps (expert=lean_sac: 120-160 a CPU-second here); a raised budget continues
+expert_target: 742     # the paper's FP return (645) + 15 %: expert=lean_sac stops once its greedy return reaches it

@@ -4,4 +4,5 @@ defaults:
 name: humanoid_walk
 dmc_domain: humanoid
 dmc_task: walk
-expert_steps: 2000000   # SAC env steps (expert=lean_sac, ~200 a second on one core here); a raised budget continues
+expert_steps: 2000000   # SAC env steps (expert=lean_sac: 120-160 a CPU-second here); a raised budget continues
+expert_target: 633     # the paper's FP return (550) + 15 %: expert=lean_sac stops once its greedy return reaches it
