@@ -3,6 +3,7 @@ resumability: a run continued from a shorter budget's state is the run made in o
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -118,3 +119,26 @@ def test_training_logs_its_learning_curve_and_stops_at_the_target_return(tmp_pat
     assert stopped["steps"] == 1000 and stopped["reached_target"]
     assert [r["steps"] for r in read_curve(tmp_path / "stopped")] == [1000]
     assert read_curve(tmp_path / "stopped")[0]["return_mean"] == pytest.approx(curve[0]["return_mean"])
+
+
+def test_the_expert_curves_script_reports_each_lean_sac_stage_of_a_cache(tmp_path):
+    import json
+    import runpy
+    import sys
+
+    stage = tmp_path / "cache" / "expert" / "abc"
+    meta = train_lean_sac(_cartpole, _cfg(total_steps=2000), stage)
+    (stage / "_done.json").write_text(json.dumps(meta))
+    cfg = {"env": {"name": "cartpole_balance"}, "expert": {**OmegaConf.to_container(_cfg(total_steps=2000)), "kind": "lean_sac"}}
+    (stage / "config.json").write_text(json.dumps({"stage": "expert", "cfg": cfg, "inputs": []}))
+    argv, sys.argv = sys.argv, ["expert_curves.py", "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "e")]
+    try:
+        runpy.run_path(str(Path(__file__).resolve().parents[1] / "scripts" / "expert_curves.py"), run_name="__main__")
+    finally:
+        sys.argv = argv
+    row = next(line for line in (tmp_path / "e.md").read_text().splitlines() if line.startswith("| cartpole"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[:4] == ["cartpole_balance", "abc", "2000", "2000"] and cells[-1] == "False"
+    assert float(cells[7]) == pytest.approx(meta["expert_return_mean"], abs=1e-3)
+    assert len((tmp_path / "e.csv").read_text().splitlines()) == 3          # a header and two saved states
+    assert (tmp_path / "e.png").stat().st_size > 1000
