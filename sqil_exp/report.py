@@ -182,14 +182,27 @@ def _pending(spec: TableSpec, runs: pd.DataFrame) -> list[str]:
     return ["", "Not run yet (rerun the sweep command to resume them): " + ", ".join(missing) + "."] if missing else []
 
 
-def _mixed_fp(runs: pd.DataFrame) -> list[str]:
-    """The (task, seed) cells whose methods' runs used different FP policies: a sweep re-run part-way with a
-    changed config leaves some methods' folders from the old run, and a table over them compares two configs."""
+UPSTREAM = ("env.", "expert.", "demos.", "policy.", "trainer.fp.")   # config keys an FP policy depends on
+
+
+def _fp_pivots(layout) -> list[str]:
+    """The table's pivots whose values train their own FP policy (the FP budget, the demos' noise, a key of the
+    env, expert, demos, policy or FP trainer): runs of different values of them do not share one."""
+    return [k for k in (layout.rows, layout.columns)
+            if k in ("fp_steps", "demo_noise") or (k not in PIVOTS and k.startswith(UPSTREAM))]
+
+
+def _mixed_fp(runs: pd.DataFrame, by: list[str] = ()) -> list[str]:
+    """The (task, seed) cells (of each value of the pivots ``by`` that train their own FP policy) whose
+    methods' runs used different FP policies: a sweep re-run part-way with a changed config leaves some
+    methods' folders from the old run, and a table over them compares two configs."""
     lines = []
-    for (task, seed), g in runs[runs["fp_key"].notna()].groupby(["task", "seed"]):
+    keys = ["task", "seed", *[k for k in by if k in runs]]
+    for cell, g in runs[runs["fp_key"].notna()].groupby(keys, dropna=False):
         if g["fp_key"].nunique() > 1:
             uses = "; ".join(f"{', '.join(sorted(m['method']))}: FP key {k}" for k, m in g.groupby("fp_key"))
-            lines.append(f"- {task}, seed {seed}: {uses}")
+            where = "".join(f", {v}" for v in cell[2:])
+            lines.append(f"- {cell[0]}, seed {cell[1]}{where}: {uses}")
     if not lines:
         return []
     return ["", "**Warning: these runs do not share one FP policy** (a sweep re-run part-way after a config "
@@ -200,7 +213,7 @@ def _mixed_fp(runs: pd.DataFrame) -> list[str]:
 def _footer(spec: TableSpec, failed: list[Path], runs: pd.DataFrame | None = None) -> list[str]:
     lines = ["", spec.notes.strip()] if spec.notes else []
     if runs is not None:
-        lines += _pending(spec, runs) + _mixed_fp(runs)
+        lines += _pending(spec, runs) + _mixed_fp(runs, _fp_pivots(spec.table))
     if failed:
         lines += ["", "Failed runs (traceback in each folder's error.txt):"] + [f"- `{p}`" for p in failed]
     return lines
@@ -321,7 +334,8 @@ def render(spec: TableSpec, runs: pd.DataFrame, failed: list[Path], command: str
         else "std over seeds"
     lines = _header(spec, runs, command, f"{metric}{' (%)' if scale == 100 else ''} mean ± {spread} (the "
                                          "paper's figure in parentheses where it has one)")
-    lines += [wide.to_markdown(), "", _counts(agg)] + _fp_reference(runs, metric, scale)
+    shown = wide.reset_index().to_markdown(index=False) if wide.index.nlevels > 1 else wide.to_markdown()
+    lines += [shown, "", _counts(agg)] + _fp_reference(runs, metric, scale)
     if table.per_condition:
         lines += ["", per_condition(runs, metric, scale, order, table.condition_label)]
     pairs, notes = comparisons(spec, runs)

@@ -262,6 +262,7 @@ def test_a_demo_noise_table_pairs_each_method_with_the_fp_policy_of_its_own_demo
     assert df.loc["qat (noise 0.3) vs fp", "difference"] == pytest.approx(-2)
     header = next(line for line in md.read_text().splitlines() if line.startswith("| method"))
     assert [c.strip() for c in header.strip("|").split("|")] == ["method", "episodes", "noise-free", "noise 0.3"]
+    assert "do not share one FP policy" not in md.read_text()      # each demo set trains its own, by design
 
 
 def test_a_table_can_pivot_on_any_config_key_it_sweeps(tmp_path):
