@@ -78,7 +78,7 @@ def config_pivots(layout) -> list[str]:
 
 def _config_value(run_dir: str, key: str):
     """``key``'s value in the config a run composed (its ``.hydra/config.yaml``): a number as it is, anything
-    else as the override would spell it (``[agentview_rgb]``); None when the run has no such file or key."""
+    else as the override would spell it (``[agentview_rgb]``, ``null``); None when the run has no config file."""
     from omegaconf import OmegaConf
 
     f = Path(run_dir) / ".hydra" / "config.yaml"
@@ -87,8 +87,10 @@ def _config_value(run_dir: str, key: str):
     v = OmegaConf.select(OmegaConf.load(f), key, default=None)
     if OmegaConf.is_config(v):
         v = OmegaConf.to_container(v)
+    if v is None:
+        return "null"
     if isinstance(v, bool) or not isinstance(v, (int, float)):
-        v = None if v is None else str(v).replace("'", "").replace(" ", "")
+        v = str(v).replace("'", "").replace(" ", "")
     return v
 
 
