@@ -225,16 +225,22 @@ def render_conditions(spec: TableSpec, runs: pd.DataFrame, failed: list[Path],
                       command: str) -> tuple[pd.DataFrame, str, pd.DataFrame]:
     """Methods as rows, (condition, metric) pairs as columns: the layout of NoCrash-style tables."""
     table = spec.table
+    pivots = _variant_keys(table)      # e.g. a recipe table's demos.episodes: a row per method and value
+    runs = with_pivots(table, runs)
+    extra = [k for k in pivots if k not in KEYS]
     parts = []
     for cond in table.conditions:
         for m in table.metrics:
-            a = aggregate(runs, m.name, f"evaluate.{cond}.", m.scale)
+            a = aggregate(runs, m.name, f"evaluate.{cond}.", m.scale, extra=extra)
             parts.append(a.assign(condition=cond, label=f"{cond} {m.label or m.name}"))
-    agg = _ordered(pd.concat(parts, ignore_index=True), table.order, ["task", "method"])
+    agg = _ordered(pd.concat(parts, ignore_index=True), table.order, ["task", "method", *pivots])
     agg["cell"] = [f"{m:.1f} ± {s:.1f}" for m, s in zip(agg["mean"], agg["std"])]
     labels = list(dict.fromkeys(agg["label"]))
-    wide = agg.pivot_table(index="method", columns="label", values="cell", aggfunc="first", sort=False)[labels]
-    wide.insert(0, "episodes per condition", agg.groupby("method", sort=False)["n_episodes"].min())
+    index = ["method", *pivots]
+    wide = agg.pivot_table(index=index, columns="label", values="cell", aggfunc="first", sort=False)[labels]
+    wide.insert(0, "episodes per condition", agg.groupby(index, sort=False)["n_episodes"].min())
+    if pivots:
+        wide = wide.reset_index()
     if "expert.expert_success_rate" in runs:
         e = runs["expert.expert_success_rate"].dropna()
         expert = f"Expert (IDM) on the demonstration condition: success {100 * e.iloc[0]:.0f} % " \
@@ -248,12 +254,14 @@ def render_conditions(spec: TableSpec, runs: pd.DataFrame, failed: list[Path],
         expert = ""
     metrics = ", ".join(f"{m.label or m.name} = {m.doc or m.name}" for m in table.metrics)
     lines = _header(spec, runs, command, f"mean ± std over training seeds; {metrics}")
-    lines += [wide.to_markdown(), "", _counts(agg.drop_duplicates(["method", "condition"])), expert]
+    lines += [wide.to_markdown(index=not pivots), "", _counts(agg.drop_duplicates(["method", *pivots, "condition"])),
+              expert]
     pairs, notes = comparisons(spec, runs)
     lines += ["", paired_section(spec, pairs, notes)]
     lines += _footer(spec, failed, runs)
-    cols = ["task", "method", "quantizer", "bits", "condition", "metric", "mean", "std", "n_episodes", "n_seeds"]
-    return agg[cols], "\n".join(lines) + "\n", pairs
+    cols = ["task", "method", "quantizer", "bits", *pivots, "condition", "metric", "mean", "std", "n_episodes",
+            "n_seeds"]
+    return agg[[c for c in dict.fromkeys(cols) if c in agg]], "\n".join(lines) + "\n", pairs
 
 
 def _fp_reference(runs: pd.DataFrame, metric: str, scale: float) -> list[str]:
@@ -452,16 +460,40 @@ def _variants(runs: pd.DataFrame, keys: list[str]) -> pd.Series:
     return pd.Series([" ".join(v) for v in zip(*cols)], index=runs.index)
 
 
+DEFAULTS = ("null", "noise-free", "none", "")   # pivot values that name a default: a contrast's reference
+
+
+def _default_first(runs: pd.DataFrame, keys: list[str]) -> pd.Series:
+    """Each run's rank by its values of ``keys``: a default (null, noise-free) first, then numbers ascending,
+    then names in order; a contrast (``table.contrast``) sets every variant against the first."""
+    def rank(v):
+        if isinstance(v, str) and v in DEFAULTS or v is None:
+            return (0, 0.0, "")
+        try:
+            return (1, float(v), "")
+        except (TypeError, ValueError):
+            return (2, 0.0, str(v))
+    ranks = [tuple(rank(r[k]) for k in keys if k in r) for r in runs.to_dict("records")]
+    order = {r: i for i, r in enumerate(sorted(set(ranks)))}
+    return pd.Series([order[r] for r in ranks], index=runs.index, dtype=int)
+
+
 REFERENCE = "\0reference"   # b's side of a pair is each a-run's own evaluation of b's policy (see REFERENCES)
 REFERENCES = {"fp": "evaluate_fp", "ptq": "evaluate_quantize"}   # the reference evaluations a run makes
 
 
-def _variant_pairs(runs: pd.DataFrame, pairs: list[tuple[str, str]]) -> list[tuple[str, str, str, str]]:
+def _variant_pairs(runs: pd.DataFrame, pairs: list[tuple[str, str]],
+                   contrast: bool = False) -> list[tuple[str, str, str, str]]:
     """(a, b, a's variant, b's variant): each variant of a against b's same variant, or against b's only one
     (the FP policy of a PTQ map is one row however many quantizer settings the map has). A table that runs
     no FP (or PTQ) row, e.g. a PTQ map or a sweep of SQIL's settings, pairs each method with the FP (PTQ)
     evaluation its own runs made of the same episodes."""
     out, methods = [], set(runs["method"])
+    if contrast:       # each variant against the method's first: the same policy family under two settings
+        for a in dict.fromkeys(runs.sort_values("_rank", kind="stable")["method"]):
+            mine = runs[runs["method"] == a].sort_values("_rank", kind="stable")
+            va = list(dict.fromkeys(mine["_variant"]))
+            out += [(a, a, v, va[0]) for v in va[1:]]
     for a, b in pairs:
         vb_all = list(dict.fromkeys(runs.loc[runs["method"] == b, "_variant"]))
         for va in dict.fromkeys(runs.loc[runs["method"] == a, "_variant"]):
@@ -489,15 +521,16 @@ def comparisons(spec: TableSpec, runs: pd.DataFrame) -> tuple[pd.DataFrame, list
         cells = [(None, t.metric, _field(t.metric), t.scale, t.rate or t.metric == "success_rate", t.effect)]
     logs = {d: stats.read_episodes(d) for d in runs["run_dir"]}            # each run's episodes, read once
     missing = runs[[logs[d] is None for d in runs["run_dir"]]]
-    runs = runs.assign(_variant=_variants(runs, _variant_keys(t)))
+    runs = runs.assign(_variant=_variants(runs, _variant_keys(t)), _rank=_default_first(runs, _variant_keys(t)))
     rows, dropped = [], 0
-    for a, b, va, vb in _variant_pairs(runs, table_pairs(_methods(spec, runs), t.paired)):
+    for a, b, va, vb in _variant_pairs(runs, table_pairs(_methods(spec, runs), t.paired), t.contrast):
+        own = a == b       # a contrast: two settings of one method, each with the FP policy its setting trains
         for task, g in runs.groupby("task", sort=False):
             data = {cell[:2]: ([], [], [], []) for cell in cells}         # seed, stratum, a, b
             for seed, gs in g.groupby("seed"):
                 ra = gs[(gs["method"] == a) & (gs["_variant"] == va)]
                 rb = ra if vb == REFERENCE else gs[(gs["method"] == b) & (gs["_variant"] == vb)]
-                if ra.empty or rb.empty or not _same_fp(ra["fp_key"].iloc[0], rb["fp_key"].iloc[0]):
+                if ra.empty or rb.empty or not (own or _same_fp(ra["fp_key"].iloc[0], rb["fp_key"].iloc[0])):
                     continue
                 la = logs[ra["run_dir"].iloc[0]]
                 lb = stats.read_episodes(ra["run_dir"].iloc[0], REFERENCES[b]) if vb == REFERENCE \

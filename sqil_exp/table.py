@@ -80,6 +80,9 @@ class Layout:
     conditions: List[str] = field(default_factory=list)   # methods as rows, (condition, metric) as columns
     metrics: List[Metric] = field(default_factory=list)   # the metrics of each condition (with conditions)
     paired: List[List[str]] = field(default_factory=list)  # [a, b]: more pairs than the default ones (pairs())
+    # each variant of a method (a value of a pivot other than task and method) against the method at the
+    # pivot's first value, on the same episodes: how a recipe table (the FP budget, the demos) compares settings
+    contrast: bool = False
     effect: Optional[float] = None  # the difference the table is meant to resolve, in the metric's units
     target_pairs: List[List[str]] = field(default_factory=list)   # eval.target_halfwidth's pairs (default: all)
     fit: bool = False               # each policy on the demo states (action MSE, final losses)

@@ -301,6 +301,41 @@ def test_a_table_pivoting_on_a_key_it_does_not_sweep_is_refused_with_the_keys_it
                "table": {"rows": "method", "columns": "method.p"}}, "x.yaml")
 
 
+def test_a_recipe_table_over_conditions_contrasts_each_setting_with_the_first_on_the_same_episodes(tmp_path):
+    """sweeps/driving_recipe.yaml: FP only, a row per (demos, FP steps) setting, and ``table.contrast``
+    pairs each setting with the first (160 demos, 3000 steps) on the same episodes, although each trains
+    its own FP policy."""
+    rng = np.random.default_rng(5)
+    base = {c: (rng.random(20) < 0.5).astype(float) for c in ("tt", "tn", "nt", "nn")}
+    for demos, steps, flip in ((160, 3000, 0), (320, 3000, 6), (160, 6000, 2), (320, 6000, 10)):
+        for seed in (0, 1):
+            d = tmp_path / "runs" / "highway_varied" / f"demos={demos},steps={steps},seed={seed}"
+            (d / "stages" / "evaluate").mkdir(parents=True)
+            wins = {c: np.where(np.arange(20) < flip, 1.0, v) for c, v in base.items()}
+            (d / "stages" / "evaluate" / "episodes.jsonl").write_text("".join(
+                json.dumps({"condition": c, "eval_seed": 0, "episode": e, "success": float(w)}) + "\n"
+                for c, v in wins.items() for e, w in enumerate(v)))
+            m = {"task": "highway_varied", "method": "fp", "seed": seed, "quantizer": "none", "weight_bits": 32,
+                 "act_bits": 32, "evaluate.episodes": 80}
+            m.update({f"evaluate.{c}.success_rate": float(v.mean()) for c, v in wins.items()})
+            m.update({f"evaluate.{c}.episodes": 20 for c in wins})
+            (d / "metrics.json").write_text(json.dumps(m))
+            (d / "stages.json").write_text(json.dumps({"fp": {"key": f"{demos}{steps}{seed}", "path": "x"}}))
+            (d / ".hydra").mkdir()
+            (d / ".hydra" / "config.yaml").write_text(f"demos:\n  episodes: {demos}\ntrainer:\n  fp:\n    steps: {steps}\n")
+    _, md = write_report(load_spec(ROOT / "sweeps" / "driving_recipe.yaml"), tmp_path / "runs",
+                         tmp_path / "reports", command="x")
+    df = pd.read_csv(tmp_path / "reports" / "driving_recipe_pairs.csv")
+    df = df[df["condition"] == "tt"].set_index("pair")
+    first = "(demos.episodes=160 trainer.fp.steps=3000)"
+    assert set(df.index) == {f"fp (demos.episodes={d} trainer.fp.steps={s}) vs fp {first}"
+                             for d, s in ((320, 3000), (160, 6000), (320, 6000))}
+    gain = 100 * (np.where(np.arange(20) < 10, 1.0, base["tt"]) - base["tt"]).mean()
+    assert df.loc[f"fp (demos.episodes=320 trainer.fp.steps=6000) vs fp {first}", "difference"] == pytest.approx(gain)
+    rows = [line for line in md.read_text().splitlines() if line.startswith("| fp ") and " vs " not in line]
+    assert len(rows) == 4 and "do not share one FP policy" not in md.read_text()
+
+
 def test_a_ptq_maps_scan_without_evaluations_reports_each_cells_action_error(tmp_path):
     """``python -m sqil_exp.sweep sweeps/libero_ptq_map.yaml stop_after=quantize``: no episodes yet, so the
     report is each (setting, bits) cell's action error to FP on the demo states."""
