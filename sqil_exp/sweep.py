@@ -22,6 +22,9 @@ import sys
 import tempfile
 from pathlib import Path
 
+# the report's code is imported with the sweep's, not at its end: a sweep writes its report with the code
+# it started with, whatever changes in the tree while its runs go on
+from .report import collect, comparisons, write_report
 from .table import CONF, SpecError, TableSpec, exit_with, load_table
 
 CONF_ENV = "SQIL_CONF_DIR"      # the conf/ a run composes from (a sweep sets its snapshot for its jobs)
@@ -134,7 +137,6 @@ def _eval_settings(spec: TableSpec, fixed: list[str], conf: Path):
 def widest_halfwidth(spec: TableSpec, root: Path) -> tuple[float | None, int]:
     """The largest 95 % CI half-width over the target pairs (``table.target_pairs``, else all the table's
     pairs) of every task / condition / metric, from the run folders; and the rows it was taken over."""
-    from .report import collect, comparisons
 
     runs, _ = collect(root)
     if runs.empty:
@@ -213,7 +215,6 @@ def run(spec: TableSpec, *, paper: bool = False, extra: list[str] | None = None,
                         print(f"sweep step exited with {rc}; writing the report of what finished", flush=True)
         if dry_run:
             return 0
-    from .report import write_report
 
     csv, md = write_report(spec, Path(sweep_dir(spec, extra)), Path("reports"), command)
     print(md.read_text())

@@ -48,23 +48,17 @@ def test_rounds_add_episodes_to_every_row_until_the_cap_and_a_restart_resumes(tm
     assert _episodes(root) == [3, 3]
 
 
-def test_the_widest_half_width_is_read_from_the_target_pairs_only(tmp_path):
+def test_the_widest_half_width_is_read_from_the_target_pairs_only(tmp_path, monkeypatch):
     import pandas as pd
-
-    from sqil_exp import report
 
     spec = load_table(_table(tmp_path))
     spec.table.target_pairs = [["ptq", "fp"]]
     rows = pd.DataFrame({"first": ["ptq", "qat"], "second": ["fp", "fp"], "ci_low": [-1.0, -10.0],
                          "ci_high": [3.0, 10.0]})
     runs = pd.DataFrame({"run_dir": ["x"]})
-    orig = report.collect, report.comparisons
-    try:
-        report.collect = lambda root: (runs, [])
-        report.comparisons = lambda spec, runs: (rows, [])
-        assert sweep.widest_halfwidth(spec, tmp_path) == (2.0, 1)
-    finally:
-        report.collect, report.comparisons = orig
+    monkeypatch.setattr(sweep, "collect", lambda root: (runs, []))
+    monkeypatch.setattr(sweep, "comparisons", lambda spec, runs: (rows, []))
+    assert sweep.widest_halfwidth(spec, tmp_path) == (2.0, 1)
 
 
 def test_a_rows_folder_is_the_same_every_round(tmp_path):
