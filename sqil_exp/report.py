@@ -18,7 +18,7 @@ import pandas as pd
 
 from . import stats
 from .stats import sign_test  # noqa: F401  (the name the tests know)
-from .table import PIVOTS, REQUIRED_FOR_REPORT, SpecError, TableSpec, exit_with, load_table, parse
+from .table import CONF, PIVOTS, REQUIRED_FOR_REPORT, SpecError, TableSpec, exit_with, load_table, parse
 from .table import pairs as table_pairs
 
 KEYS = ["task", "method", "quantizer", "weight_bits", "act_bits", "beta", "p", "distance", "weighting",
@@ -181,7 +181,22 @@ def _pending(spec: TableSpec, runs: pd.DataFrame) -> list[str]:
     seeds = [int(x) for x in spec.swept("seed")] or sorted(set(runs["seed"].astype(int)) if not runs.empty else ())
     done = set(zip(runs["method"], runs["seed"].astype(int))) if not runs.empty else set()
     missing = [f"{m}/seed {sd}" for m in methods for sd in seeds if (m, sd) not in done]
-    return ["", "Not run yet (rerun the sweep command to resume them): " + ", ".join(missing) + "."] if missing else []
+    out = ["", "Not run yet (rerun the sweep command to resume them): " + ", ".join(missing) + "."] if missing else []
+    tasks = set(runs["task"]) if not runs.empty else set()
+    absent = [t for t in map(_task_name, spec.swept("env")) if t not in tasks]
+    if absent:
+        out += ["", f"Tasks of the table with no run yet: {', '.join(absent)} (the table above has "
+                    f"{len(tasks)} of its {len(spec.swept('env'))})."]
+    return out
+
+
+def _task_name(env_option: str) -> str:
+    """The task name an ``env=`` option's runs report (its yaml's ``name``; else the option's last part)."""
+    import yaml
+
+    f = CONF / "env" / f"{env_option}.yaml"
+    name = (yaml.safe_load(f.read_text()) or {}).get("name") if f.exists() else None
+    return str(name or env_option.rsplit("/", 1)[-1])
 
 
 UPSTREAM = ("env.", "expert.", "demos.", "policy.", "trainer.fp.")   # config keys an FP policy depends on
