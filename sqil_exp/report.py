@@ -699,10 +699,13 @@ def plot_budget(agg: pd.DataFrame, path: Path, title: str) -> None:
                 g = g[g["steps"] > 0]
                 ax.errorbar(g["steps"], g["mean"], yerr=g["std"], marker="o", ms=3, capsize=2, label=m)
         ax.set_xscale("log")
+        budgets = sorted(set(sub.loc[sub["steps"] > 0, "steps"]))
+        ax.set_xticks(budgets, [f"{b / 1000:g}k" for b in budgets])    # the budgets run, not log decades
+        ax.minorticks_off()
         ax.set_xlabel("fine-tune steps")
         ax.set_title(task, fontsize=9)
     axes[0][0].set_ylabel(str(agg["metric"].iloc[0]))
-    axes[0][-1].legend(fontsize=7, frameon=False)
+    axes[0][-1].legend(fontsize=7, frameon=False, loc="center left", bbox_to_anchor=(1.0, 0.5))
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
