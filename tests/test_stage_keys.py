@@ -18,9 +18,10 @@ PINNED = {
         "expert": "1813ef4c6541f129", "demos": "661dcdb5a2813f97", "fp": "c55715ad54be07d4",
         "saliency": "447251e303a81e85", "quantize": "0afafab53ce21140", "finetune": "86010994fd0b56af",
         "evaluate": "e525444ee87c27ab", "evaluate_fp": "4ec745b8ec142b4c", "evaluate_quantize": "884089d0714de1cf"}),
-    # eval.episodes and expert: the protocol these keys were pinned at (the defaults are 50 and lean_sac since)
+    # eval.episodes, expert and the fine-tune's steps: the protocol these keys were pinned at (the defaults are
+    # 50, lean_sac and 10000 since)
     "dmc walker, lppd, seed 1": (["+experiment=dmc_w4a4", "env=dmc/walker_stand", "method=lppd", "seed=1",
-                                  "eval.episodes=10", "expert=sac"], {
+                                  "eval.episodes=10", "expert=sac", "trainer.finetune.steps=3000"], {
         "expert": "6e0fe077ad7a2e20", "demos": "333a3f8d6f2b52bf", "fp": "739275793c746df0",
         "quantize": "0860339bc0b3a06f", "finetune": "05f0408e478ebb85", "evaluate": "12c2384996c343a6",
         "evaluate_fp": "b63a4e122529a487", "evaluate_quantize": "25c1d3139e36a589"}),

@@ -6,5 +6,5 @@ fp:
   steps: 20000
   lr: 3.0e-4
 finetune:
-  steps: 3000
+  steps: 10000     # reports/mujoco_budget.md (walker): every fine-tune is 31-54 below FP at 3k, none resolved below it at 10k
   lr: 3.0e-4
