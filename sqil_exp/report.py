@@ -345,8 +345,8 @@ def render(spec: TableSpec, runs: pd.DataFrame, failed: list[Path], command: str
     wide = cell.pivot_table(index=index, columns=cols, values="cell", aggfunc="first", sort=False).fillna("-")
     if cols == "steps":
         wide = wide.rename(columns={0: "no fine-tune"})
-    if cols == "demo_noise":      # the noise-free demos first, the reference the noisy ones are read against
-        wide = wide[sorted(wide.columns, key=lambda c: c != "noise-free")]
+    if cols == "demo_noise" or cols in config_pivots(table):   # a default (noise-free, null) first, numbers in order
+        wide = wide[sorted(wide.columns, key=_rank)]
     if order and cols == "method":
         wide = wide[[c for c in order if c in wide.columns]]
     if order and rows == "method" and index == rows:
@@ -478,17 +478,20 @@ def _variants(runs: pd.DataFrame, keys: list[str]) -> pd.Series:
 DEFAULTS = ("null", "noise-free", "none", "")   # pivot values that name a default: a contrast's reference
 
 
+def _rank(v) -> tuple:
+    """A pivot value's place: a default (null, noise-free) first, then numbers ascending, then names."""
+    if v is None or isinstance(v, str) and v in DEFAULTS:
+        return (0, 0.0, "")
+    try:
+        return (1, float(v), "")
+    except (TypeError, ValueError):
+        return (2, 0.0, str(v))
+
+
 def _default_first(runs: pd.DataFrame, keys: list[str]) -> pd.Series:
-    """Each run's rank by its values of ``keys``: a default (null, noise-free) first, then numbers ascending,
-    then names in order; a contrast (``table.contrast``) sets every variant against the first."""
-    def rank(v):
-        if isinstance(v, str) and v in DEFAULTS or v is None:
-            return (0, 0.0, "")
-        try:
-            return (1, float(v), "")
-        except (TypeError, ValueError):
-            return (2, 0.0, str(v))
-    ranks = [tuple(rank(r[k]) for k in keys if k in r) for r in runs.to_dict("records")]
+    """Each run's rank by its values of ``keys`` (:func:`_rank`); a contrast (``table.contrast``) sets every
+    variant against the first."""
+    ranks = [tuple(_rank(r[k]) for k in keys if k in r) for r in runs.to_dict("records")]
     order = {r: i for i, r in enumerate(sorted(set(ranks)))}
     return pd.Series([order[r] for r in ranks], index=runs.index, dtype=int)
 

@@ -23,3 +23,4 @@ table:
   effect: 50
   fit: true
   paired: [[sqil, qat]]
+  contrast: true              # each method at 3e-5 against itself at the default rate
