@@ -253,7 +253,7 @@ def test_a_tables_multiruns_share_one_snapshot_and_its_report_reads_multirun_nam
     launched, reported = [], []
     monkeypatch.setattr(sweep.subprocess, "run", lambda cmd, env: launched.append((cmd, env[sweep.CONF_ENV]))
                         or subprocess.CompletedProcess(cmd, 0))
-    monkeypatch.setattr(report, "write_report", lambda spec, root, out, command: reported.append((root, command))
+    monkeypatch.setattr(sweep, "write_report", lambda spec, root, out, command: reported.append((root, command))
                         or (shutil.copy(ROOT / "README.md", tmp_path / "t.md"), tmp_path / "t.md"))
     assert sweep.run(load_table(ROOT / "sweeps" / "mujoco.yaml"), command="python -m sqil_exp.sweep mujoco") == 0
     assert len(launched) == 3 and len({snap for _, snap in launched}) == 1          # prefetch x 2, the table
