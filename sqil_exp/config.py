@@ -140,9 +140,6 @@ class SacExpertConfig:
     checkpoint_every: int = 10_000
     eval_episodes: int = 5
     seed: int = 0
-    # stop before total_steps once the greedy return at a saved state (eval_episodes episodes of their own
-    # seeds, logged in curve.csv with every saved state) reaches this; null: train to total_steps
-    target_return: Optional[float] = field(default=None, metadata=KEYED_IF_SET)
 
     def check(self, key: str) -> None:
         _require(self.total_steps >= 1, f"{key}.total_steps", "must be >= 1")

@@ -198,10 +198,16 @@ CURVE = "curve.csv"       # steps, episodes, seconds, return_mean, return_std: t
 CURVE_SEED = 20_000       # its episodes' seeds (the final record's are 10_000 + i): a stop on them leaves it unbiased
 
 
+def greedy_act(actor: Actor, scale: Scaled):
+    """The actor's deterministic action in the env's bounds, ``act(obs) -> action``."""
+    def act(obs: np.ndarray) -> np.ndarray:
+        return scale(actor.greedy(torch.as_tensor(np.asarray(obs, np.float32).reshape(-1))[None])[0].numpy())
+    return act
+
+
 def greedy_return(sac: LeanSac, env_factory, scale, episodes: int) -> tuple[float, float]:
     """The deterministic actor's mean and std return over ``episodes`` episodes of the curve's own seeds."""
-    def act(obs):
-        return scale(sac.actor.greedy(torch.as_tensor(np.asarray(obs, np.float32).reshape(-1))[None])[0].numpy())
+    act = greedy_act(sac.actor, scale)
     r = [episode_return(act, env_factory(None), CURVE_SEED + i) for i in range(episodes)]
     return float(np.mean(r)), float(np.std(r))
 
@@ -292,11 +298,7 @@ def load_lean_sac(path: Path):
     actor = Actor(s["obs_dim"], s["act_dim"], s["net_arch"])
     actor.load_state_dict(s["actor"])
     actor.eval()
-    scale = Scaled(s["low"], s["high"])
-
-    def act(obs: np.ndarray) -> np.ndarray:
-        return scale(actor.greedy(torch.as_tensor(np.asarray(obs, np.float32).reshape(-1))[None])[0].numpy())
-    return act
+    return greedy_act(actor, Scaled(s["low"], s["high"]))
 
 
 from .base import Expert, register_expert  # noqa: E402
