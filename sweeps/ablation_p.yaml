@@ -5,7 +5,10 @@
 name: ablation_p
 title: "SQIL's saliency threshold p, walker-stand W4A4 (paper Table \"hyperparameter\")"
 experiment: dmc_w4a4
-overrides: [env=dmc/walker_stand]
+# The fine-tunes run 3k steps, the budget at which they have not yet won back PTQ's loss (every
+# fine-tune 31-54 below FP in reports/mujoco_budget.md), so a setting has room to matter; at the 10k
+# default none of them is resolved below FP.
+overrides: [env=dmc/walker_stand, trainer.finetune.steps=3000]
 params:
   method: sqil
   method.p: 0.1,0.15,0.2,0.3
