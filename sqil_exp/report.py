@@ -18,7 +18,7 @@ import pandas as pd
 
 from . import stats
 from .stats import sign_test  # noqa: F401  (the name the tests know)
-from .table import CONF, PIVOTS, REQUIRED_FOR_REPORT, SpecError, TableSpec, exit_with, load_table, parse
+from .table import CONF, PIVOTS, REQUIRED_FOR_REPORT, SpecError, TableSpec, exit_with, load_table, parse, same_value
 from .table import pairs as table_pairs
 
 KEYS = ["task", "method", "quantizer", "weight_bits", "act_bits", "beta", "p", "distance", "weighting",
@@ -488,10 +488,13 @@ def _rank(v) -> tuple:
         return (2, 0.0, str(v))
 
 
-def _default_first(runs: pd.DataFrame, keys: list[str]) -> pd.Series:
-    """Each run's rank by its values of ``keys`` (:func:`_rank`); a contrast (``table.contrast``) sets every
-    variant against the first."""
-    ranks = [tuple(_rank(r[k]) for k in keys if k in r) for r in runs.to_dict("records")]
+def _default_first(runs: pd.DataFrame, keys: list[str], reference: Mapping | None = None) -> pd.Series:
+    """Each run's rank by its values of ``keys`` (:func:`_rank`), the ``reference`` setting (``table.reference``)
+    before all; a contrast (``table.contrast``) sets every variant against the first."""
+    def is_reference(r: dict) -> bool:
+        return bool(reference) and all(k in r and same_value(r[k], v) for k, v in reference.items())
+
+    ranks = [(not is_reference(r),) + tuple(_rank(r[k]) for k in keys if k in r) for r in runs.to_dict("records")]
     order = {r: i for i, r in enumerate(sorted(set(ranks)))}
     return pd.Series([order[r] for r in ranks], index=runs.index, dtype=int)
 
@@ -539,7 +542,7 @@ def comparisons(spec: TableSpec, runs: pd.DataFrame) -> tuple[pd.DataFrame, list
         cells = [(None, t.metric, _field(t.metric), t.scale, t.rate or t.metric == "success_rate", t.effect)]
     logs = {d: stats.read_episodes(d) for d in runs["run_dir"]}            # each run's episodes, read once
     missing = runs[[logs[d] is None for d in runs["run_dir"]]]
-    runs = runs.assign(_variant=_variants(runs, _variant_keys(t)), _rank=_default_first(runs, _variant_keys(t)))
+    runs = runs.assign(_variant=_variants(runs, _variant_keys(t)), _rank=_default_first(runs, _variant_keys(t), t.reference))
     rows, dropped = [], 0
     for a, b, va, vb in _variant_pairs(runs, table_pairs(_methods(spec, runs), t.paired), t.contrast):
         own = a == b       # a contrast: two settings of one method, each with the FP policy its setting trains
@@ -571,7 +574,7 @@ def comparisons(spec: TableSpec, runs: pd.DataFrame) -> tuple[pd.DataFrame, list
                 verdict = "resolved" if c.resolved else f"not resolved at n = {c.n} (MDE {c.mde:.1f})"
                 shown_b = "" if vb in ("", va, REFERENCE) else f" ({vb})"
                 name = f"{a}{f' ({va})' if va else ''} vs {b}{shown_b}"
-                rows.append({"pair": name, "first": a, "second": b, "task": task, "condition": cond,
+                rows.append({"pair": name, "first": a, "second": b, "variant": va, "task": task, "condition": cond,
                              "metric": label, "seeds": c.seeds, "episodes": c.n, "both": c.both,
                              "first_only": c.first_only, "second_only": c.second_only, "neither": c.neither,
                              "sign_p": c.sign_p, "difference": c.difference, "ci_low": c.ci_low,
@@ -592,7 +595,7 @@ def comparisons(spec: TableSpec, runs: pd.DataFrame) -> tuple[pd.DataFrame, list
     return pd.DataFrame(rows, columns=PAIR_COLUMNS), notes
 
 
-PAIR_COLUMNS = ["pair", "first", "second", "task", "condition", "metric", "seeds", "episodes", "both", "first_only",
+PAIR_COLUMNS = ["pair", "first", "second", "variant", "task", "condition", "metric", "seeds", "episodes", "both", "first_only",
                 "second_only", "neither", "sign_p", "difference", "ci_low", "ci_high", "se", "mde", "effect",
                 "mde_below_effect", "resolved", "verdict", "interval"]
 
@@ -743,6 +746,47 @@ def plot_conditions(agg: pd.DataFrame, path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def _setting_rank(label: str) -> tuple:
+    """A variant label's place (``method.beta=1.5`` before ``method.beta=10``): its values' :func:`_rank`."""
+    return tuple(_rank(part.split("=", 1)[1]) if "=" in part else (2, 0.0, part) for part in label.split(" "))
+
+
+def plot_settings(pairs: pd.DataFrame, path: Path, title: str, unit: str) -> None:
+    """One panel per task: each setting of a method (an ablation's beta, p, k, ...) as its paired difference
+    to the FP and to the PTQ policy its runs evaluated on the same episodes, with the 95 % CI; 0 is the
+    reference policy's own level, so a setting whose interval clears 0 is resolved from it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    refs = pairs[pairs["second"].isin(list(REFERENCES)) & (pairs["first"] != pairs["second"])]
+    tasks = list(dict.fromkeys(refs["task"]))
+    settings = sorted(dict.fromkeys(refs["variant"].fillna("")), key=_setting_rank)
+    keys = {part.split("=", 1)[0] for v in settings for part in v.split(" ") if "=" in part}
+    short = (lambda v: v.split("=", 1)[1]) if len(keys) == 1 else (lambda v: v.replace(" ", "\n"))  # noqa: E731
+    series = list(dict.fromkeys(zip(refs["first"], refs["second"])))
+    fig, axes = plt.subplots(1, len(tasks), figsize=(1.2 + (1.0 + 0.55 * len(settings)) * len(tasks), 3.4),
+                             squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        for i, (a, b) in enumerate(series):
+            g = refs[(refs["task"] == task) & (refs["first"] == a) & (refs["second"] == b)].set_index("variant")
+            g = g.reindex(settings)
+            x = [j + (i - (len(series) - 1) / 2) * 0.18 for j in range(len(settings))]
+            ax.errorbar(x, g["difference"], yerr=[g["difference"] - g["ci_low"], g["ci_high"] - g["difference"]],
+                        marker="o", ms=3, capsize=2, ls="none", label=f"{a} - {b}")
+        ax.axhline(0.0, color="k", lw=0.6, ls="--")
+        ax.set_xticks(range(len(settings)), [short(v) for v in settings], fontsize=7)
+        ax.set_xlabel(keys.pop() if len(keys) == 1 else "setting", fontsize=8)
+        ax.set_title(task, fontsize=9)
+    axes[0][0].set_ylabel(f"paired difference ({unit}), 95 % CI", fontsize=8)
+    axes[0][-1].legend(fontsize=7, frameon=False, loc="center left", bbox_to_anchor=(1.0, 0.5))
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 load_spec = load_table      # the name the tests and scripts know
 
 
@@ -763,10 +807,13 @@ def write_report(spec: TableSpec | Mapping, root: Path, out_dir: Path, command: 
     csv, mdf = out_dir / f"{spec.name}.csv", out_dir / f"{spec.name}.md"
     tidy.to_csv(csv, index=False)
     pairs.to_csv(out_dir / f"{spec.name}_pairs.csv", index=False)     # the paired comparisons, one row a pair
+    png = out_dir / f"{spec.name}.png"
     if spec.table.plot and "method" in tidy and "fp" in set(tidy["method"]):
-        png = out_dir / f"{spec.name}.png"
         draw = plot_conditions if spec.table.conditions else plot_budget if spec.table.columns == "steps" else plot
         draw(tidy, png, spec.title or spec.name)
+        md += f"\n![{spec.name}]({png.name})\n"
+    elif spec.table.plot and config_pivots(spec.table) and pairs["second"].isin(list(REFERENCES)).any():
+        plot_settings(pairs, png, spec.title or spec.name, "points" if spec.table.scale == 100 else spec.table.metric)
         md += f"\n![{spec.name}]({png.name})\n"
     mdf.write_text(md)
     return csv, mdf

@@ -83,6 +83,9 @@ class Layout:
     # each variant of a method (a value of a pivot other than task and method) against the method at the
     # pivot's first value, on the same episodes: how a recipe table (the FP budget, the demos) compares settings
     contrast: bool = False
+    # the setting a contrast sets every other against (pivot key -> value, e.g. {method.beta: 2}, the paper's
+    # default in an ablation); without it, the first setting (a default such as null, else the smallest number)
+    reference: Dict[str, Any] = field(default_factory=dict)
     effect: Optional[float] = None  # the difference the table is meant to resolve, in the metric's units
     target_pairs: List[List[str]] = field(default_factory=list)   # eval.target_halfwidth's pairs (default: all)
     fit: bool = False               # each policy on the demo states (action MSE, final losses)
@@ -304,6 +307,15 @@ def _fits(tp: Any, v: Any) -> bool:
 
 
 # ---------------------------------------------------------------- what the types cannot say
+def same_value(a: Any, b: Any) -> bool:
+    """Whether two spellings name one setting: 2 and 2.0 and "2" do, "gaussian" and "gaussian" do."""
+    try:
+        return float(a) == float(b)
+    except (TypeError, ValueError):
+        return str(a) == str(b)
+
+
+
 def _options(group: str) -> list[str]:
     root = CONF / group
     return sorted(p.relative_to(root).with_suffix("").as_posix() for p in root.rglob("*.yaml"))
@@ -356,6 +368,15 @@ def _check(spec: TableSpec, file: str, full: bool = True) -> None:
             swept = [p for p in spec.params if "." in p]
             fail(f"table.{k}", f"got {v!r}; one of {', '.join(PIVOTS)}, or a config key the spec sweeps"
                  + (f" ({', '.join(swept)})" if swept else " (none here: add it under params)"))
+    if t.reference and not t.contrast:
+        fail("table.reference", "read only with table.contrast: true (each setting against the reference)")
+    for k, v in t.reference.items():
+        if k not in (t.rows, t.columns) or k in ("task", "method"):
+            fail(f"table.reference.{k}", f"not one of the table's settings; a key of table.rows or table.columns "
+                                         f"other than task and method ({t.rows}, {t.columns})")
+        values = spec.swept(k)
+        if values and not any(same_value(v, x) for x in values):
+            fail(f"table.reference.{k}", f"got {v!r}; one of the values the spec sweeps ({', '.join(values)})")
     if t.rows == t.columns and not t.conditions:
         fail("table.columns", f"the same as table.rows ({t.rows}); one of them is method, the other task")
     if t.scale <= 0:

@@ -24,5 +24,8 @@ table:
   metric: return
   effect: 50
   fit: true
+  contrast: true                # each setting against the default, on the same episodes
+  reference: {method.beta: 2}
+  plot: true
 notes: |
   The paper (LIBERO-Long, OpenVLA, success %): beta 1.5: 49.0, 2: 49.2, 3: 48.9, 4: 48.2, 5: 47.8.

@@ -23,5 +23,8 @@ table:
   metric: return
   effect: 50
   fit: true
+  contrast: true                # each setting against the default, on the same episodes
+  reference: {saliency.every_k: 4}
+  plot: true
 notes: |
   The paper (LIBERO-Long, OpenVLA, SQIL success %): k 1: 49.3, 2: 49.2, 3: 49.4, 4: 49.2, 5: 48.2, 6: 47.7.

@@ -22,5 +22,8 @@ table:
   metric: return
   effect: 50
   fit: true
+  contrast: true                # each setting against the default, on the same episodes
+  reference: {method.p: 0.2}
+  plot: true
 notes: |
   The paper (LIBERO-Long, OpenVLA, success %): p 10 %: 48.8, 15 %: 49.3, 20 %: 49.2, 30 %: 48.5.

@@ -25,6 +25,9 @@ table:
   metric: return
   effect: 50
   fit: true
+  contrast: true                # each setting against the default, on the same episodes
+  reference: {method.weighting: sis, saliency.perturbation: gaussian}
+  plot: true
 notes: |
   The paper (LIBERO, OpenVLA, success %): top-p weights (sis) with Gaussian noise 73.2 ± 0.6, Laplacian
   73.2 ± 0.6, uniform 73.0 ± 0.4; the raw score with Gaussian noise 71.8 ± 1.0.

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+import yaml
 from scipy import stats as st
 
 from sqil_exp import stats
@@ -265,17 +266,16 @@ def test_a_demo_noise_table_pairs_each_method_with_the_fp_policy_of_its_own_demo
     assert "do not share one FP policy" not in md.read_text()      # each demo set trains its own, by design
 
 
-def test_a_table_can_pivot_on_any_config_key_it_sweeps(tmp_path):
-    """An ablation is one spec: ``table.columns: method.beta`` with ``method.beta`` under params. Each run's
-    value comes from the config it composed (.hydra/config.yaml); numbers are ordered as numbers, and each
-    value is its own variant, paired with the FP evaluation of its run."""
+def _ablation(tmp_path, table: str, losses=((10.0, -100.0), (2.0, -20.0), (1.5, -30.0))) -> Path:
+    """Two seeds of SQIL at three betas on walker: each run's episodes are its FP evaluation's (which the run
+    made too, as every run does) shifted by its beta's loss; the spec sweeps method.beta and lays out ``table``."""
     rng = np.random.default_rng(4)
     spec = tmp_path / "ablation.yaml"
     spec.write_text("name: ablation\nexperiment: dmc_w4a4\nparams: {method: sqil, method.beta: '1.5,2,10', seed: '0,1'}\n"
-                    "table: {rows: method, columns: method.beta, metric: return, effect: 50}\n")
+                    f"table: {table}\n")
     for seed in (0, 1):
         fp = 900 + 10 * rng.standard_normal(10)
-        for beta, loss in ((10.0, -100.0), (2.0, -20.0), (1.5, -30.0)):
+        for beta, loss in losses:
             name = f"sqil{beta}"
             _dmc_run(tmp_path / "runs", "walker_stand", name, seed, list(fp + loss))
             d = tmp_path / "runs" / "walker_stand" / f"method={name},seed={seed}"
@@ -287,12 +287,47 @@ def test_a_table_can_pivot_on_any_config_key_it_sweeps(tmp_path):
             (d / "stages" / "evaluate_fp" / "episodes.jsonl").write_text("".join(
                 json.dumps({"eval_seed": 0, "episode": e, "env_seed": 1000 + e, "return": r, "ok": True}) + "\n"
                 for e, r in enumerate(fp)))
+    return spec
+
+
+def test_a_table_can_pivot_on_any_config_key_it_sweeps(tmp_path):
+    """An ablation is one spec: ``table.columns: method.beta`` with ``method.beta`` under params. Each run's
+    value comes from the config it composed (.hydra/config.yaml); numbers are ordered as numbers, and each
+    value is its own variant, paired with the FP evaluation of its run."""
+    spec = _ablation(tmp_path, "{rows: method, columns: method.beta, metric: return, effect: 50}")
     _, md = write_report(load_spec(spec), tmp_path / "runs", tmp_path / "reports", command="x")
     header = next(line for line in md.read_text().splitlines() if line.startswith("| method"))
     assert [c.strip() for c in header.strip("|").split("|")] == ["method", "episodes", "1.5", "2.0", "10.0"]
     df = pd.read_csv(tmp_path / "reports" / "ablation_pairs.csv").set_index("pair")
     assert df.loc["sqil (method.beta=10.0) vs fp", "difference"] == pytest.approx(-100)
     assert df.loc["sqil (method.beta=2.0) vs fp", "difference"] == pytest.approx(-20)
+    assert df.loc["sqil (method.beta=2.0) vs fp", "variant"] == "method.beta=2.0"
+
+
+def test_an_ablation_sets_each_setting_against_the_named_reference_and_plots_them(tmp_path):
+    """``table.reference: {method.beta: 2}`` (the default beta) makes it the contrast's reference instead of
+    the smallest beta; ``plot: true`` draws each beta's paired difference to FP with its CI."""
+    spec = _ablation(tmp_path, "{rows: method, columns: method.beta, metric: return, contrast: true, "
+                               "reference: {method.beta: 2}, plot: true}")
+    _, md = write_report(load_spec(spec), tmp_path / "runs", tmp_path / "reports", command="x")
+    df = pd.read_csv(tmp_path / "reports" / "ablation_pairs.csv").set_index("pair")
+    contrasts = df[df["second"] == "sqil"]
+    assert set(contrasts.index) == {"sqil (method.beta=1.5) vs sqil (method.beta=2.0)",
+                                    "sqil (method.beta=10.0) vs sqil (method.beta=2.0)"}
+    assert contrasts.loc["sqil (method.beta=10.0) vs sqil (method.beta=2.0)", "difference"] == pytest.approx(-80)
+    assert (tmp_path / "reports" / "ablation.png").stat().st_size > 1000
+    assert "![ablation](ablation.png)" in md.read_text()
+
+
+@pytest.mark.parametrize("reference,match", [
+    ("{method.beta: 3}", r"table.reference.method.beta: got 3; one of the values the spec sweeps \(1.5, 2, 10\)"),
+    ("{method.p: 0.2}", r"table.reference.method.p: not one of the table's settings"),
+])
+def test_a_contrast_reference_the_table_does_not_have_is_refused(reference, match):
+    with pytest.raises(SpecError, match=match):
+        parse({"name": "x", "experiment": "dmc_w4a4", "params": {"method": "sqil", "method.beta": "1.5,2,10"},
+               "table": {"rows": "method", "columns": "method.beta", "contrast": True,
+                         "reference": yaml.safe_load(reference)}}, "x.yaml")
 
 
 def test_a_table_pivoting_on_a_key_it_does_not_sweep_is_refused_with_the_keys_it_could_use():
