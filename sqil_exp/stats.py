@@ -28,6 +28,10 @@ Its 95 % confidence interval, a stratified, hierarchical percentile bootstrap (:
   replicates. With 2-3 seeds and a training-seed spread much larger than the episodes' the interval
   still covers a little less than 95 % (about 88-90 % in ``tests/test_stats.py``'s regimes); the
   report prints the seed count beside each pair.
+For success rates the interval is cut to the range a difference of two rates can take, [-scale, +scale]
+(the scale of a success: 1, or 100 for percent): the true difference lies there, so cutting keeps the
+coverage, and a 2-seed interval that rests on t_1 reads as what it says, that the pair is not resolved,
+instead of as [-520, +515] points. The method string then ends in "cut to the rates' range".
 ``SE`` is the standard deviation of the bootstrap replicates. The minimum detectable effect at
 80 % power and a two-sided alpha of 0.05 is ``MDE = (z_0.975 + z_0.8) SE = (1.960 + 0.842) SE =
 2.80 SE`` (:func:`mde`): a true difference of MDE is found (CI excluding 0) in 80 % of repetitions
@@ -235,6 +239,9 @@ def compare(seed, stratum, a, b, rate: bool = False, n_resamples: int = N_RESAMP
     values are successes (0 or the scale), and the four outcomes and the sign test come too."""
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     est, lo, hi, se, how = bootstrap_ci(seed, stratum, a - b, n_resamples, rng_seed)
+    bound = max(a.max(initial=0.0), b.max(initial=0.0))     # a success's scale (a rate's values are 0 or it)
+    if rate and bound > 0 and (lo < -bound or hi > bound):
+        lo, hi, how = max(lo, -bound), min(hi, bound), how + ", cut to the rates' range"
     c = Comparison(n=len(a), seeds=len(set(np.asarray(seed).tolist())), difference=est, ci_low=lo, ci_high=hi,
                    se=se, mde=mde(se), method=how)
     if rate:

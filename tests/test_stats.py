@@ -68,6 +68,20 @@ def test_the_bootstrap_ci_covers_a_known_difference_at_its_rate(kind, seeds, mak
     assert methods == {"numpy, seeds then episodes by stratum" if seeds > 1 else "scipy.stats.bootstrap, episodes by stratum"}
 
 
+def test_a_rate_difference_interval_stays_within_the_range_two_rates_can_differ_by():
+    """Two training seeds that disagree (A wins every episode on one, loses every one on the other): the
+    seed level rests on t_1, and the raw interval would run far past +-100 points; it is cut to
+    [-100, +100], says so, and stays unresolved."""
+    seed = [0] * 20 + [1] * 20
+    a = [100.0] * 20 + [0.0] * 10 + [100.0] * 10
+    b = [0.0] * 20 + [100.0] * 20
+    c = stats.compare(seed, [0] * 40, a, b, rate=True)
+    assert -100 <= c.ci_low < 0 < c.ci_high <= 100 and not c.resolved
+    assert c.method.endswith("cut to the rates' range")
+    r = stats.compare(seed, [0] * 40, [x / 100 for x in a], [x / 100 for x in b], rate=True)     # rates as 0 / 1
+    assert -1 <= r.ci_low and r.ci_high <= 1
+
+
 def test_the_mde_is_2_8_standard_errors():
     assert stats.mde(1.0) == pytest.approx(st.norm.ppf(0.975) + st.norm.ppf(0.8)) == pytest.approx(2.8016, abs=1e-4)
     assert stats.mde(2.0, alpha=0.05, power=0.5) == pytest.approx(2 * 1.95996, abs=1e-4)
