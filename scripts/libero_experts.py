@@ -19,7 +19,6 @@ import argparse
 import csv
 import datetime
 import shlex
-import subprocess
 import sys
 import time
 import traceback
@@ -30,6 +29,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+from sqil_exp.provenance import commit  # noqa: E402
 
 COLUMNS = ["suite", "task_id", "task", "episodes", "successes", "success_rate", "mean_steps",
            "mean_steps_success", "crashes", "mean_seconds"]
@@ -73,16 +73,8 @@ def run_episode(suite: str, task_id: int, seed: int) -> dict:
 
 def git_commit() -> str:
     """Short HEAD, with "+dirty" when the expert's own files differ from it (uncommitted work)."""
-    try:
-        sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
-                             text=True, check=True).stdout.strip()
-        files = ["sqil_exp/domains/libero.py", "sqil_exp/domains/libero_expert.py", "sqil_exp/domains/libero_skills",
-                 "scripts/libero_experts.py"]
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", *files], cwd=ROOT, capture_output=True,
-                               text=True, check=True).stdout.strip()
-        return sha + ("+dirty" if dirty else "")
-    except Exception:  # noqa: BLE001
-        return "unknown"
+    return commit(("sqil_exp/domains/libero.py", "sqil_exp/domains/libero_expert.py", "sqil_exp/domains/libero_skills",
+                   "scripts/libero_experts.py"))
 
 
 def read_csv(path: Path) -> tuple[list[str], list[dict]]:

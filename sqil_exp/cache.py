@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from .errors import UserError
+from .provenance import commit
 
 DONE = "_done.json"
 CHECKPOINT = "ckpt/last.ckpt"     # a training stage's resumable state (Lightning's last checkpoint)
@@ -240,8 +241,8 @@ class Cache:
                     continued = {"continued_from": shorter.name}
             t0 = time.time()
             meta = compute(out) or {}
-            meta = {"stage": stage, "key": key, "seconds": round(time.time() - t0, 2), **continued, **meta,
-                    "files": outputs(out)}
+            meta = {"stage": stage, "key": key, "seconds": round(time.time() - t0, 2), "commit": commit(),
+                    **continued, **meta, "files": outputs(out)}
             _CHECKSUMMED.add(str(out))
             tmp = out / (DONE + ".tmp")
             tmp.write_text(json.dumps(meta, indent=2))

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from .cache import Budget, Cache, PlanCache, Stage
 from .config import STAGES, Config
+from .provenance import commit
 
 log = logging.getLogger("sqil_exp")
 
@@ -205,7 +206,7 @@ def _metrics(cfg: Config, stages: dict[str, Stage], cache: Cache) -> dict:
         "distill_weight": cfg.method.distill_weight,
         "weighting": cfg.method.weighting, "every_k": cfg.saliency.every_k,
         "perturbation": cfg.saliency.perturbation, "demo_episodes": cfg.demos.episodes, "demo_noise": cfg.demos.noise(), "tag": cfg.tag,
-        "cache_hits": cache.hits, "computed": cache.misses,
+        "cache_hits": cache.hits, "computed": cache.misses, "commit": commit(),
     }
     for name, st in stages.items():
         meta = st.meta()

@@ -304,6 +304,21 @@ def _ablation(tmp_path, table: str, losses=((10.0, -100.0), (2.0, -20.0), (1.5, 
     return spec
 
 
+def test_a_report_names_the_code_its_runs_used(tmp_path):
+    """Each run's metrics.json names its commit; the report's header counts the runs of each commit and
+    those from before the record."""
+    spec = _ablation(tmp_path, "{rows: method, columns: method.beta, metric: return}")
+    made = {"sqil10.0": "aaa1111", "sqil2.0": "bbb2222+dirty"}
+    for d in (tmp_path / "runs" / "walker_stand").iterdir():
+        m = json.loads((d / "metrics.json").read_text())
+        name = d.name.split(",")[0].removeprefix("method=")
+        if name in made:
+            (d / "metrics.json").write_text(json.dumps(m | {"commit": made[name]}))
+    _, md = write_report(load_spec(spec), tmp_path / "runs", tmp_path / "reports", command="x")
+    assert ("The runs' code: commit aaa1111 (2 runs), commit bbb2222+dirty (2 runs), not recorded for 2 run(s) "
+            "from before the record.") in md.read_text()
+
+
 def test_a_table_can_pivot_on_any_config_key_it_sweeps(tmp_path):
     """An ablation is one spec: ``table.columns: method.beta`` with ``method.beta`` under params. Each run's
     value comes from the config it composed (.hydra/config.yaml); numbers are ordered as numbers, and each

@@ -1,0 +1,25 @@
+"""Which code made a result: the repository's short HEAD, "+dirty" when its tracked files differ from it.
+
+Every run's ``metrics.json`` and every cached stage's ``_done.json`` carry it (``commit``), so a report
+names the code its runs used, not only the code that laid the report out.
+"""
+from __future__ import annotations
+
+import functools
+import subprocess
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+CODE = ("sqil_exp", "conf")         # what a run's numbers depend on
+
+
+def commit(paths: tuple[str, ...] = CODE, root: Path = ROOT) -> str:
+    """``abc1234``, ``abc1234+dirty`` when a tracked file under ``paths`` has uncommitted changes, or
+    ``unknown`` outside a git checkout."""
+    try:
+        git = functools.partial(subprocess.run, cwd=root, capture_output=True, text=True, check=True)
+        sha = git(["git", "rev-parse", "--short", "HEAD"]).stdout.strip()
+        dirty = git(["git", "status", "--porcelain", "--untracked-files=no", "--", *paths]).stdout.strip()
+        return sha + ("+dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"

@@ -1,0 +1,30 @@
+"""A result names the code that made it (sqil_exp/provenance.py): the checkout's short HEAD, marked
+"+dirty" when a tracked file of its code differs from it."""
+from __future__ import annotations
+
+import subprocess
+
+from sqil_exp import provenance
+
+
+def _git(root, *args) -> str:
+    return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True, check=True).stdout.strip()
+
+
+def test_the_commit_is_head_and_dirty_only_when_tracked_code_changed(tmp_path):
+    repo = tmp_path / "repo"
+    (repo / "sqil_exp").mkdir(parents=True)
+    (repo / "sqil_exp" / "a.py").write_text("x = 1\n")
+    _git(repo, "init", "-q")
+    _git(repo, "add", ".")
+    _git(repo, "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "one")
+    head = _git(repo, "rev-parse", "--short", "HEAD")
+    assert provenance.commit(root=repo) == head
+    (repo / "notes.txt").write_text("untracked, and not code\n")
+    assert provenance.commit(("sqil_exp",), repo) == head
+    (repo / "sqil_exp" / "a.py").write_text("x = 2\n")
+    assert provenance.commit(("sqil_exp",), repo) == head + "+dirty"
+
+
+def test_outside_a_checkout_the_commit_is_unknown(tmp_path):
+    assert provenance.commit(root=tmp_path) == "unknown"
