@@ -2,6 +2,7 @@
 
     python benchmarks/libero_step.py [--suite libero_object --task 0 --steps 30 --rounds 3 --threads 1]
     python benchmarks/libero_step.py --render-variants    # what cheaper render settings would buy
+    python benchmarks/libero_step.py --geometry           # what the scene's geometry costs a render
 
 Prints the milliseconds of one env step without cameras, with the agent-view camera only, and with
 both cameras (the default protocol's), and of one greedy action of the default compact VLA (7 action
@@ -9,6 +10,10 @@ tokens, KV cache; random weights, the cost does not depend on them), on ``--thre
 one evaluation worker has. The variants alternate in rounds so drift of the machine hits them alike.
 Its last line is the floor this puts under an evaluation: step cost x steps of a 30-episode run whose
 episodes all use their full budget.
+
+``--geometry`` times what a render's geometry costs, in CPU time (robust to a loaded machine): per camera
+the full scene, an empty one, and one without the geoms whose bounding sphere lies outside the camera's
+frustum (pixels compared with the full render's), and the costliest geoms of the agent view rendered alone.
 
 ``--render-variants`` instead times the two camera renders alone (``mjr_render`` + ``mjr_readPixels``
 through robosuite's offscreen context) as the env does them, with MSAA off, and with a 128x128
@@ -35,6 +40,105 @@ def env_ms(env: LiberoEnv, steps: int) -> float:
     for _ in range(steps):
         env.step(a)
     return 1000 * (time.perf_counter() - t0) / steps
+
+
+GEOM_FIELDS = ("type", "dataid", "objtype", "objid", "category", "matid", "texcoord", "segid", "size", "pos", "mat",
+               "rgba", "emission", "specular", "shininess", "reflectance", "label", "camdist", "modelrbound",
+               "transparent")
+
+
+def cpu_ms(fn, n: int) -> float:
+    """CPU milliseconds of one call (this process, all its threads, e.g. the software renderer's)."""
+    import resource
+
+    def used() -> float:
+        r = resource.getrusage(resource.RUSAGE_SELF)
+        return r.ru_utime + r.ru_stime
+
+    fn()
+    t0 = used()
+    for _ in range(n):
+        fn()
+    return 1000 * (used() - t0) / n
+
+
+def geometry(env: LiberoEnv, size: int, steps: int) -> None:
+    """What the scene's geometry costs a render, and what frustum culling would save (see the module doc)."""
+    import mujoco
+
+    sim = env.inner.sim
+    ctx, m, d = sim._render_context_offscreen, sim.model._model, sim.data._data
+    viewport = mujoco.MjrRect(0, 0, size, size)
+    env.reset(seed=0)
+
+    def scene(cam: int) -> list:
+        ctx.cam.type, ctx.cam.fixedcamid = mujoco.mjtCamera.mjCAMERA_FIXED, cam
+        mujoco.mjv_updateScene(m, d, ctx.vopt, ctx.pert, ctx.cam, mujoco.mjtCatBit.mjCAT_ALL, ctx.scn)
+        saved = []
+        for i in range(ctx.scn.ngeom):
+            g = mujoco.MjvGeom()
+            for f in GEOM_FIELDS:
+                setattr(g, f, getattr(ctx.scn.geoms[i], f))
+            saved.append(g)
+        return saved
+
+    def draw(geoms: list) -> np.ndarray:
+        for i, g in enumerate(geoms):
+            for f in GEOM_FIELDS:
+                setattr(ctx.scn.geoms[i], f, getattr(g, f))
+        ctx.scn.ngeom = len(geoms)
+        mujoco.mjr_render(viewport, ctx.scn, ctx.con)
+        return ctx.read_pixels(size, size)
+
+    def in_view(g) -> bool:
+        """False when the geom's bounding sphere lies wholly outside the frustum of the mean of the two eyes
+        (what mjr_render draws without stereo); a 2 % wider frustum."""
+        if g.objtype != mujoco.mjtObj.mjOBJ_GEOM or m.geom_rbound[g.objid] <= 0:
+            return True
+        c0, c1 = ctx.scn.camera[0], ctx.scn.camera[1]
+        pos = (np.array(c0.pos) + np.array(c1.pos)) / 2
+        fwd, up = np.array(c0.forward), np.array(c0.up)
+        v, r = np.array(g.pos) - pos, m.geom_rbound[g.objid]
+        z, slope = v @ fwd, 1.02 * c0.frustum_top / c0.frustum_near         # a square image, a centred frustum
+        return z >= -r and all((slope * z - v @ n) / np.sqrt(1 + slope ** 2) >= -r
+                               for n in (np.cross(fwd, up), -np.cross(fwd, up), up, -up))
+
+    def triangles(g) -> int:
+        return int(m.mesh_facenum[m.geom_dataid[g.objid]]) if g.objtype == mujoco.mjtObj.mjOBJ_GEOM and \
+            m.geom_type[g.objid] == mujoco.mjtGeom.mjGEOM_MESH else 0
+
+    cams = [sim.model.camera_name2id(name) for name in env.cameras]
+    mirrors = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g.objid) for g in scene(cams[0]) if g.reflectance > 0
+               and g.type in (mujoco.mjtGeom.mjGEOM_PLANE, mujoco.mjtGeom.mjGEOM_BOX)]
+    print(f"{env.suite} task {env.task_id}, one {size}x{size} render, CPU ms (mean of {steps} calls); reflecting "
+          f"planes / boxes: {', '.join(mirrors) or 'none'} (MuJoCo draws the scene again in each mirror):")
+    for name, cam in zip(env.cameras, cams):
+        full = scene(cam)
+        kept = [g for g in full if in_view(g)]
+        same = np.array_equal(draw(full), draw(kept))
+        print(f"  {name:20s} all {len(full)} geoms ({sum(map(triangles, full))} triangles) "
+              f"{cpu_ms(lambda: draw(full), steps):6.1f}   none {cpu_ms(lambda: draw([]), steps):5.1f}   "
+              f"frustum-culled to {len(kept)} ({sum(map(triangles, kept))} triangles) "
+              f"{cpu_ms(lambda: draw(kept), steps):6.1f}, pixels {'the same' if same else 'CHANGED'}")
+    full = scene(cams[0])
+    alone = sorted(((cpu_ms(lambda: draw([g]), max(steps // 3, 1)), g) for g in full), key=lambda r: -r[0])
+    print(f"  the costliest geoms of {env.cameras[0]}, each rendered alone:")
+    for ms, g in alone[:6]:
+        print(f"    {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g.objid) or '-':24s} {triangles(g):7d} triangles "
+              f"{ms:6.1f}")
+    # along an episode of random arm motion: both cameras' renders, culled against full, every image compared
+    rng, spent, changed = np.random.default_rng(0), {"full": 0.0, "culled": 0.0}, 0
+    for _ in range(steps):
+        env.step(rng.uniform(-1, 1, 7))
+        for cam in cams:
+            full = scene(cam)
+            kept = [g for g in full if in_view(g)]
+            for label, geoms in (("full", full), ("culled", kept)):
+                spent[label] += cpu_ms(lambda: draw(geoms), 1)
+            changed += not np.array_equal(draw(full), draw(kept))
+    print(f"  along {steps} steps of random arm motion, both cameras: full {spent['full'] / steps:.1f} ms a step, "
+          f"frustum-culled {spent['culled'] / steps:.1f} ({spent['culled'] / spent['full']:.2f}x); "
+          f"{changed} of {2 * steps} images changed")
 
 
 def render_variants(env: LiberoEnv, size: int, steps: int, rounds: int) -> None:
@@ -90,8 +194,14 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--render-variants", action="store_true")
+    ap.add_argument("--geometry", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.geometry:
+        env = LiberoEnv(args.suite, args.task, args.image_size)
+        geometry(env, args.image_size, args.steps)
+        env.close()
+        return
     if args.render_variants:
         env = LiberoEnv(args.suite, args.task, args.image_size)
         render_variants(env, args.image_size, args.steps, args.rounds)
