@@ -756,19 +756,23 @@ def _setting_rank(label: str) -> tuple:
 
 def plot_settings(pairs: pd.DataFrame, path: Path, title: str, unit: str) -> None:
     """One panel per task: each setting of a method (an ablation's beta, p, k, ...) as its paired difference
-    to the FP and to the PTQ policy its runs evaluated on the same episodes, with the 95 % CI; 0 is the
-    reference policy's own level, so a setting whose interval clears 0 is resolved from it."""
+    to the FP and to the PTQ policy its runs evaluated on the same episodes, and (``table.contrast``) to the
+    method at the reference setting, with the 95 % CI; 0 is the other policy's own level, so a setting whose
+    interval clears 0 is resolved from it."""
+    import textwrap
+
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    refs = pairs[pairs["second"].isin(list(REFERENCES)) & (pairs["first"] != pairs["second"])]
+    refs = pairs[pairs["second"].isin(list(REFERENCES)) | (pairs["first"] == pairs["second"])]   # and the contrasts
     tasks = list(dict.fromkeys(refs["task"]))
     settings = sorted(dict.fromkeys(refs["variant"].fillna("")), key=_setting_rank)
     keys = {part.split("=", 1)[0] for v in settings for part in v.split(" ") if "=" in part}
     short = (lambda v: v.split("=", 1)[1]) if len(keys) == 1 else (lambda v: v.replace(" ", "\n"))  # noqa: E731
     series = list(dict.fromkeys(zip(refs["first"], refs["second"])))
+    versus = {(a, b): p.split(" vs ", 1)[1] for a, b, p in zip(refs["first"], refs["second"], refs["pair"])}
     fig, axes = plt.subplots(1, len(tasks), figsize=(1.2 + (1.0 + 0.55 * len(settings)) * len(tasks), 3.4),
                              squeeze=False)
     for ax, task in zip(axes[0], tasks):
@@ -777,14 +781,15 @@ def plot_settings(pairs: pd.DataFrame, path: Path, title: str, unit: str) -> Non
             g = g.reindex(settings)
             x = [j + (i - (len(series) - 1) / 2) * 0.18 for j in range(len(settings))]
             ax.errorbar(x, g["difference"], yerr=[g["difference"] - g["ci_low"], g["ci_high"] - g["difference"]],
-                        marker="o", ms=3, capsize=2, ls="none", label=f"{a} - {b}")
+                        marker="o", ms=3, capsize=2, ls="none",
+                        label=f"{a} - {versus[a, b]}")
         ax.axhline(0.0, color="k", lw=0.6, ls="--")
         ax.set_xticks(range(len(settings)), [short(v) for v in settings], fontsize=7)
         ax.set_xlabel(keys.pop() if len(keys) == 1 else "setting", fontsize=8)
         ax.set_title(task, fontsize=9)
     axes[0][0].set_ylabel(f"paired difference ({unit}), 95 % CI", fontsize=8)
     axes[0][-1].legend(fontsize=7, frameon=False, loc="center left", bbox_to_anchor=(1.0, 0.5))
-    fig.suptitle(title, fontsize=9)
+    fig.suptitle(textwrap.fill(title, 60), fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
