@@ -76,6 +76,25 @@ def main() -> None:
     cases[f"flow policy FP on ORT, {plan}"] = (OrtFlow(export_flow(flow, "float").graphs, flow).plan, 1)
     cases[f"flow policy INT4 on ORT (MatMulNBits, accuracy 4), {plan}"] = (
         OrtFlow(export_flow(flow_w4, "nbits", 4).graphs, flow_w4).plan, 1)
+    # where a batch-1 greedy action of the FP token VLA goes: the ViT, the rest of the prefix, the prefill
+    # of the decoder over the prefix, one of the six cached decode steps after the first token
+    from sqil_exp.policies.vla.model import KVCache
+
+    one = observations(1, 2)
+    x, valid = fp._prefix(one)
+    _, cache = fp._decode(x, valid, KVCache())
+    token = fp.action_embed(torch.zeros(1, dtype=torch.long))[:, None]
+
+    def decode_step(_):
+        step = KVCache()
+        step.kv, step.valid, step.n_real = cache.kv, cache.valid, cache.n_real
+        fp._decode(token, valid[:, :1], step)
+
+    cases["token VLA FP, B=1: the vision encoder"] = (fp.vision_tokens, 1)
+    cases["token VLA FP, B=1: the whole prefix (vision, proprio, instruction)"] = (fp._prefix, 1)
+    cases[f"token VLA FP, B=1: the prefill over the prefix's {x.shape[1]} tokens"] = (
+        lambda _: fp._decode(x, valid, KVCache()), 1)
+    cases[f"token VLA FP, B=1: one cached decode step (of {fp.action_dim - 1})"] = (decode_step, 1)
     times: dict[str, list[float]] = {k: [] for k in cases}
     obs = {b: observations(b, 2) for b in set(batches) | {1}}
     for _ in range(args.rounds):
