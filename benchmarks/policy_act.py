@@ -1,6 +1,6 @@
 """What a LIBERO policy's action costs, side by side in one process on one thread.
 
-    python benchmarks/policy_act.py [--batches 1,2,4,8,16] [--rounds 3] [--calls 5]
+    python benchmarks/policy_act.py [--batches 1,2,4,8,16] [--rounds 3] [--calls 5] [--compile]
 
 Rows: the default compact token VLA (FP, and AWQ-layout INT4 weight-only of its decoder: the layers a
 PTQ / QAT / SQIL row evaluates), each at batch sizes B of ``act_batch`` (the lockstep call: B envs a
@@ -53,6 +53,7 @@ def main() -> None:
     ap.add_argument("--batches", default="1,2,4,8,16")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--calls", type=int, default=5)
+    ap.add_argument("--compile", action="store_true", help="also time a torch.compile'd decode step")
     args = ap.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(0)
@@ -95,6 +96,21 @@ def main() -> None:
     cases[f"token VLA FP, B=1: the prefill over the prefix's {x.shape[1]} tokens"] = (
         lambda _: fp._decode(x, valid, KVCache()), 1)
     cases[f"token VLA FP, B=1: one cached decode step (of {fp.action_dim - 1})"] = (decode_step, 1)
+    if args.compile:     # what torch.compile would buy the decode step, and what it costs to compile
+        eager_decode, t0 = fp._decode, time.perf_counter()
+        fp._decode = torch.compile(eager_decode, dynamic=True)
+        with torch.no_grad():
+            decode_step(None)
+        print(f"torch.compile of the decode step (dynamic shapes): {time.perf_counter() - t0:.0f} s to compile")
+        compiled = fp._decode
+        fp._decode = eager_decode
+
+        def compiled_step(_):
+            step = KVCache()
+            step.kv, step.valid, step.n_real = cache.kv, cache.valid, cache.n_real
+            compiled(token, valid[:, :1], step)
+
+        cases["token VLA FP, B=1: one cached decode step, torch.compile"] = (compiled_step, 1)
     times: dict[str, list[float]] = {k: [] for k in cases}
     obs = {b: observations(b, 2) for b in set(batches) | {1}}
     for _ in range(args.rounds):
