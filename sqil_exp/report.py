@@ -131,7 +131,7 @@ def aggregate(runs: pd.DataFrame, metric: str, prefix: str = "evaluate.", scale:
 
 
 def _run_commits(runs: pd.DataFrame) -> str:
-    """The code the runs used (each run's ``commit``, with how many runs ran it), oldest record last."""
+    """The code the runs used: each run's ``commit`` with how many runs ran it, then the runs without one."""
     made = runs["commit"] if "commit" in runs else pd.Series(None, index=runs.index, dtype=object)
     counts = made.dropna().value_counts(sort=False)
     parts = [f"commit {c} ({n} run{'s' if n > 1 else ''})" for c, n in counts.items()]

@@ -315,7 +315,6 @@ def same_value(a: Any, b: Any) -> bool:
         return str(a) == str(b)
 
 
-
 def _options(group: str) -> list[str]:
     root = CONF / group
     return sorted(p.relative_to(root).with_suffix("").as_posix() for p in root.rglob("*.yaml"))
