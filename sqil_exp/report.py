@@ -769,10 +769,15 @@ def plot_settings(pairs: pd.DataFrame, path: Path, title: str, unit: str) -> Non
     refs = pairs[pairs["second"].isin(list(REFERENCES)) | (pairs["first"] == pairs["second"])]   # and the contrasts
     tasks = list(dict.fromkeys(refs["task"]))
     settings = sorted(dict.fromkeys(refs["variant"].fillna("")), key=_setting_rank)
-    keys = {part.split("=", 1)[0] for v in settings for part in v.split(" ") if "=" in part}
-    short = (lambda v: v.split("=", 1)[1]) if len(keys) == 1 else (lambda v: v.replace(" ", "\n"))  # noqa: E731
+    keys = list(dict.fromkeys(part.split("=", 1)[0] for v in settings for part in v.split(" ") if "=" in part))
+
+    def values(label: str, sep: str) -> str:        # "method.beta=2.0 x=y" -> "2.0<sep>y": the keys go on the axis
+        return sep.join(part.split("=", 1)[-1] for part in label.split(" "))
+
     series = list(dict.fromkeys(zip(refs["first"], refs["second"])))
     versus = {(a, b): p.split(" vs ", 1)[1] for a, b, p in zip(refs["first"], refs["second"], refs["pair"])}
+    versus = {k: v if "(" not in v else v.split(" (", 1)[0] + f" ({values(v.split(' (', 1)[1].rstrip(')'), ', ')})"
+              for k, v in versus.items()}
     fig, axes = plt.subplots(1, len(tasks), figsize=(1.2 + (1.0 + 0.55 * len(settings)) * len(tasks), 3.4),
                              squeeze=False)
     for ax, task in zip(axes[0], tasks):
@@ -784,8 +789,8 @@ def plot_settings(pairs: pd.DataFrame, path: Path, title: str, unit: str) -> Non
                         marker="o", ms=3, capsize=2, ls="none",
                         label=f"{a} - {versus[a, b]}")
         ax.axhline(0.0, color="k", lw=0.6, ls="--")
-        ax.set_xticks(range(len(settings)), [short(v) for v in settings], fontsize=7)
-        ax.set_xlabel(keys.pop() if len(keys) == 1 else "setting", fontsize=8)
+        ax.set_xticks(range(len(settings)), [values(v, "\n") for v in settings], fontsize=7)
+        ax.set_xlabel(" / ".join(keys) or "setting", fontsize=8)
         ax.set_title(task, fontsize=9)
     axes[0][0].set_ylabel(f"paired difference ({unit}), 95 % CI", fontsize=8)
     axes[0][-1].legend(fontsize=7, frameon=False, loc="center left", bbox_to_anchor=(1.0, 0.5))
