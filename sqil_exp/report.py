@@ -186,14 +186,14 @@ def _pending(spec: TableSpec, runs: pd.DataFrame) -> list[str]:
     missing = [f"{m}/seed {sd}" for m in methods for sd in seeds if (m, sd) not in done]
     out = ["", "Not run yet (rerun the sweep command to resume them): " + ", ".join(missing) + "."] if missing else []
     tasks = set(runs["task"]) if not runs.empty else set()
-    absent = [t for t in map(_task_name, spec.swept("env")) if t not in tasks]
+    absent = [t for t in map(task_name, spec.swept("env")) if t not in tasks]
     if absent:
         out += ["", f"Tasks of the table with no run yet: {', '.join(absent)} (the table above has "
                     f"{len(tasks)} of its {len(spec.swept('env'))})."]
     return out
 
 
-def _task_name(env_option: str) -> str:
+def task_name(env_option: str) -> str:
     """The task name an ``env=`` option's runs report (its yaml's ``name``; else the option's last part)."""
     import yaml
 

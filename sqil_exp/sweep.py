@@ -24,7 +24,7 @@ from pathlib import Path
 
 # the report's code is imported with the sweep's, not at its end: a sweep writes its report with the code
 # it started with, whatever changes in the tree while its runs go on
-from .report import collect, comparisons, write_report
+from .report import collect, comparisons, task_name, write_report
 from .table import CONF, SpecError, TableSpec, exit_with, load_table
 
 CONF_ENV = "SQIL_CONF_DIR"      # the conf/ a run composes from (a sweep sets its snapshot for its jobs)
@@ -134,39 +134,57 @@ def _eval_settings(spec: TableSpec, fixed: list[str], conf: Path):
         f"hydra.job.config.override_dirname.exclude_keys=[{','.join(names)}]"
 
 
-def widest_halfwidth(spec: TableSpec, root: Path) -> tuple[float | None, int]:
-    """The largest 95 % CI half-width over the target pairs (``table.target_pairs``, else all the table's
-    pairs) of every task / condition / metric, from the run folders; and the rows it was taken over."""
-
+def halfwidths(spec: TableSpec, root: Path) -> dict[str, float]:
+    """Each task's widest 95 % CI half-width over the target pairs (``table.target_pairs``, else all the
+    table's pairs) and its conditions / metrics, from the run folders; a task with no pair yet is absent."""
     runs, _ = collect(root)
     if runs.empty:
-        return None, 0
+        return {}
     pairs, _ = comparisons(spec, runs)
     targets = {frozenset(p) for p in spec.table.target_pairs}
     if targets:
         pairs = pairs[[frozenset((a, b)) in targets for a, b in zip(pairs["first"], pairs["second"])]]
     if pairs.empty:
-        return None, 0
-    return float(((pairs["ci_high"] - pairs["ci_low"]) / 2).max()), len(pairs)
+        return {}
+    width = (pairs["ci_high"] - pairs["ci_low"]) / 2
+    return {str(t): float(w) for t, w in width.groupby(pairs["task"], sort=False).max().items()}
+
+
+def widest_halfwidth(spec: TableSpec, root: Path) -> tuple[float | None, int]:
+    """The largest of :func:`halfwidths` and how many tasks it was taken over (None, 0: no pair yet)."""
+    widths = halfwidths(spec, root)
+    return (max(widths.values()), len(widths)) if widths else (None, 0)
+
+
+def _swept_envs(spec: TableSpec, extra: list[str]) -> list[str]:
+    """The ``env`` options the table's runs compose: an ``env=`` override's, else the spec's swept ones."""
+    given = [o.partition("=")[2] for o in spec.overrides + extra if o.startswith("env=")]
+    return given[-1].split(",") if given else spec.swept("env")
 
 
 def _rounds(spec: TableSpec, paper: bool, extra: list[str], env: dict, dry_run: bool) -> int:
     """``eval.target_halfwidth``: the table's multiruns at ``eval.episodes`` E, E + round, ... (each a cache
-    hit but for the new episodes: a longer evaluation continues the shorter), until the widest target pair's
-    CI half-width is at most the target or E reaches ``eval.max_episodes``. The rule reads the widths only,
-    never the differences' signs. Every row ends on the same episodes. ``multirun/<name>/rounds.json``
-    records the rounds, and a restarted table begins at its last round."""
+    hit but for the new episodes: a longer evaluation continues the shorter), until each task's widest target
+    pair has a CI half-width of at most the target or its E reaches ``eval.max_episodes``. A table over
+    several tasks (``env`` swept) stops each task on its own: the next round runs the tasks still open, so
+    every row of a task ends on the same episodes, and a task whose pairs are narrow already costs nothing
+    more. The rule reads the widths only, never the differences' signs. ``multirun/<name>/rounds.json``
+    records the rounds, and a restarted table begins at its last round with the tasks it left open."""
     import json
 
     ev, same_folders = _eval_settings(spec, spec.overrides + (spec.paper_scale if paper else []) + extra,
                                       Path(env.get(CONF_ENV, CONF)))
     cap = ev.max_episodes or ev.episodes
+    envs = {task_name(o): o for o in _swept_envs(spec, extra)}      # task name -> its env= option
     state_file = Path(sweep_dir(spec, extra)) / "rounds.json"
     history = json.loads(state_file.read_text())["rounds"] if state_file.exists() else []
     episodes = max([ev.episodes] + [r["episodes"] for r in history])
+    open_tasks = list(history[-1].get("open", envs)) if history else list(envs)
     shared = True
     while True:
-        cmds = table_commands(spec, paper, extra + [f"eval.episodes={episodes}", same_folders])
+        narrowed = ([f"env={','.join(envs[t] for t in open_tasks)}"]
+                    if envs and open_tasks and len(open_tasks) < len(envs) else [])
+        cmds = table_commands(spec, paper, extra + narrowed + [f"eval.episodes={episodes}", same_folders])
         # the shared stages once, then the table alone
         cmds, shared = (cmds if shared else cmds[len(spec.prefetch):]), False
         for cmd in cmds:
@@ -179,15 +197,23 @@ def _rounds(spec: TableSpec, paper: bool, extra: list[str], env: dict, dry_run: 
                 return rc
         if dry_run:
             return 0
-        widest, rows = widest_halfwidth(spec, Path(sweep_dir(spec, extra)))
+        widths = halfwidths(spec, Path(sweep_dir(spec, extra)))
+        played = open_tasks if envs else list(widths)
+        if envs:   # a task stays open while a target pair is wider than the target, or has no pair yet
+            open_tasks = [t for t in open_tasks if widths.get(t) is None or widths[t] > ev.target_halfwidth]
+        mine = [widths[t] for t in played if t in widths]
+        widest = max(mine) if mine else None
         history = [r for r in history if r["episodes"] != episodes] + [
-            {"episodes": episodes, "widest_halfwidth": widest, "pairs": rows, "target": ev.target_halfwidth}]
+            {"episodes": episodes, "widest_halfwidth": widest, "pairs": len(mine), "target": ev.target_halfwidth,
+             "tasks": {t: widths.get(t) for t in played}, "open": open_tasks}]
         state_file.parent.mkdir(parents=True, exist_ok=True)
         state_file.write_text(json.dumps({"rounds": history}, indent=1))
-        shown = "no pair yet" if widest is None else f"widest CI half-width {widest:.2f} over {rows} pairs"
+        shown = "no pair yet" if widest is None else f"widest CI half-width {widest:.2f} over {len(mine)} task(s)"
+        still = f"; open: {', '.join(open_tasks) or 'none'}" if envs else ""
         print(f"round at {episodes} episodes per condition and seed: {shown} (target {ev.target_halfwidth:g}, "
-              f"cap {cap})", flush=True)
-        if (widest is not None and widest <= ev.target_halfwidth) or episodes >= cap:
+              f"cap {cap}){still}", flush=True)
+        done = (not open_tasks) if envs else (widest is not None and widest <= ev.target_halfwidth)
+        if done or episodes >= cap:
             return 0
         episodes = min(episodes + ev.round_episodes, cap)
 
