@@ -771,7 +771,7 @@ def plot_settings(pairs: pd.DataFrame, path: Path, title: str, unit: str) -> Non
     settings = sorted(dict.fromkeys(refs["variant"].fillna("")), key=_setting_rank)
     keys = list(dict.fromkeys(part.split("=", 1)[0] for v in settings for part in v.split(" ") if "=" in part))
 
-    def values(label: str, sep: str) -> str:        # "method.beta=2.0 x=y" -> "2.0<sep>y": the keys go on the axis
+    def values(label: str, sep: str) -> str:        # "a.b=1.5 c=d" -> "1.5<sep>d": the keys go on the axis
         return sep.join(part.split("=", 1)[-1] for part in label.split(" "))
 
     series = list(dict.fromkeys(zip(refs["first"], refs["second"])))

@@ -229,8 +229,8 @@ def run(spec: TableSpec, *, paper: bool = False, extra: list[str] | None = None,
             env[CONF_ENV] = str(snapshot_conf(Path(os.environ.get(CONF_ENV, CONF))))
             print(f"config: {env[CONF_ENV]} (a snapshot of conf/ that every job composes from)", flush=True)
         fixed = spec.overrides + (spec.paper_scale if paper else []) + extra
-        if any(o.startswith("eval.target_halfwidth=") and o.partition("=")[2] not in ("null", "None")
-               for o in fixed):
+        target = [o.partition("=")[2] for o in fixed if o.startswith("eval.target_halfwidth=")]
+        if target and target[-1] not in ("null", "None"):      # the last one given wins, as in Hydra
             _rounds(spec, paper, extra, env, dry_run)
         else:
             for cmd in table_commands(spec, paper, extra):

@@ -1,14 +1,19 @@
 # The paper's Table "libero_comparison", AWQ rows: LIBERO success rates of the compact VLA at INT4.
 # Run:     python -m sqil_exp +experiment=libero_awq    (the same run as python -m sqil_exp.sweep libero_awq)
-#          env=libero/spatial|goal|long picks another suite; eval=paper the paper's protocol
+#          one column per suite; env=libero/object (or a list) picks the columns. Each suite's methods
+#          are evaluated in rounds, one more initial state per task a round, until SQIL - QAT and SQIL - PTQ
+#          have 95 % CIs of at most +-5 points there, or 20 episodes a task (200 a suite and method);
+#          --paper (eval=paper) plays the paper's fixed 50 x 3 a task instead
 # Report:  python -m sqil_exp.report sweeps/libero_awq.yaml
 name: libero_awq
 title: "LIBERO, compact VLA at INT4 weight-only (AWQ) (paper Table \"libero_comparison\")"
 experiment: libero_awq
 command: python -m sqil_exp +experiment=libero_awq     # how the report names its producer
 params:
+  env: libero/spatial,libero/object,libero/goal,libero/long
   method: fp,ptq,qat,sqil       # one seed, not swept: the runs are multirun/libero_awq/<suite>/method=<method>
-paper_scale: [eval=paper, "seed=0,1,2"]
+overrides: [eval.target_halfwidth=5, eval.max_episodes=20]
+paper_scale: [eval=paper, "seed=0,1,2", eval.target_halfwidth=null, eval.max_episodes=null]
 table:
   rows: method
   columns: task
@@ -21,6 +26,7 @@ table:
   fit: true                     # each policy's action error on the demo states, to the demos and to FP
   stage_times: true             # the wall time of every stage
   effect: 3                     # points: the paper's SQIL - PTQ on LIBERO is 2.4-3.8, SQIL - QAT 1-3
+  target_pairs: [[sqil, qat], [sqil, ptq]]   # the pairs whose CI width ends a suite's rounds
   order: [fp, ptq, qat, sqil]
   paper:                        # the paper's Table "libero_comparison" (OpenVLA, INT4 AWQ)
     fp: {libero_spatial: 84.0, libero_object: 83.9, libero_goal: 76.6, libero_10: 50.7}

@@ -29,15 +29,15 @@ PINNED = {
         "expert": "d337a2ecf363e6a3", "demos": "ea2bfb5f2d7e475b", "fp": "cabd2071571d1f21",
         "quantize": "ea786eebd4de45b5", "finetune": "f250f2655836e028", "evaluate": "99583c8a76c59047",
         "evaluate_fp": "6cb3abbd080fedd2", "evaluate_quantize": "578dc6cc61944f48"}),
-    "libero awq, sqil": (["+experiment=libero_awq", "method=sqil"], {
+    "libero awq, sqil": (["+experiment=libero_awq", "method=sqil", "demos.episodes=10"], {   # the pinned protocol
         "expert": "0df1dfa009989b84", "demos": "1b0025f98af4d6f5", "fp": "2485bd2fb4f5a2c4",
         "saliency": "20e5a1680903b7cb", "quantize": "5cdd6f51ecbdf805", "finetune": "050f3ca17fd0915a",
         "evaluate": "e8e9a9be98f2f2da", "evaluate_fp": "b5074692dcef55af", "evaluate_quantize": "697aee53bc0b9582"}),
-    "libero quarot, qat": (["+experiment=libero_quarot", "method=qat"], {
+    "libero quarot, qat": (["+experiment=libero_quarot", "method=qat", "demos.episodes=10"], {
         "expert": "0df1dfa009989b84", "demos": "1b0025f98af4d6f5", "fp": "2485bd2fb4f5a2c4",
         "quantize": "896d16b3df49029b", "finetune": "8c8e6754dbb77de3", "evaluate": "66189a815d9711df",
         "evaluate_fp": "b5074692dcef55af", "evaluate_quantize": "e1a54a0e283f19ea"}),
-    "libero awq w3, ptq": (["+experiment=libero_awq_w3", "method=ptq"], {
+    "libero awq w3, ptq": (["+experiment=libero_awq_w3", "method=ptq", "demos.episodes=10"], {
         "expert": "0df1dfa009989b84", "demos": "1b0025f98af4d6f5", "fp": "2485bd2fb4f5a2c4",
         "quantize": "892adab6f0978937", "evaluate": "395b23c266ab7e24", "evaluate_fp": "b5074692dcef55af"}),
 }

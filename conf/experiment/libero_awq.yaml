@@ -16,7 +16,7 @@ defaults:
   - override /eval: libero
 
 demos:
-  episodes: 10          # successful scripted demos per task (randomised resets)
+  episodes: 50          # successful scripted demos per task (randomised resets): LIBERO's own count
 saliency:
   every_k: 16           # CPU-sized: every 16th frame is scored (the paper: k = 4)
   batch_states: 4       # x 64 perturbed copies per forward pass
