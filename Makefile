@@ -3,7 +3,7 @@
 # make test   - install into .venv, then the test suite (the long tests are marked slow and skipped)
 # make smoke  - the whole pipeline on cartpole-balance with tiny budgets (~2 minutes)
 # make driving - the NoCrash-style driving table (sweeps/cilrs_main.yaml) -> reports/cilrs_main.*
-# make libero  - the LIBERO headline run (+experiment=libero_awq); make libero-experts: the scripted expert's record
+# make libero  - the LIBERO table (+experiment=libero_awq: four suites, days of CPU, resumable); make libero-experts: the scripted expert's record
 # make deploy-bench - ONNX Runtime latency / size / memory of the exported policies -> reports/deploy.*
 PY := .venv/bin/python
 STAMP := .venv/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
