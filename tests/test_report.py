@@ -158,8 +158,12 @@ def test_the_libero_headline_command_is_its_tables_run(table, monkeypatch):
     assert all(kw["extra"] == ["env=libero/spatial"] for _, kw in calls)
     assert calls[0][1]["command"] == f"python -m sqil_exp +experiment={table} env=libero/spatial"
     (cmd,) = commands(calls[0][0], extra=["env=libero/spatial"])
-    assert cmd[3:] == ["-m", f"+experiment={table}", "method=fp,ptq,qat,sqil", "env=libero/spatial",
-                       f"hydra.sweep.dir=multirun/{table}"]       # folders multirun/<table>/<suite>/method=...
+    if table in ("libero_awq", "libero_quarot"):     # four suite columns, env=... picks them; rounds to +-5 points
+        assert cmd[3:] == ["-m", f"+experiment={table}", "env=libero/spatial", "method=fp,ptq,qat,sqil",
+                           "eval.target_halfwidth=5", "eval.max_episodes=20", f"hydra.sweep.dir=multirun/{table}"]
+    else:
+        assert cmd[3:] == ["-m", f"+experiment={table}", "method=fp,ptq,qat,sqil", "env=libero/spatial",
+                           f"hydra.sweep.dir=multirun/{table}"]   # folders multirun/<table>/<suite>/method=...
 
 
 def test_a_table_named_otherwise_than_its_experiment_runs_by_its_name(monkeypatch):

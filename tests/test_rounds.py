@@ -109,3 +109,17 @@ def test_a_rows_folder_is_the_same_every_round(tmp_path):
     assert key == "hydra.job.config.override_dirname.exclude_keys"
     assert names.strip("[]").split(",") == ["env", "experiment", "stop_after", "hydra/launcher", "hydra.launcher.n_jobs",
                                             *sweep.ROUND_KEYS]
+
+
+def test_the_libero_tables_play_in_rounds_and_at_the_papers_scale_a_fixed_count():
+    """sweeps/libero_awq.yaml: +-5 points on its target pairs, at most 20 episodes a task; --paper
+    (eval=paper) undoes both, for the paper's fixed 50 a task."""
+    from sqil_exp.config import CONF_DIR
+
+    spec = load_table("libero_awq")
+    ev, _ = sweep._eval_settings(spec, spec.overrides, CONF_DIR)
+    assert (ev.target_halfwidth, ev.max_episodes, ev.episodes) == (5, 20, 3)
+    assert spec.table.target_pairs == [["sqil", "qat"], ["sqil", "ptq"]]
+    paper = [o for o in spec.paper_scale if not o.startswith("seed=")]        # a sweep value, not an eval key
+    ev, _ = sweep._eval_settings(spec, spec.overrides + paper, CONF_DIR)
+    assert (ev.target_halfwidth, ev.max_episodes, ev.episodes) == (None, None, 50)
