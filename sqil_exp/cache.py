@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from .errors import UserError
-from .provenance import commit
+from .provenance import loaded_commit
 
 DONE = "_done.json"
 CHECKPOINT = "ckpt/last.ckpt"     # a training stage's resumable state (Lightning's last checkpoint)
@@ -241,7 +241,7 @@ class Cache:
                     continued = {"continued_from": shorter.name}
             t0 = time.time()
             meta = compute(out) or {}
-            meta = {"stage": stage, "key": key, "seconds": round(time.time() - t0, 2), "commit": commit(),
+            meta = {"stage": stage, "key": key, "seconds": round(time.time() - t0, 2), "commit": loaded_commit(),
                     **continued, **meta, "files": outputs(out)}
             _CHECKSUMMED.add(str(out))
             tmp = out / (DONE + ".tmp")

@@ -14,9 +14,10 @@ from pathlib import Path
 
 from .cache import Budget, Cache, PlanCache, Stage
 from .config import STAGES, Config
-from .provenance import commit
+from .provenance import loaded_commit
 
 log = logging.getLogger("sqil_exp")
+loaded_commit()     # the code being imported now is the code every run of this process runs
 
 
 # ---------------------------------------------------------------- stages
@@ -206,7 +207,7 @@ def _metrics(cfg: Config, stages: dict[str, Stage], cache: Cache) -> dict:
         "distill_weight": cfg.method.distill_weight,
         "weighting": cfg.method.weighting, "every_k": cfg.saliency.every_k,
         "perturbation": cfg.saliency.perturbation, "demo_episodes": cfg.demos.episodes, "demo_noise": cfg.demos.noise(), "tag": cfg.tag,
-        "cache_hits": cache.hits, "computed": cache.misses, "commit": commit(),
+        "cache_hits": cache.hits, "computed": cache.misses, "commit": loaded_commit(),
     }
     for name, st in stages.items():
         meta = st.meta()

@@ -1,7 +1,9 @@
 """Which code made a result: the repository's short HEAD, "+dirty" when its tracked files differ from it.
 
 Every run's ``metrics.json`` and every cached stage's ``_done.json`` carry it (``commit``), so a report
-names the code its runs used, not only the code that laid the report out.
+names the code its runs used, not only the code that laid the report out. A process runs the code it
+imported, whatever the tree becomes while it runs (a sweep of hours), so a run records
+:func:`loaded_commit`, read when the pipeline was imported.
 """
 from __future__ import annotations
 
@@ -23,3 +25,9 @@ def commit(paths: tuple[str, ...] = CODE, root: Path = ROOT) -> str:
         return sha + ("+dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
+
+
+@functools.cache
+def loaded_commit() -> str:
+    """:func:`commit` as it was when this process first asked (the pipeline asks as it is imported)."""
+    return commit()

@@ -36,7 +36,7 @@ def test_tiny_pipeline_runs_every_stage_and_reports_paired_returns(tiny, tmp_pat
         assert m[f"{key}.episodes"] == 2
     assert m["finetune.steps"] == 60
     assert m["finetune.final_grad_ratio"] > 0 and m["finetune.final_grad_bc"] > 0   # SQIL: both terms train it
-    assert m["commit"] == m["fp.commit"] == provenance.commit()       # the code of the run and of each stage
+    assert m["commit"] == m["fp.commit"] == provenance.loaded_commit()   # the code of the run and of each stage
     saved = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert saved["evaluate.return_mean"] == m["evaluate.return_mean"]
     assert (tmp_path / "run" / "stages" / "finetune" / "policy.pt").exists()

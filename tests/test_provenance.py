@@ -28,3 +28,13 @@ def test_the_commit_is_head_and_dirty_only_when_tracked_code_changed(tmp_path):
 
 def test_outside_a_checkout_the_commit_is_unknown(tmp_path):
     assert provenance.commit(root=tmp_path) == "unknown"
+
+
+def test_a_process_keeps_the_commit_of_the_code_it_imported(monkeypatch):
+    """A sweep of hours runs the code it imported: a commit landing meanwhile does not change what it records."""
+    provenance.loaded_commit.cache_clear()
+    monkeypatch.setattr(provenance, "commit", lambda *a, **k: "aaa1111")
+    assert provenance.loaded_commit() == "aaa1111"
+    monkeypatch.setattr(provenance, "commit", lambda *a, **k: "bbb2222")
+    assert provenance.loaded_commit() == "aaa1111"
+    provenance.loaded_commit.cache_clear()
