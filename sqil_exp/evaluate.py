@@ -170,16 +170,22 @@ class EnvCache:
 
 
 def _init_worker(policy_file: str, env_cfg: Any, eval_cfg: Any) -> None:
-    """A worker's policy (again whenever a job names another file) and, once, its env cache."""
+    """A worker's policy (again whenever a job names another file) and its env cache, kept while the
+    policies it loads read the same observations (``Domain.eval_env_cfg``: e.g. the same cameras)."""
     import torch
 
     from .checkpoint import load_policy
+    from .domains import eval_env_cfg
 
     torch.set_num_threads(1)
     _WORKER["policy"] = load_policy(policy_file).eval()
     _WORKER["policy_file"] = _stamp(policy_file)
-    if "envs" not in _WORKER:
-        _WORKER["env_cfg"], _WORKER["envs"] = env_cfg, EnvCache(env_cfg, eval_cfg)
+    _WORKER["base_env_cfg"] = env_cfg
+    played = eval_env_cfg(env_cfg, getattr(_WORKER["policy"], "obs_keys", None))
+    if "envs" not in _WORKER or _WORKER["env_cfg"] != played:
+        if "envs" in _WORKER:
+            _WORKER["envs"].close()
+        _WORKER["env_cfg"], _WORKER["envs"] = played, EnvCache(played, eval_cfg)
 
 
 def _stamp(path: str) -> tuple:
@@ -199,7 +205,7 @@ def _run_chunk(policy_file: str, jobs: list[dict]) -> list[dict]:
     from .domains import reset_options
 
     if _WORKER.get("policy_file") != _stamp(policy_file):
-        _init_worker(policy_file, _WORKER["env_cfg"], _WORKER["envs"].eval_cfg)
+        _init_worker(policy_file, _WORKER["base_env_cfg"], _WORKER["envs"].eval_cfg)
     try:
         envs = _WORKER["envs"].many(jobs[0].get("condition"), len(jobs))
     except Exception:   # the env cannot even be made: every episode of the chunk fails with it

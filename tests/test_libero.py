@@ -74,6 +74,33 @@ def test_a_video_frame_is_the_agent_view_the_policy_just_saw(camera_env):
     np.testing.assert_array_equal(camera_env.render(), obs["agentview_rgb"])
 
 
+def test_a_camera_renders_the_same_frames_whether_or_not_the_other_one_renders(camera_env):
+    """So evaluation may render only the cameras a policy reads (``Domain.eval_env_cfg``)."""
+    alone = LiberoEnv("libero_object", 0, image_size=SIZE, cameras=("agentview",))
+    try:
+        both_obs, _ = camera_env.reset(options={"init_state": 3})
+        one_obs, _ = alone.reset(options={"init_state": 3})
+        assert "eye_in_hand_rgb" not in one_obs
+        for t in range(3):
+            np.testing.assert_array_equal(one_obs["agentview_rgb"], both_obs["agentview_rgb"], err_msg=f"step {t}")
+            action = np.array([0.4, -0.2, 0.1, 0, 0, 0, -1.0])
+            both_obs, *_ = camera_env.step(action)
+            one_obs, *_ = alone.step(action)
+    finally:
+        alone.close()
+
+
+def test_evaluation_renders_only_the_cameras_the_policy_reads():
+    from sqil_exp.config import LiberoEnvConfig
+    from sqil_exp.domains import eval_env_cfg
+
+    env_cfg = LiberoEnvConfig(name="libero_object", suite="libero_object")
+    agent_only = eval_env_cfg(env_cfg, ["agentview_rgb", "ee_pos", "instruction"])
+    assert agent_only.cameras == ["agentview"] and env_cfg.cameras == ["agentview", "robot0_eye_in_hand"]
+    assert eval_env_cfg(env_cfg, ["agentview_rgb", "eye_in_hand_rgb", "instruction"]) is env_cfg
+    assert eval_env_cfg(env_cfg, None) is env_cfg                        # a policy that reads every key
+
+
 def test_randomised_resets_differ_by_seed_and_repeat_per_seed(state_env):
     a, _ = state_env.reset(seed=7)
     b, _ = state_env.reset(seed=7)

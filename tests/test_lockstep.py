@@ -162,3 +162,32 @@ def test_a_resumed_lockstep_evaluation_plays_only_the_unfinished_episodes(tmp_pa
     finally:
         evaluate.close_pool()
     assert [j["episode"] for j in played] == [1, 2, 3] and _records(log) == one
+
+
+def test_a_worker_keeps_its_envs_while_the_policies_read_the_same_cameras(tmp_path, monkeypatch):
+    """Each worker plays on ``Domain.eval_env_cfg``: a one-camera VLA gets a one-camera LIBERO env, a
+    two-camera VLA after it a fresh two-camera one, another one-camera VLA reuses what it has."""
+    from sqil_exp.checkpoint import demo_recipe, save_policy
+    from sqil_exp.config import EvalConfig, LiberoEnvConfig
+    from sqil_exp.policies import make_policy
+
+    from .test_policies import A, _demos, _tiny
+
+    files = {}
+    for name, cams in [("one", ["agentview_rgb"]), ("two", ["agentview_rgb", "eye_in_hand_rgb"])]:
+        cfg = _tiny("vla")
+        cfg.cameras = cams
+        demos, shape = _demos("vla", cfg)
+        policy = make_policy(cfg, shape, A)
+        policy.fit_data_stats(demos, cfg)
+        files[name] = str(tmp_path / f"{name}.pt")
+        save_policy(policy, files[name], demo_recipe(cfg, demos))
+    monkeypatch.setattr(evaluate, "_WORKER", {})
+    env_cfg = LiberoEnvConfig(name="libero_object", suite="libero_object")
+    cameras = []
+    for name in ("one", "two", "one", "one"):
+        evaluate._init_worker(files[name], env_cfg, EvalConfig())
+        cameras.append((evaluate._WORKER["env_cfg"].cameras, evaluate._WORKER["envs"]))
+    assert [c for c, _ in cameras] == [["agentview"], ["agentview", "robot0_eye_in_hand"], ["agentview"], ["agentview"]]
+    envs = [e for _, e in cameras]
+    assert envs[0] is not envs[1] and envs[1] is not envs[2] and envs[2] is envs[3]

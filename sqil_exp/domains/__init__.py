@@ -22,6 +22,11 @@ def make_env(env_cfg: Any, seed: int | None = None, condition: str | None = None
     return domain.make_env(env_cfg, seed, condition, eval_cfg)
 
 
+def eval_env_cfg(env_cfg: Any, obs_keys: list[str] | None) -> Any:
+    """The env config an evaluation of a policy reading ``obs_keys`` plays on (LIBERO: only its cameras)."""
+    return domain_of(env_cfg).eval_env_cfg(env_cfg, obs_keys)
+
+
 def conditions(env_cfg: Any) -> list:
     """The evaluation conditions: NoCrash's town x weather, LIBERO's tasks, or ``[None]`` (the env as is)."""
     return domain_of(env_cfg).conditions(env_cfg)

@@ -46,6 +46,12 @@ class Domain(ABC):
         """The env of ``env_cfg`` under ``condition`` (one of :meth:`conditions`; None: the demo
         condition); ``eval_cfg`` carries the evaluation-only changes named by ``eval_options``."""
 
+    def eval_env_cfg(self, env_cfg: Any, obs_keys: list[str] | None) -> Any:
+        """The env config an evaluation plays a policy on that reads only ``obs_keys`` (None: every key):
+        ``env_cfg``, or a copy that leaves out what the policy never reads (a camera it has no input for,
+        whose render would cost time and change nothing). The stage keys stay ``env_cfg``'s."""
+        return env_cfg
+
     def conditions(self, env_cfg: Any) -> list:
         """The evaluation conditions; ``[None]``: the env as it is."""
         return list(getattr(env_cfg, "conditions", None) or [None])

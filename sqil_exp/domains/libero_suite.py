@@ -223,6 +223,17 @@ class Libero(Domain):
     def conditions(self, env_cfg) -> list:
         return [str(t) for t in env_cfg.tasks]
 
+    def eval_env_cfg(self, env_cfg, obs_keys):
+        """Only the cameras the policy reads render (each 128x128 render is ~90 ms of a ~245 ms step; a
+        camera's frames do not depend on which others render, tests/test_libero.py). The demos keep
+        every camera of ``env.cameras``, so a one-camera policy trains on the same recording."""
+        from dataclasses import replace
+
+        from .libero import LiberoEnv
+
+        read = [c for c in env_cfg.cameras if obs_keys is None or LiberoEnv.image_key(c) in obs_keys]
+        return env_cfg if not read or len(read) == len(env_cfg.cameras) else replace(env_cfg, cameras=read)
+
     def reset_options(self, env_cfg, job: dict) -> dict:
         # a run folder's config from before env.init_states existed: the suites' 50
         return {"init_state": job["episode"] % getattr(env_cfg, "init_states", 50)}

@@ -20,6 +20,8 @@ reaches a policy only through these hooks:
 - ``quant_spec(parts)`` (optional): the layers, scale groups and rotation points a quantizer may touch
   (``sqil_exp.quant.spec``); without it a quantizer sees every linear layer.
 - ``export_kind``: the deployment exporter (``sqil_exp.deploy``) that ships it.
+- ``obs_keys`` (optional): the observation keys it reads (None: every key); evaluation leaves out of
+  the env what it never reads (``Domain.eval_env_cfg``: a LIBERO camera's render).
 The settings dataclass declares ``distances`` and ``saliency_scores``: the D and SIS scores it offers, so a
 config asking for another is refused before any work; and ``lockstep``: whether its ``act_batch`` is
 exact, so evaluation may step ``eval.lockstep`` envs together.
@@ -64,6 +66,7 @@ class Policy(nn.Module):
 
     kind: str = ""
     teacher_forced: bool = False
+    obs_keys: list[str] | None = None
     export_kind: str = "onnx_int8"
 
     def fit_data_stats(self, demos, policy_cfg) -> None:
