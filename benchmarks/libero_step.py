@@ -6,8 +6,8 @@
 
 Prints the milliseconds of one env step without cameras, with the agent-view camera only, and with
 both cameras (the default protocol's), and of one greedy action of the default compact VLA (7 action
-tokens, KV cache; random weights, the cost does not depend on them), on ``--threads`` torch threads as
-one evaluation worker has. The variants alternate in rounds so drift of the machine hits them alike.
+tokens, KV cache; random weights, the cost does not depend on them) reading both cameras or the agent
+view only, on ``--threads`` torch threads as one evaluation worker has. The variants alternate in rounds so drift of the machine hits them alike.
 Its last line is the floor this puts under an evaluation: step cost x steps of a 30-episode run whose
 episodes all use their full budget.
 
@@ -211,27 +211,34 @@ def main() -> None:
     envs = {"no cameras": LiberoEnv(args.suite, args.task, render=False),
             "agent view only": LiberoEnv(args.suite, args.task, args.image_size, ("agentview",)),
             "both cameras": LiberoEnv(args.suite, args.task, args.image_size)}
-    cams = ["agentview_rgb", "eye_in_hand_rgb"]
     proprio = ["ee_pos", "ee_ori", "gripper_states"]            # the default policy's prefix token
     obs, _ = envs["both cameras"].reset(seed=0)
-    policy = make_compact_vla("default", cams, action_dim=7,
-                              proprio={k: int(np.prod(np.shape(obs[k]))) for k in proprio}).eval()
-    batch = {k: np.asarray(obs[k])[None] for k in cams + proprio}
-    policy.set_tokenizers(np.random.default_rng(0).uniform(-1, 1, (256, 7)).astype(np.float32),
-                          [envs["both cameras"].instruction], {k: np.concatenate([v, v]) for k, v in batch.items()})
-    batch = {k: torch.as_tensor(v) for k, v in batch.items()}
-    batch["instruction"] = [envs["both cameras"].instruction]
+    instruction = envs["both cameras"].instruction
 
-    times: dict[str, list[float]] = {k: [] for k in [*envs, "policy action"]}
+    def vla(cams: list[str]):
+        """The default compact VLA reading ``cams`` (random weights: the cost does not depend on them)."""
+        policy = make_compact_vla("default", cams, action_dim=7,
+                                  proprio={k: int(np.prod(np.shape(obs[k]))) for k in proprio}).eval()
+        batch = {k: np.asarray(obs[k])[None] for k in cams + proprio}
+        policy.set_tokenizers(np.random.default_rng(0).uniform(-1, 1, (256, 7)).astype(np.float32),
+                              [instruction], {k: np.concatenate([v, v]) for k, v in batch.items()})
+        batch = {k: torch.as_tensor(v) for k, v in batch.items()}
+        batch["instruction"] = [instruction]
+        return policy, batch
+
+    policies = {"policy, both cameras": vla(["agentview_rgb", "eye_in_hand_rgb"]),
+                "policy, agent view": vla(["agentview_rgb"])}
+    times: dict[str, list[float]] = {k: [] for k in [*envs, *policies]}
     for _ in range(args.rounds):
         for name, env in envs.items():
             times[name].append(env_ms(env, args.steps))
-        with torch.no_grad():
-            policy.act(batch)
-            t0 = time.perf_counter()
-            for _ in range(args.steps):
+        for name, (policy, batch) in policies.items():
+            with torch.no_grad():
                 policy.act(batch)
-        times["policy action"].append(1000 * (time.perf_counter() - t0) / args.steps)
+                t0 = time.perf_counter()
+                for _ in range(args.steps):
+                    policy.act(batch)
+            times[name].append(1000 * (time.perf_counter() - t0) / args.steps)
     for env in envs.values():
         env.close()
 
@@ -239,14 +246,16 @@ def main() -> None:
     print(f"{args.suite} task {args.task}, {args.image_size}x{args.image_size} cameras, {args.threads} torch "
           f"thread(s), median of {args.rounds} rounds x {args.steps} steps (ms per step):")
     for k, v in med.items():
-        print(f"  {k:16s} {v:7.1f}")
-    step = med["both cameras"] + med["policy action"]
+        print(f"  {k:20s} {v:7.1f}")
+    step = med["both cameras"] + med["policy, both cameras"]
+    one = med["agent view only"] + med["policy, agent view"]
     print(f"  render share of a camera step: {1 - med['no cameras'] / med['both cameras']:.0%}; "
           f"one camera instead of two: {med['agent view only'] / med['both cameras']:.2f}x the env step")
     budget = (MAX_STEPS[args.suite] + 10) * 30
     print(f"evaluation step (both cameras + policy): {step:.0f} ms; 30 episodes at the full {MAX_STEPS[args.suite]}"
           f"-step budget: {budget * step / 60e3:.0f} worker-minutes")
-
+    print(f"a policy reading the agent view only (policy.cameras=[agentview_rgb]; evaluation renders only it): "
+          f"{one:.0f} ms a step, {step / one:.2f}x the episodes per worker-hour")
 
 if __name__ == "__main__":
     main()
