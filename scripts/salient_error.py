@@ -1,0 +1,226 @@
+"""Where the quantized policies' action errors fall: on the states SIS marks important, and off them.
+
+    python scripts/salient_error.py RUN [RUN ...] [--p 0.2] [--out reports/NAME] [--plot-episode 0]
+
+The paper's analysis figures ("action discrepancy between the quantized and FP policies" along an
+episode, and "timestep-wise state importance") as a table: SQIL weighs the top-p salient states by
+beta so that its policy's actions are closest to FP's there. This measures whether they are.
+
+RUN: run folders of one table (e.g. the SQIL and QAT runs of each training seed; a QRD or SQIL run of
+each seed carries the saliency stage). Per training seed, on the demo states SIS scored (every
+``saliency.every_k``-th frame, the SIS of the FP policy that the fine-tunes were given):
+- each policy's action error to FP, ``||a - a_FP||_2`` per state: PTQ (the quantize stage) and each
+  run's fine-tuned policy, named by its method;
+- salient states: the top ``--p`` of them by SIS (default: the SQIL run's ``method.p``), the rest.
+
+Prints (and with ``--out`` writes ``NAME.csv``, ``NAME_pairs.csv``, ``NAME.md``, ``NAME.png``):
+- per policy, the mean error at salient states, at the others, and their ratio (mean over seeds);
+- paired differences between policies at salient and at other states, the units demo episodes and the
+  CI the tables' bootstrap (``sqil_exp.stats.compare``: training seeds, then episodes);
+- a plot of one demo episode (``--plot-episode``, the first seed): SIS per scored step above, each
+  policy's error below, the salient steps shaded.
+
+These are the demo states the fine-tunes trained on, so the errors are in-sample; the tables' returns
+and success rates are the out-of-sample measure.
+"""
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+
+ORDER = ["sqil", "qrd", "lppd", "qat", "ptq"]   # a pair reads "first - second" in this order
+
+
+@dataclass
+class SeedData:
+    """One training seed: its demo episodes and SIS on the scored states, and each policy's error there."""
+    seed: int
+    episode: np.ndarray                      # (n,) demo episode of each scored state
+    t: np.ndarray                            # (n,) its time index
+    sis: np.ndarray                          # (n,)
+    errors: dict[str, np.ndarray] = field(default_factory=dict)   # policy -> (n,) ||a - a_FP||
+    salient: np.ndarray | None = None        # (n,) bool
+
+
+def _stage(run: Path, name: str) -> Path | None:
+    path = run / "stages" / name
+    return path if path.exists() else None
+
+
+def _demo_file(demos_stage: Path) -> Path:
+    return demos_stage / "demos" if (demos_stage / "demos").is_dir() else demos_stage / "demos.hdf5"
+
+
+def load_runs(runs: list[Path]) -> tuple[dict[int, list[tuple[str, Path]]], dict[int, Path], object, float | None]:
+    """Runs by training seed: ``{seed: [(method, run), ...]}``, each seed's saliency stage, one run's config,
+    and the SQIL (or QRD) runs' ``method.p``."""
+    from omegaconf import OmegaConf
+
+    by_seed: dict[int, list[tuple[str, Path]]] = {}
+    sis: dict[int, Path] = {}
+    cfg, p = None, None
+    for run in runs:
+        cfg_file = run / ".hydra" / "config.yaml"
+        if not cfg_file.exists():
+            raise SystemExit(f"{run}: no .hydra/config.yaml; pass run folders (runs/<name> or a multirun's job folder)")
+        c = OmegaConf.load(cfg_file)
+        cfg = cfg or c
+        seed, method = int(c.seed), str(c.method.name)
+        if _stage(run, "saliency") is not None:
+            sis.setdefault(seed, _stage(run, "saliency"))
+        if method in ("sqil", "qrd") and "p" in c.method and p is None:
+            p = float(c.method.p)
+        by_seed.setdefault(seed, []).append((method, run))
+    missing = sorted(set(by_seed) - set(sis))
+    if missing:
+        raise SystemExit(f"training seed(s) {missing}: none of their runs has a saliency stage; add the SQIL (or QRD) "
+                         "run of each seed")
+    return by_seed, sis, cfg, p
+
+
+def seed_errors(seed: int, runs: list[tuple[str, Path]], sis_stage: Path, p: float) -> SeedData:
+    """Each policy's action error to FP on the SIS-scored demo states of one training seed."""
+    import torch
+
+    from sqil_exp.checkpoint import load_policy
+    from sqil_exp.demos import load_demos
+    from sqil_exp.obs import batched_act, take
+    from sqil_exp.saliency import top_p_mask
+
+    first = runs[0][1]
+    demos = load_demos(_demo_file(_stage(first, "demos")))
+    table = np.load(sis_stage / "sis.npz")
+    idx = np.flatnonzero(table["scored"])
+    if len(table["scored"]) != len(demos):
+        raise SystemExit(f"{sis_stage}: SIS of {len(table['scored'])} states, but the demos of {first} have "
+                         f"{len(demos)}; the runs of seed {seed} do not share their demos")
+    obs = take(demos.obs, idx)
+    fp = load_policy(_stage(first, "fp") / "policy.pt").eval()
+    ref = batched_act(fp, obs, 256)
+    policies = {"ptq": _stage(first, "quantize") / "policy.pt"}
+    for method, run in runs:
+        done = _stage(run, "finetune")
+        if done is not None:
+            policies[method] = done / "policy.pt"
+    data = SeedData(seed, demos.episode[idx], demos.t[idx], table["sis"][idx])
+    for name, path in policies.items():
+        with torch.no_grad():
+            a = batched_act(load_policy(path).eval(), obs, 256)
+        data.errors[name] = (a - ref).norm(dim=-1).numpy().astype(np.float64)
+    data.salient, _ = top_p_mask(data.sis, p)
+    return data
+
+
+def summary(data: list[SeedData]) -> tuple["pd.DataFrame", "pd.DataFrame"]:  # noqa: F821
+    """Per policy: mean error at salient / other states (mean over seeds); and the paired differences."""
+    import pandas as pd
+
+    from sqil_exp.stats import compare
+
+    names = list(dict.fromkeys(n for d in data for n in d.errors))
+    rows = []
+    for name in names:
+        sal = [d.errors[name][d.salient].mean() for d in data if name in d.errors]
+        rest = [d.errors[name][~d.salient].mean() for d in data if name in d.errors]
+        rows.append({"policy": name, "seeds": len(sal), "salient_states": int(sum(d.salient.sum() for d in data)),
+                     "other_states": int(sum((~d.salient).sum() for d in data)),
+                     "error_salient": float(np.mean(sal)), "error_other": float(np.mean(rest)),
+                     "ratio": float(np.mean(sal) / max(np.mean(rest), 1e-12))})
+    order = sorted(names, key=lambda n: ORDER.index(n) if n in ORDER else len(ORDER))   # sqil first, ptq last
+    pairs = []
+    for i, a in enumerate(order):
+        for b in order[i + 1:]:
+            for where in ("salient", "other"):
+                seed, va, vb = [], [], []
+                for d in data:
+                    if a not in d.errors or b not in d.errors:
+                        continue
+                    mask = d.salient if where == "salient" else ~d.salient
+                    for ep in np.unique(d.episode[mask]):
+                        m = mask & (d.episode == ep)
+                        seed.append(d.seed)
+                        va.append(d.errors[a][m].mean())
+                        vb.append(d.errors[b][m].mean())
+                if not va:
+                    continue
+                c = compare(seed, ["demos"] * len(seed), va, vb)
+                pairs.append({"pair": f"{a} - {b}", "states": where, "seeds": c.seeds, "demo_episodes": c.n,
+                              "difference": c.difference, "ci_low": c.ci_low, "ci_high": c.ci_high,
+                              "resolved": bool(c.ci_low > 0 or c.ci_high < 0), "ci_method": c.method})
+    return pd.DataFrame(rows), pd.DataFrame(pairs)
+
+
+def plot(d: SeedData, episode: int, path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    eps = np.unique(d.episode)
+    ep = eps[min(episode, len(eps) - 1)]
+    m = d.episode == ep
+    t, sal = d.t[m], d.salient[m]
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 5), sharex=True, gridspec_kw={"height_ratios": [1, 2]})
+    top.plot(t, d.sis[m], color="black", lw=1)
+    top.set_ylabel("SIS (FP)")
+    for ax in (top, bottom):
+        for x in t[sal]:
+            ax.axvspan(x - 0.5, x + 0.5, color="tab:orange", alpha=0.15, lw=0)
+    for name, err in d.errors.items():
+        bottom.plot(t, err[m], lw=1, label=name)
+    bottom.set_yscale("log")
+    bottom.set_ylabel("||a - a_FP||")
+    bottom.set_xlabel(f"demo step (demo episode {ep}, training seed {d.seed}; shaded: top-p salient)")
+    bottom.legend(fontsize=8)
+    top.set_title(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("runs", nargs="+", type=Path)
+    ap.add_argument("--p", type=float, default=None, help="the salient share (default: the SQIL run's method.p)")
+    ap.add_argument("--out", type=Path, default=None, help="reports/NAME: writes NAME.{csv,md,png}, NAME_pairs.csv")
+    ap.add_argument("--plot-episode", type=int, default=0)
+    args = ap.parse_args(argv)
+
+    import pandas as pd
+    import torch
+
+    torch.set_num_threads(1)
+    by_seed, sis, cfg, run_p = load_runs(args.runs)
+    p = args.p if args.p is not None else (run_p if run_p is not None else 0.2)
+    data = [seed_errors(s, by_seed[s], sis[s], p) for s in sorted(by_seed)]
+    table, pairs = summary(data)
+    head = (f"{cfg.env.name}: action error to FP on the {sum(len(d.sis) for d in data)} SIS-scored demo states of "
+            f"{len(data)} training seed(s); salient = the top {p:g} by SIS")
+    with pd.option_context("display.width", 160, "display.max_columns", 20):
+        print(head)
+        print(table.to_string(index=False, float_format=lambda x: f"{x:.4g}"))
+        print(pairs.drop(columns="ci_method").to_string(index=False, float_format=lambda x: f"{x:.4g}"))
+    if args.out is not None:
+        from sqil_exp.provenance import commit
+
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        table.to_csv(args.out.with_suffix(".csv"), index=False)
+        pairs.to_csv(args.out.parent / f"{args.out.name}_pairs.csv", index=False)
+        plot(data[0], args.plot_episode, args.out.with_suffix(".png"), head)
+        runs = " ".join(str(r) for r in args.runs)
+        md = [f"# {cfg.env.name}: where the action errors fall", "",
+              f"Generated by `python scripts/salient_error.py {runs} --out {args.out}"
+              f"{'' if args.p is None else f' --p {args.p:g}'}` at commit {commit()}.", "", head + ".",
+              "The demo states are those the fine-tunes trained on: the errors are in-sample.", "",
+              table.to_markdown(index=False, floatfmt=".4g"), "",
+              "Paired differences (units: demo episodes; 95 % CI as the tables', training seeds then episodes):", "",
+              pairs.to_markdown(index=False, floatfmt=".4g"), "", f"![{args.out.name}]({args.out.name}.png)", ""]
+        args.out.with_suffix(".md").write_text("\n".join(md))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,64 @@
+"""``scripts/salient_error.py``: each policy's action error to FP at the states SIS marks salient and at the
+others, on the tiny cartpole chain's SQIL and QAT runs of one training seed."""
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from sqil_exp import pipeline
+from sqil_exp.checkpoint import load_policy
+from sqil_exp.demos import load_demos
+
+ROOT = Path(__file__).resolve().parents[1]
+spec = importlib.util.spec_from_file_location("salient_error", ROOT / "scripts" / "salient_error.py")
+salient_error = sys.modules["salient_error"] = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(salient_error)
+
+
+def _run(tiny, tmp_path: Path, method: str) -> Path:
+    cfg = tiny(f"method={method}", "seed=1")
+    run = tmp_path / method
+    pipeline.run(cfg, run)
+    (run / ".hydra").mkdir()
+    OmegaConf.save(OmegaConf.structured(cfg), run / ".hydra" / "config.yaml")   # what a Hydra run leaves
+    return run
+
+
+def test_errors_split_at_the_top_p_salient_states_and_pair_by_demo_episode(tiny, tmp_path):
+    sqil, qat = _run(tiny, tmp_path, "sqil"), _run(tiny, tmp_path, "qat")
+    out = tmp_path / "reports" / "cartpole_salient"
+    salient_error.main([str(sqil), str(qat), "--p", "0.25", "--out", str(out)])
+
+    table = pd.read_csv(out.with_suffix(".csv")).set_index("policy")
+    assert list(table.index) == ["ptq", "sqil", "qat"]
+    scored = np.load(sqil / "stages" / "saliency" / "sis.npz")["scored"]
+    assert (table.salient_states + table.other_states == scored.sum()).all()
+    assert (table.salient_states == round(0.25 * scored.sum())).all()
+
+    # the PTQ row, computed here on its own: ||a_PTQ - a_FP|| over the scored demo states
+    demos = load_demos(sqil / "stages" / "demos" / "demos.hdf5")
+    x = torch.as_tensor(demos.obs[scored])
+    with torch.no_grad():
+        err = (load_policy(sqil / "stages" / "quantize" / "policy.pt").act(x)
+               - load_policy(sqil / "stages" / "fp" / "policy.pt").act(x)).norm(dim=-1).numpy()
+    assert table.loc["ptq", "error_salient"] * table.loc["ptq", "salient_states"] + \
+        table.loc["ptq", "error_other"] * table.loc["ptq", "other_states"] == pytest.approx(err.sum(), rel=1e-5)
+
+    pairs = pd.read_csv(out.parent / "cartpole_salient_pairs.csv")
+    assert set(pairs.pair) == {"sqil - qat", "sqil - ptq", "qat - ptq"} and set(pairs.states) == {"salient", "other"}
+    assert (pairs.ci_low <= pairs.difference).all() and (pairs.difference <= pairs.ci_high).all()
+    assert (pairs.demo_episodes == 2).all()          # the tiny chain's two demos
+    assert "scripts/salient_error.py" in out.with_suffix(".md").read_text() and out.with_suffix(".png").exists()
+
+
+def test_runs_without_a_saliency_stage_are_refused_with_the_fix(tiny, tmp_path):
+    qat = _run(tiny, tmp_path, "qat")
+    with pytest.raises(SystemExit, match=r"seed\(s\) \[1\].*saliency stage; add the SQIL"):
+        salient_error.main([str(qat)])
