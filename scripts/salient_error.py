@@ -1,6 +1,6 @@
 """Where the quantized policies' action errors fall: on the states SIS marks important, and off them.
 
-    python scripts/salient_error.py RUN [RUN ...] [--p 0.2] [--out reports/NAME] [--plot-episode 0]
+    python scripts/salient_error.py RUN [RUN ...] [--p 0.2] [--out reports/NAME] [--plot-episode 0] [--closed-loop N]
 
 The paper's analysis figures ("action discrepancy between the quantized and FP policies" along an
 episode, and "timestep-wise state importance") as a table: SQIL weighs the top-p salient states by
@@ -20,8 +20,11 @@ Prints (and with ``--out`` writes ``NAME.csv``, ``NAME_pairs.csv``, ``NAME.md``,
 - a plot of one demo episode (``--plot-episode``, the first seed): SIS per scored step above, each
   policy's error below, the salient steps shaded.
 
-These are the demo states the fine-tunes trained on, so the errors are in-sample; the tables' returns
-and success rates are the out-of-sample measure.
+These are the demo states the fine-tunes trained on, so the errors are in-sample. ``--closed-loop N``
+measures the same on the states the FP policy visits in its first N evaluation episodes of each
+condition (the evaluation's env seeds and resets; every ``saliency.every_k``-th state, SIS scored
+afresh with the saliency stage's perturbation), which no fine-tune saw: the paper's figure follows
+an episode in closed loop.
 """
 from __future__ import annotations
 
@@ -82,32 +85,84 @@ def load_runs(runs: list[Path]) -> tuple[dict[int, list[tuple[str, Path]]], dict
     return by_seed, sis, cfg, p
 
 
-def seed_errors(seed: int, runs: list[tuple[str, Path]], sis_stage: Path, p: float) -> SeedData:
-    """Each policy's action error to FP on the SIS-scored demo states of one training seed."""
-    import torch
+def _policies(runs: list[tuple[str, Path]]) -> dict[str, Path]:
+    """PTQ (the quantize stage) and each run's fine-tuned policy, by method."""
+    out = {"ptq": _stage(runs[0][1], "quantize") / "policy.pt"}
+    for method, run in runs:
+        if _stage(run, "finetune") is not None:
+            out[method] = _stage(run, "finetune") / "policy.pt"
+    return out
 
-    from sqil_exp.checkpoint import load_policy
+
+def demo_states(seed: int, runs: list[tuple[str, Path]], sis_stage: Path):
+    """The SIS-scored demo states of one seed: (obs, episode, t, SIS), SIS from its saliency stage."""
     from sqil_exp.demos import load_demos
-    from sqil_exp.obs import batched_act, take
-    from sqil_exp.saliency import top_p_mask
+    from sqil_exp.obs import take
 
     first = runs[0][1]
     demos = load_demos(_demo_file(_stage(first, "demos")))
     table = np.load(sis_stage / "sis.npz")
-    idx = np.flatnonzero(table["scored"])
     if len(table["scored"]) != len(demos):
         raise SystemExit(f"{sis_stage}: SIS of {len(table['scored'])} states, but the demos of {first} have "
                          f"{len(demos)}; the runs of seed {seed} do not share their demos")
-    obs = take(demos.obs, idx)
+    idx = np.flatnonzero(table["scored"])
+    return take(demos.obs, idx), demos.episode[idx], demos.t[idx], table["sis"][idx]
+
+
+def closed_loop_states(cfg, runs: list[tuple[str, Path]], episodes: int):
+    """The states the FP policy visits in the first ``episodes`` evaluation episodes of each condition (the
+    evaluation's own env seeds and resets), every ``saliency.every_k``-th, with their SIS under FP: the
+    saliency stage's perturbation (its noise scale from the demos), scored afresh."""
+    import torch
+
+    from sqil_exp.checkpoint import load_policy
+    from sqil_exp.demos import load_demos
+    from sqil_exp.domains import conditions, make_env, obs_spec, reset_options
+    from sqil_exp.evaluate import episode_jobs, rollout
+    from sqil_exp.obs import take, to_tensor
+    from sqil_exp.saliency import make_perturbation, position_scores
+
+    first = runs[0][1]
     fp = load_policy(_stage(first, "fp") / "policy.pt").eval()
-    ref = batched_act(fp, obs, 256)
-    policies = {"ptq": _stage(first, "quantize") / "policy.pt"}
-    for method, run in runs:
-        done = _stage(run, "finetune")
-        if done is not None:
-            policies[method] = done / "policy.pt"
-    data = SeedData(seed, demos.episode[idx], demos.t[idx], table["sis"][idx])
-    for name, path in policies.items():
+    jobs = [j for j in episode_jobs(cfg.eval, conditions(cfg.env)) if j["episode"] - cfg.eval.first_episode < episodes]
+    states, episode, t = [], [], []
+    for n, job in enumerate(jobs):
+        env = make_env(cfg.env, condition=job.get("condition"), eval_cfg=cfg.eval)
+        seen: list = []
+        rollout(fp, env, job["env_seed"], reset_options(cfg.env, job), visited=seen)
+        if hasattr(env, "close"):
+            env.close()
+        keep = list(range(0, len(seen), cfg.saliency.every_k))
+        states += [seen[i] for i in keep]
+        episode += [n] * len(keep)
+        t += keep
+    obs = ({k: np.stack([o[k] for o in states]) for k in states[0]} if isinstance(states[0], dict)
+           else np.stack(states).astype(np.float32))
+    demos = load_demos(_demo_file(_stage(first, "demos")))
+    spec = obs_spec(cfg.env, list(demos.obs) if isinstance(demos.obs, dict) else [])
+    perturb = make_perturbation(cfg.saliency, demos.obs, spec)
+    gen = torch.Generator().manual_seed(cfg.saliency.seed)
+    sis = np.zeros(len(episode))
+    bs = cfg.saliency.batch_states
+    for i in range(0, len(sis), bs):
+        x = to_tensor(take(obs, np.arange(i, min(i + bs, len(sis)))))
+        sis[i:i + bs] = position_scores(fp.saliency_output(x, cfg.saliency.score), x, perturb, gen,
+                                        cfg.saliency.samples).mean(1).numpy()
+    return obs, np.asarray(episode), np.asarray(t), sis
+
+
+def seed_errors(seed: int, runs: list[tuple[str, Path]], states, p: float) -> SeedData:
+    """Each policy's action error to FP on one seed's ``states`` (obs, episode, t, SIS); salient: the top p."""
+    import torch
+
+    from sqil_exp.checkpoint import load_policy
+    from sqil_exp.obs import batched_act
+    from sqil_exp.saliency import top_p_mask
+
+    obs, episode, t, sis = states
+    ref = batched_act(load_policy(_stage(runs[0][1], "fp") / "policy.pt").eval(), obs, 256)
+    data = SeedData(seed, episode, t, np.asarray(sis, np.float64))
+    for name, path in _policies(runs).items():
         with torch.no_grad():
             a = batched_act(load_policy(path).eval(), obs, 256)
         data.errors[name] = (a - ref).norm(dim=-1).numpy().astype(np.float64)
@@ -174,7 +229,7 @@ def plot(d: SeedData, episode: int, path: Path, title: str) -> None:
         bottom.plot(t, err[m], lw=1, label=name)
     bottom.set_yscale("log")
     bottom.set_ylabel("||a - a_FP||")
-    bottom.set_xlabel(f"demo step (demo episode {ep}, training seed {d.seed}; shaded: top-p salient)")
+    bottom.set_xlabel(f"step (episode {ep}, training seed {d.seed}; shaded: top-p salient)")
     bottom.legend(fontsize=8)
     top.set_title(title, fontsize=10)
     fig.tight_layout()
@@ -188,6 +243,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--p", type=float, default=None, help="the salient share (default: the SQIL run's method.p)")
     ap.add_argument("--out", type=Path, default=None, help="reports/NAME: writes NAME.{csv,md,png}, NAME_pairs.csv")
     ap.add_argument("--plot-episode", type=int, default=0)
+    ap.add_argument("--closed-loop", type=int, default=0, metavar="N",
+                    help="on the states FP visits in its first N evaluation episodes of each condition, not the demos'")
     args = ap.parse_args(argv)
 
     import pandas as pd
@@ -196,9 +253,18 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(1)
     by_seed, sis, cfg, run_p = load_runs(args.runs)
     p = args.p if args.p is not None else (run_p if run_p is not None else 0.2)
-    data = [seed_errors(s, by_seed[s], sis[s], p) for s in sorted(by_seed)]
+    if args.closed_loop:
+        data = [seed_errors(s, by_seed[s], closed_loop_states(cfg, by_seed[s], args.closed_loop), p)
+                for s in sorted(by_seed)]
+        where = (f"states the FP policy visits (every {cfg.saliency.every_k}th of the first {args.closed_loop} "
+                 f"evaluation episodes of each condition, SIS scored on them)")
+    else:
+        data = [seed_errors(s, by_seed[s], demo_states(s, by_seed[s], sis[s]), p) for s in sorted(by_seed)]
+        where = "SIS-scored demo states"
     table, pairs = summary(data)
-    head = (f"{cfg.env.name}: action error to FP on the {sum(len(d.sis) for d in data)} SIS-scored demo states of "
+    unit = "rollout" if args.closed_loop else "demo"
+    pairs = pairs.rename(columns={"demo_episodes": f"{unit}_episodes"})
+    head = (f"{cfg.env.name}: action error to FP on the {sum(len(d.sis) for d in data)} {where} of "
             f"{len(data)} training seed(s); salient = the top {p:g} by SIS")
     with pd.option_context("display.width", 160, "display.max_columns", 20):
         print(head)
@@ -214,10 +280,12 @@ def main(argv: list[str] | None = None) -> None:
         runs = " ".join(str(r) for r in args.runs)
         md = [f"# {cfg.env.name}: where the action errors fall", "",
               f"Generated by `python scripts/salient_error.py {runs} --out {args.out}"
-              f"{'' if args.p is None else f' --p {args.p:g}'}` at commit {commit()}.", "", head + ".",
+              f"{'' if args.p is None else f' --p {args.p:g}'}{f' --closed-loop {args.closed_loop}' if args.closed_loop else ''}`"
+              f" at commit {commit()}.", "", head + ".",
+              "Closed-loop states: the FP policy's own, which no fine-tune trained on." if args.closed_loop else
               "The demo states are those the fine-tunes trained on: the errors are in-sample.", "",
               table.to_markdown(index=False, floatfmt=".4g"), "",
-              "Paired differences (units: demo episodes; 95 % CI as the tables', training seeds then episodes):", "",
+              f"Paired differences (units: {unit} episodes; 95 % CI as the tables', training seeds then episodes):", "",
               pairs.to_markdown(index=False, floatfmt=".4g"), "", f"![{args.out.name}]({args.out.name}.png)", ""]
         args.out.with_suffix(".md").write_text("\n".join(md))
 

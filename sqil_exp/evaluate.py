@@ -33,9 +33,11 @@ _WORKER: dict[str, Any] = {}
 _SHARED: dict[str, Any] = {}   # the parent's worker pool, kept for the next evaluation of the same env
 
 
-def rollout(policy, env, seed: int, options: dict | None = None, frames: list | None = None) -> dict:
-    """One episode; ``frames``, if given, collects ``env.render()`` of every step (for a video). A policy
-    whose ``act_batch`` returns (1, k, A) plays those k actions before it is asked again."""
+def rollout(policy, env, seed: int, options: dict | None = None, frames: list | None = None,
+            visited: list | None = None) -> dict:
+    """One episode; ``frames``, if given, collects ``env.render()`` of every step (for a video), ``visited``
+    every observation the policy acted on. A policy whose ``act_batch`` returns (1, k, A) plays those k
+    actions before it is asked again."""
     import torch
 
     from .obs import batch_of_one
@@ -49,6 +51,8 @@ def rollout(policy, env, seed: int, options: dict | None = None, frames: list | 
             if frames is not None:
                 frames.append(env.render())
             if not queue:
+                if visited is not None:
+                    visited.append(obs)
                 queue = _to_play(plan(batch_of_one(obs))[0])
             obs, r, term, trunc, info = env.step(queue.pop(0).numpy())
             total += r

@@ -58,6 +58,18 @@ def test_errors_split_at_the_top_p_salient_states_and_pair_by_demo_episode(tiny,
     assert "scripts/salient_error.py" in out.with_suffix(".md").read_text() and out.with_suffix(".png").exists()
 
 
+def test_closed_loop_states_are_the_fp_policys_own_every_kth(tiny, tmp_path):
+    sqil, qat = _run(tiny, tmp_path, "sqil"), _run(tiny, tmp_path, "qat")
+    out = tmp_path / "closed"
+    salient_error.main([str(sqil), str(qat), "--closed-loop", "2", "--out", str(out)])
+    table = pd.read_csv(out.with_suffix(".csv")).set_index("policy")
+    cfg = OmegaConf.load(sqil / ".hydra" / "config.yaml")
+    per_episode = -(-cfg.env.episode_length // cfg.saliency.every_k)       # cartpole never ends early
+    assert (table.salient_states + table.other_states == 2 * per_episode).all()
+    assert (table.error_salient > 0).all() and (table.error_other > 0).all()
+    assert (pd.read_csv(tmp_path / "closed_pairs.csv").rollout_episodes == 2).all()
+
+
 def test_runs_without_a_saliency_stage_are_refused_with_the_fix(tiny, tmp_path):
     qat = _run(tiny, tmp_path, "qat")
     with pytest.raises(SystemExit, match=r"seed\(s\) \[1\].*saliency stage; add the SQIL"):
