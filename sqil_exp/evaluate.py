@@ -180,7 +180,10 @@ def _init_worker(policy_file: str, env_cfg: Any, eval_cfg: Any) -> None:
 
     from .checkpoint import load_policy
     from .domains import eval_env_cfg
+    from .lifetime import exit_with_parent
 
+    if "policy" not in _WORKER and mp.parent_process() is not None:   # a pool worker's first policy
+        exit_with_parent()                                             # ends it if the run's process dies
     torch.set_num_threads(1)
     _WORKER["policy"] = load_policy(policy_file).eval()
     _WORKER["policy_file"] = _stamp(policy_file)

@@ -263,3 +263,73 @@ def test_an_unknown_group_option_lists_the_real_options(arg, message):
 def test_the_entry_point_stops_at_an_unknown_option_with_one_line(tmp_path):
     proc = _cli(["env=dmc/nope"], tmp_path / "cache")
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
+
+
+PARENT = r'''
+import os, sys, time
+from concurrent.futures import ProcessPoolExecutor
+import multiprocessing as mp
+
+def job(pid_file):
+    open(pid_file, "w").write(str(os.getpid()))
+    time.sleep(float(sys.argv[3]))
+
+if __name__ == "__main__":
+    kind, pid_file = sys.argv[1], sys.argv[2]
+    ctx = mp.get_context("spawn")
+    if kind == "recording":
+        from sqil_exp.domains.libero_suite import _recorder_init
+        init, args = _recorder_init, (ctx.Queue(),)
+    elif kind == "evaluation":
+        from sqil_exp.config import DmcEnvConfig, EvalConfig
+        from sqil_exp.evaluate import _init_worker
+        init, args = _init_worker, (sys.argv[4], DmcEnvConfig(name="cartpole_balance", dmc_domain="cartpole", dmc_task="balance"), EvalConfig())
+    else:
+        init, args = None, ()
+    pool = ProcessPoolExecutor(1, mp_context=ctx, initializer=init, initargs=args)
+    pool.submit(job, pid_file)
+    time.sleep(600)
+'''
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    with open(f"/proc/{pid}/stat") as f:      # a zombie (dead, not yet reaped) is not alive
+        return f.read().split(")")[-1].split()[0] != "Z"
+
+
+@pytest.mark.parametrize("kind", ["recording", "evaluation", "plain"])
+def test_pool_workers_end_when_their_run_is_killed_alone(kind, tmp_path):
+    """``kill -9`` of the run's process only (its workers left running, as the OOM killer does): the
+    recording and evaluation workers end within seconds; a plain pool's worker (the control) plays on."""
+    import signal
+    import time
+
+    from sqil_exp.checkpoint import save_policy, recipe
+    from sqil_exp.policies.mlp.model import GaussianMlpPolicy
+
+    policy_file = tmp_path / "policy.pt"
+    save_policy(GaussianMlpPolicy(5, 1, [8], -5.0, 2.0, "fixed"), policy_file,
+                recipe({"kind": "mlp", "hidden": [8]}, 5, 1))
+    (tmp_path / "parent.py").write_text(PARENT)
+    pid_file = tmp_path / "worker.pid"
+    parent = subprocess.Popen([sys.executable, str(tmp_path / "parent.py"), kind, str(pid_file), "30", str(policy_file)],
+                              cwd=ROOT, start_new_session=True)
+    try:
+        deadline = time.time() + 120
+        while not (pid_file.exists() and pid_file.read_text()) and time.time() < deadline:
+            assert parent.poll() is None, "the parent script failed"
+            time.sleep(0.1)
+        worker = int(pid_file.read_text())
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait()
+        time.sleep(5)
+        assert _alive(worker) == (kind == "plain")
+    finally:
+        try:
+            os.killpg(parent.pid, signal.SIGKILL)  # the control's worker, and anything left
+        except ProcessLookupError:
+            pass

@@ -76,10 +76,27 @@ def task_file_name(env_cfg: Any, task_id: int) -> str:
     return f"{task_names(env_cfg.suite)[task_id]}_demo.hdf5"
 
 
+_PROGRESS: dict = {}
+
+
+def _recorder_init(progress: Any) -> None:
+    """A recording worker: it reports to the parent's progress queue, and ends if the parent dies."""
+    from ..lifetime import exit_with_parent
+
+    exit_with_parent()
+    _PROGRESS["queue"] = progress
+
+
+def _task_done(job: dict) -> bool:
+    """A task's file is complete once its summary (written last, atomically) is there."""
+    return Path(job["file"]).with_suffix(".json").exists()
+
+
 def _record_task(job: dict, progress: Any = None) -> dict:
     """The successful demos of one task, written to ``job['file']`` (skipped if already there).
 
-    ``progress``: a queue that gets a 1 for every demo kept (the parent's progress bar).
+    ``progress``: a queue that gets a 1 for every demo kept (the parent's progress bar; default: the
+    recording worker's).
 
     With ``job['noise']`` (one OU std per action dimension, as ``demos.action_noise``), the env executes
     the expert's action plus the noise and the demo records the expert's own: the scripted expert
@@ -90,8 +107,9 @@ def _record_task(job: dict, progress: Any = None) -> dict:
     from .libero_expert import ScriptedExpert
 
     torch.set_num_threads(1)
+    progress = progress if progress is not None else _PROGRESS.get("queue")
     out = Path(job["file"])
-    if out.exists():
+    if _task_done(job):
         return json.loads(out.with_suffix(".json").read_text())
     task = LiberoTask(job["env_cfg"], job["task"], render=True)
     expert = ScriptedExpert(task.env)
@@ -124,7 +142,9 @@ def _record_task(job: dict, progress: Any = None) -> dict:
                {"problem_info": json.dumps(problem), "bddl_file_name": task.env.bddl_file})
     meta = {"task": job["task"], "instruction": task.env.instruction, "demos": len(eps), "attempts": tried,
             "steps": int(sum(len(e) for e in eps))}
-    out.with_suffix(".json").write_text(json.dumps(meta))
+    tmp = out.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(meta))
+    tmp.replace(out.with_suffix(".json"))
     task.close()
     return meta
 
@@ -149,11 +169,12 @@ def record_suite(cfg: Any, out_dir: Path) -> dict:
     jobs = task_jobs(cfg, out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     ctx = mp.get_context("spawn")
-    with ctx.Manager() as manager, ProcessPoolExecutor(min(cfg.demos.workers, len(jobs)), mp_context=ctx) as pool:
-        queue = manager.Queue()
-        futures = [pool.submit(_record_task, job, queue) for job in jobs]
+    queue = ctx.Queue()      # handed to the workers as they start (a queue passes by inheritance only)
+    with ProcessPoolExecutor(min(cfg.demos.workers, len(jobs)), mp_context=ctx, initializer=_recorder_init,
+                             initargs=(queue,)) as pool:
+        futures = [pool.submit(_record_task, job) for job in jobs]
         with tqdm(total=len(jobs) * cfg.demos.episodes, desc="demos", unit="demo") as bar:
-            bar.update(sum(job["episodes"] for job in jobs if Path(job["file"]).exists()))  # kept from a killed run
+            bar.update(sum(job["episodes"] for job in jobs if _task_done(job)))  # kept from a killed run
             while not all(f.done() for f in futures):
                 try:
                     bar.update(queue.get(timeout=1.0))
