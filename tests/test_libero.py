@@ -90,6 +90,18 @@ def test_a_camera_renders_the_same_frames_whether_or_not_the_other_one_renders(c
         alone.close()
 
 
+def test_closing_one_env_leaves_another_envs_frames_as_they_were(camera_env):
+    """robosuite frees a render context's GL objects in whatever GL context is current: with two envs in a
+    process, closing one deleted the other's textures and buffers (frames off by up to 248 of 255)."""
+    before, _ = camera_env.reset(options={"init_state": 0})
+    other = LiberoEnv("libero_object", 1, image_size=SIZE)
+    other.reset(options={"init_state": 0})
+    other.close()
+    after, _ = camera_env.reset(options={"init_state": 0})
+    for key in ("agentview_rgb", "eye_in_hand_rgb"):
+        np.testing.assert_array_equal(after[key], before[key], err_msg=key)
+
+
 def test_evaluation_renders_only_the_cameras_the_policy_reads():
     from sqil_exp.config import LiberoEnvConfig
     from sqil_exp.domains import eval_env_cfg

@@ -190,8 +190,17 @@ class LiberoEnv(gym.Env):
     def num_init_states(self) -> int:
         return len(self._init_states)
 
+    def _own_context(self) -> None:
+        """Make this env's GL context the current one before it renders. robosuite renders into whichever
+        context is current (the last one made, or none once another env's is freed): with two envs in a
+        process, closing one left the other reading another buffer (tests/test_libero.py)."""
+        ctx = getattr(self.inner.sim, "_render_context_offscreen", None) if self.render_images else None
+        if ctx is not None:
+            ctx.gl_ctx.make_current()
+
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
+        self._own_context()
         options = options or {}
         init_state = options.get("init_state")
         if init_state is not None and not 0 <= int(init_state) < len(self._init_states):
@@ -247,6 +256,7 @@ class LiberoEnv(gym.Env):
 
     def step(self, action):
         a = np.clip(np.asarray(action, dtype=np.float64).reshape(7), -1.0, 1.0)
+        self._own_context()
         raw, _, done, _ = self._env.step(a)
         self._t += 1
         success = bool(done)
@@ -256,6 +266,11 @@ class LiberoEnv(gym.Env):
     def close(self):
         env = getattr(self, "_env", None)
         if env is not None:
+            ctx = getattr(self.inner.sim, "_render_context_offscreen", None) if self.render_images else None
+            if ctx is not None:   # its GL objects freed in its own context, now: robosuite frees them when the
+                ctx.gl_ctx.make_current()   # context is garbage-collected, in whatever context is current
+                ctx.con.free()              # then, and so deleted another env's textures and buffers
+                ctx.gl_ctx.free()
             with contextlib.suppress(Exception):
                 env.close()
             self._env = None
@@ -267,6 +282,7 @@ class LiberoEnv(gym.Env):
             raise RuntimeError("LiberoEnv(render=False) has no cameras")
         last = getattr(self, "_last_frame", None)
         if last is None:
+            self._own_context()
             self.inner._update_observables(force=True)
             self._obs(self.inner._get_observations())
         return self._last_frame
