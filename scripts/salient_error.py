@@ -29,6 +29,7 @@ an episode in closed loop.
 from __future__ import annotations
 
 import argparse
+import textwrap
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -231,7 +232,7 @@ def plot(d: SeedData, episode: int, path: Path, title: str) -> None:
     bottom.set_ylabel("||a - a_FP||")
     bottom.set_xlabel(f"step (episode {ep}, training seed {d.seed}; shaded: top-p salient)")
     bottom.legend(fontsize=8)
-    top.set_title(title, fontsize=10)
+    top.set_title("\n".join(textwrap.wrap(title, 110)), fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
