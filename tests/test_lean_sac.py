@@ -121,24 +121,52 @@ def test_training_logs_its_learning_curve_and_stops_at_the_target_return(tmp_pat
     assert read_curve(tmp_path / "stopped")[0]["return_mean"] == pytest.approx(curve[0]["return_mean"])
 
 
-def test_the_expert_curves_script_reports_each_lean_sac_stage_of_a_cache(tmp_path):
-    import json
+def _expert_curves(*args: str) -> None:
     import runpy
     import sys
 
-    stage = tmp_path / "cache" / "expert" / "abc"
-    meta = train_lean_sac(_cartpole, _cfg(total_steps=2000), stage)
-    (stage / "_done.json").write_text(json.dumps(meta))
-    cfg = {"env": {"name": "cartpole_balance"}, "expert": {**OmegaConf.to_container(_cfg(total_steps=2000)), "kind": "lean_sac"}}
-    (stage / "config.json").write_text(json.dumps({"stage": "expert", "cfg": cfg, "inputs": []}))
-    argv, sys.argv = sys.argv, ["expert_curves.py", "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "e")]
+    argv, sys.argv = sys.argv, ["expert_curves.py", *args]
     try:
         runpy.run_path(str(Path(__file__).resolve().parents[1] / "scripts" / "expert_curves.py"), run_name="__main__")
     finally:
         sys.argv = argv
-    row = next(line for line in (tmp_path / "e.md").read_text().splitlines() if line.startswith("| cartpole"))
-    cells = [c.strip() for c in row.strip("|").split("|")]
-    assert cells[:4] == ["cartpole_balance", "abc", "2000", "2000"] and cells[-1] == "False"
+
+
+def _expert_stage(cache: Path, key: str, task: str, steps: int) -> dict:
+    import json
+
+    stage = cache / "expert" / key
+    meta = train_lean_sac(_cartpole, _cfg(total_steps=steps), stage)
+    (stage / "_done.json").write_text(json.dumps(meta))
+    cfg = {"env": {"name": task}, "expert": {**OmegaConf.to_container(_cfg(total_steps=steps)), "kind": "lean_sac"}}
+    (stage / "config.json").write_text(json.dumps({"stage": "expert", "cfg": cfg, "inputs": []}))
+    return meta
+
+
+def _md_rows(path: Path) -> dict[str, list[str]]:
+    rows = [line for line in path.read_text().splitlines() if line.startswith("| ") and not line.startswith("| task")]
+    return {cells[0]: cells for cells in ([c.strip() for c in r.strip("|").split("|")] for r in rows)}
+
+
+def test_the_expert_curves_script_reports_each_lean_sac_stage_of_a_cache(tmp_path):
+    meta = _expert_stage(tmp_path / "cache", "abc", "cartpole_balance", 2000)
+    _expert_curves("--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "e"))
+    cells = _md_rows(tmp_path / "e.md")["cartpole_balance"]
+    assert cells[:4] == ["cartpole_balance", "abc", "2000", "2000"] and cells[9] == "False"
     assert float(cells[7]) == pytest.approx(meta["expert_return_mean"], abs=1e-3)
     assert len((tmp_path / "e.csv").read_text().splitlines()) == 3          # a header and two saved states
     assert (tmp_path / "e.png").stat().st_size > 1000
+
+
+def test_an_expert_another_cache_trained_keeps_its_rows_in_the_report(tmp_path):
+    """Each machine reports the experts its cache holds; the earlier report's other experts stay as they were."""
+    _expert_stage(tmp_path / "first", "abc", "cartpole_balance", 1000)
+    _expert_curves("--cache", str(tmp_path / "first"), "--out", str(tmp_path / "e"))
+    before = _md_rows(tmp_path / "e.md")["cartpole_balance"]
+    _expert_stage(tmp_path / "second", "def", "walker_stand", 1000)
+    _expert_curves("--cache", str(tmp_path / "second"), "--out", str(tmp_path / "e"))
+    rows = _md_rows(tmp_path / "e.md")
+    assert rows["cartpole_balance"] == before and rows["walker_stand"][1] == "def"
+    assert {line.split(",")[1] for line in (tmp_path / "e.csv").read_text().splitlines()[1:]} == {"abc", "def"}
+    _expert_curves("--cache", str(tmp_path / "second"), "--out", str(tmp_path / "e"), "--drop-absent")
+    assert set(_md_rows(tmp_path / "e.md")) == {"walker_stand"}
