@@ -13,8 +13,11 @@ each seed carries the saliency stage). Per training seed, on the demo states SIS
   run's fine-tuned policy, named by its method;
 - salient states: the top ``--p`` of them by SIS (default: the SQIL run's ``method.p``), the rest.
 
-Prints (and with ``--out`` writes ``NAME.csv``, ``NAME_pairs.csv``, ``NAME.md``, ``NAME.png``):
-- per policy, the mean error at salient states, at the others, and their ratio (mean over seeds);
+Prints (and with ``--out`` writes ``NAME.csv``, ``NAME_pairs.csv``, ``NAME_phases.csv``, ``NAME.md``, ``NAME.png``):
+- per policy, the mean error at salient states, at the others, their ratio, and the rank correlation of
+  SIS with the error over the states (Spearman's rho within each seed; all means over seeds);
+- per tenth of an episode, the share of its states that are salient and each policy's mean error: whether
+  SIS marks the phase where the errors are (a share above ``p`` marks a phase salient);
 - paired differences between policies at salient and at other states, the units demo episodes and the
   CI the tables' bootstrap (``sqil_exp.stats.compare``: training seeds, then episodes);
 - a plot of one demo episode (``--plot-episode``, the first seed): SIS per scored step above, each
@@ -178,15 +181,18 @@ def summary(data: list[SeedData]) -> tuple["pd.DataFrame", "pd.DataFrame"]:  # n
 
     from sqil_exp.stats import compare
 
+    from scipy.stats import spearmanr
+
     names = list(dict.fromkeys(n for d in data for n in d.errors))
     rows = []
     for name in names:
         sal = [d.errors[name][d.salient].mean() for d in data if name in d.errors]
         rest = [d.errors[name][~d.salient].mean() for d in data if name in d.errors]
+        rho = [spearmanr(d.sis, d.errors[name]).statistic for d in data if name in d.errors]
         rows.append({"policy": name, "seeds": len(sal), "salient_states": int(sum(d.salient.sum() for d in data)),
                      "other_states": int(sum((~d.salient).sum() for d in data)),
                      "error_salient": float(np.mean(sal)), "error_other": float(np.mean(rest)),
-                     "ratio": float(np.mean(sal) / max(np.mean(rest), 1e-12))})
+                     "ratio": float(np.mean(sal) / max(np.mean(rest), 1e-12)), "sis_error_rho": float(np.mean(rho))})
     order = sorted(names, key=lambda n: ORDER.index(n) if n in ORDER else len(ORDER))   # sqil first, ptq last
     pairs = []
     for i, a in enumerate(order):
@@ -209,6 +215,27 @@ def summary(data: list[SeedData]) -> tuple["pd.DataFrame", "pd.DataFrame"]:  # n
                               "difference": c.difference, "ci_low": c.ci_low, "ci_high": c.ci_high,
                               "resolved": bool(c.ci_low > 0 or c.ci_high < 0), "ci_method": c.method})
     return pd.DataFrame(rows), pd.DataFrame(pairs)
+
+
+def phases(data: list[SeedData], n: int = 10) -> "pd.DataFrame":  # noqa: F821
+    """Per ``n``-th of an episode (by a state's step over its episode's last scored step + 1): the share of its
+    states that are salient and each policy's mean error there, means over seeds."""
+    import pandas as pd
+
+    rows = []
+    for k in range(n):
+        share, errors = [], {}
+        for d in data:
+            last = {ep: d.t[d.episode == ep].max() + 1 for ep in np.unique(d.episode)}
+            m = np.floor(d.t / np.array([last[ep] for ep in d.episode]) * n) == k
+            if not m.any():
+                continue
+            share.append(d.salient[m].mean())
+            for name, err in d.errors.items():
+                errors.setdefault(name, []).append(err[m].mean())
+        rows.append({"phase": f"{k / n:.1f}-{(k + 1) / n:.1f}", "salient_share": float(np.mean(share)),
+                     **{f"error_{name}": float(np.mean(v)) for name, v in errors.items()}})
+    return pd.DataFrame(rows)
 
 
 def plot(d: SeedData, episode: int, path: Path, title: str) -> None:
@@ -264,6 +291,7 @@ def main(argv: list[str] | None = None) -> None:
         data = [seed_errors(s, by_seed[s], demo_states(s, by_seed[s], sis[s]), p) for s in sorted(by_seed)]
         where = "SIS-scored demo states"
     table, pairs = summary(data)
+    by_phase = phases(data)
     unit = "rollout" if args.closed_loop else "demo"
     pairs = pairs.rename(columns={"demo_episodes": f"{unit}_episodes"})
     head = (f"{cfg.env.name}: action error to FP on the {sum(len(d.sis) for d in data)} {where} of "
@@ -272,12 +300,14 @@ def main(argv: list[str] | None = None) -> None:
         print(head)
         print(table.to_string(index=False, float_format=lambda x: f"{x:.4g}"))
         print(pairs.drop(columns="ci_method").to_string(index=False, float_format=lambda x: f"{x:.4g}"))
+        print(by_phase.to_string(index=False, float_format=lambda x: f"{x:.4g}"))
     if args.out is not None:
         from sqil_exp.provenance import commit
 
         args.out.parent.mkdir(parents=True, exist_ok=True)
         table.to_csv(args.out.with_suffix(".csv"), index=False)
         pairs.to_csv(args.out.parent / f"{args.out.name}_pairs.csv", index=False)
+        by_phase.to_csv(args.out.parent / f"{args.out.name}_phases.csv", index=False)
         plot(data[0], args.plot_episode, args.out.with_suffix(".png"), head)
         runs = " ".join(str(r) for r in args.runs)
         made = sorted({json.loads((r / "metrics.json").read_text()).get("commit", "?") for r in args.runs
@@ -292,6 +322,11 @@ def main(argv: list[str] | None = None) -> None:
               "Closed-loop states: the FP policy's own, which no fine-tune trained on." if args.closed_loop else
               "The demo states are those the fine-tunes trained on: the errors are in-sample.", "",
               table.to_markdown(index=False, floatfmt=".4g"), "",
+              "sis_error_rho: Spearman's rank correlation of SIS with the policy's error over the states, within "
+              "each seed (mean over seeds).", "",
+              f"By tenth of an episode: the share of its states that are salient (the top {p:g} overall) and each "
+              "policy's mean error there (means over seeds):", "",
+              by_phase.to_markdown(index=False, floatfmt=".4g"), "",
               f"Paired differences (units: {unit} episodes; 95 % CI as the tables', training seeds then episodes):", "",
               pairs.to_markdown(index=False, floatfmt=".4g"), "", f"![{args.out.name}]({args.out.name}.png)", ""]
         args.out.with_suffix(".md").write_text("\n".join(md))

@@ -51,6 +51,17 @@ def test_errors_split_at_the_top_p_salient_states_and_pair_by_demo_episode(tiny,
     assert table.loc["ptq", "error_salient"] * table.loc["ptq", "salient_states"] + \
         table.loc["ptq", "error_other"] * table.loc["ptq", "other_states"] == pytest.approx(err.sum(), rel=1e-5)
 
+    assert table.sis_error_rho.between(-1, 1).all()
+
+    # by tenth of an episode: the salient shares average back to p, and each phase's PTQ error is its own
+    by_phase = pd.read_csv(out.parent / "cartpole_salient_phases.csv")
+    assert len(by_phase) == 10
+    t = demos.t[scored]
+    tenth = np.floor(t / np.array([t[demos.episode[scored] == e].max() + 1 for e in demos.episode[scored]]) * 10)
+    assert by_phase.error_ptq[3] == pytest.approx(err[tenth == 3].mean(), rel=1e-5)
+    sizes = np.array([(tenth == k).sum() for k in range(10)])
+    assert (by_phase.salient_share * sizes).sum() == pytest.approx(0.25 * scored.sum(), abs=1)
+
     pairs = pd.read_csv(out.parent / "cartpole_salient_pairs.csv")
     assert set(pairs.pair) == {"sqil - qat", "sqil - ptq", "qat - ptq"} and set(pairs.states) == {"salient", "other"}
     assert (pairs.ci_low <= pairs.difference).all() and (pairs.difference <= pairs.ci_high).all()
