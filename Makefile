@@ -1,4 +1,4 @@
-# make run    - install into .venv, then the main job: the DMC table on two tasks (sweeps/mujoco_quick.yaml, ~30 min)
+# make run    - install into .venv, then the main job: the DMC table on two tasks (sweeps/mujoco_quick.yaml, ~50 min)
 # make mujoco - the seven-task DMC table (sweeps/mujoco.yaml) -> reports/mujoco.* (hours: the humanoid experts)
 # make test   - install into .venv, then the test suite (the long tests are marked slow and skipped)
 # make smoke  - the whole pipeline on cartpole-balance with tiny budgets (~2 minutes)

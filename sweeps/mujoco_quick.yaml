@@ -1,4 +1,4 @@
-# `make run`: Table "mujoco" on its two cheapest tasks, about half an hour from an empty cache on 2 cores.
+# `make run`: Table "mujoco" on its two cheapest tasks, about 50 minutes from an empty cache on 2 cores.
 # Run:     python -m sqil_exp.sweep sweeps/mujoco_quick.yaml     (the seven tasks: sweeps/mujoco.yaml)
 # Report:  python -m sqil_exp.report sweeps/mujoco_quick.yaml
 name: mujoco_quick
