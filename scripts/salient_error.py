@@ -1,6 +1,7 @@
 """Where the quantized policies' action errors fall: on the states SIS marks important, and off them.
 
     python scripts/salient_error.py RUN [RUN ...] [--p 0.2] [--out reports/NAME] [--plot-episode 0] [--closed-loop N]
+                                    [--sis-check S]
 
 The paper's analysis figures ("action discrepancy between the quantized and FP policies" along an
 episode, and "timestep-wise state importance") as a table: SQIL weighs the top-p salient states by
@@ -28,6 +29,12 @@ measures the same on the states the FP policy visits in its first N evaluation e
 condition (the evaluation's env seeds and resets; every ``saliency.every_k``-th state, SIS scored
 afresh with the saliency stage's perturbation), which no fine-tune saw: the paper's figure follows
 an episode in closed loop.
+
+``--sis-check S`` asks how much of the top-p set is SIS's and how much its perturbation noise's: on the same
+states, SIS is scored again from another noise draw (the saliency config's ``samples``) and from S samples
+averaged, and each rescoring is compared with the SIS the split used (Spearman's rho; the share of its top-p
+states that are also the rescoring's top-p, where chance is p), with the S-sample SIS's salient share per
+tenth of an episode beside the phases table (``NAME_sis_check.csv``).
 """
 from __future__ import annotations
 
@@ -47,6 +54,7 @@ ORDER = ["sqil", "qrd", "lppd", "qat", "ptq"]   # a pair reads "first - second" 
 class SeedData:
     """One training seed: its demo episodes and SIS on the scored states, and each policy's error there."""
     seed: int
+    obs: object                              # the scored states (array, or dict of arrays)
     episode: np.ndarray                      # (n,) demo episode of each scored state
     t: np.ndarray                            # (n,) its time index
     sis: np.ndarray                          # (n,)
@@ -114,18 +122,40 @@ def demo_states(seed: int, runs: list[tuple[str, Path]], sis_stage: Path):
     return take(demos.obs, idx), demos.episode[idx], demos.t[idx], table["sis"][idx]
 
 
-def closed_loop_states(cfg, runs: list[tuple[str, Path]], episodes: int):
-    """The states the FP policy visits in the first ``episodes`` evaluation episodes of each condition (the
-    evaluation's own env seeds and resets), every ``saliency.every_k``-th, with their SIS under FP: the
-    saliency stage's perturbation (its noise scale from the demos), scored afresh."""
+def score_sis(cfg, runs: list[tuple[str, Path]], obs, seed: int, samples: int) -> np.ndarray:
+    """SIS of ``obs`` under the runs' FP policy: the saliency stage's perturbation (its noise scale from the
+    demos), ``samples`` noise draws a position from a generator seeded with ``seed``."""
     import torch
 
     from sqil_exp.checkpoint import load_policy
     from sqil_exp.demos import load_demos
-    from sqil_exp.domains import conditions, make_env, obs_spec, reset_options
-    from sqil_exp.evaluate import episode_jobs, rollout
+    from sqil_exp.domains import obs_spec
     from sqil_exp.obs import take, to_tensor
     from sqil_exp.saliency import make_perturbation, position_scores
+
+    first = runs[0][1]
+    fp = load_policy(_stage(first, "fp") / "policy.pt").eval()
+    demos = load_demos(_demo_file(_stage(first, "demos")))
+    spec = obs_spec(cfg.env, list(demos.obs) if isinstance(demos.obs, dict) else [])
+    perturb = make_perturbation(cfg.saliency, demos.obs, spec)
+    gen = torch.Generator().manual_seed(seed)
+    n = len(next(iter(obs.values()))) if isinstance(obs, dict) else len(obs)
+    sis = np.zeros(n)
+    bs = cfg.saliency.batch_states
+    for i in range(0, n, bs):
+        x = to_tensor(take(obs, np.arange(i, min(i + bs, n))))
+        sis[i:i + bs] = position_scores(fp.saliency_output(x, cfg.saliency.score), x, perturb, gen,
+                                        samples).mean(1).numpy()
+    return sis
+
+
+def closed_loop_states(cfg, runs: list[tuple[str, Path]], episodes: int):
+    """The states the FP policy visits in the first ``episodes`` evaluation episodes of each condition (the
+    evaluation's own env seeds and resets), every ``saliency.every_k``-th, with their SIS under FP: the
+    saliency stage's perturbation (its noise scale from the demos), scored afresh."""
+    from sqil_exp.checkpoint import load_policy
+    from sqil_exp.domains import conditions, make_env, reset_options
+    from sqil_exp.evaluate import episode_jobs, rollout
 
     first = runs[0][1]
     fp = load_policy(_stage(first, "fp") / "policy.pt").eval()
@@ -143,17 +173,7 @@ def closed_loop_states(cfg, runs: list[tuple[str, Path]], episodes: int):
         t += keep
     obs = ({k: np.stack([o[k] for o in states]) for k in states[0]} if isinstance(states[0], dict)
            else np.stack(states).astype(np.float32))
-    demos = load_demos(_demo_file(_stage(first, "demos")))
-    spec = obs_spec(cfg.env, list(demos.obs) if isinstance(demos.obs, dict) else [])
-    perturb = make_perturbation(cfg.saliency, demos.obs, spec)
-    gen = torch.Generator().manual_seed(cfg.saliency.seed)
-    sis = np.zeros(len(episode))
-    bs = cfg.saliency.batch_states
-    for i in range(0, len(sis), bs):
-        x = to_tensor(take(obs, np.arange(i, min(i + bs, len(sis)))))
-        sis[i:i + bs] = position_scores(fp.saliency_output(x, cfg.saliency.score), x, perturb, gen,
-                                        cfg.saliency.samples).mean(1).numpy()
-    return obs, np.asarray(episode), np.asarray(t), sis
+    return obs, np.asarray(episode), np.asarray(t), score_sis(cfg, runs, obs, cfg.saliency.seed, cfg.saliency.samples)
 
 
 def seed_errors(seed: int, runs: list[tuple[str, Path]], states, p: float) -> SeedData:
@@ -166,7 +186,7 @@ def seed_errors(seed: int, runs: list[tuple[str, Path]], states, p: float) -> Se
 
     obs, episode, t, sis = states
     ref = batched_act(load_policy(_stage(runs[0][1], "fp") / "policy.pt").eval(), obs, 256)
-    data = SeedData(seed, episode, t, np.asarray(sis, np.float64))
+    data = SeedData(seed, obs, episode, t, np.asarray(sis, np.float64))
     for name, path in _policies(runs).items():
         with torch.no_grad():
             a = batched_act(load_policy(path).eval(), obs, 256)
@@ -217,25 +237,60 @@ def summary(data: list[SeedData]) -> tuple["pd.DataFrame", "pd.DataFrame"]:  # n
     return pd.DataFrame(rows), pd.DataFrame(pairs)
 
 
-def phases(data: list[SeedData], n: int = 10) -> "pd.DataFrame":  # noqa: F821
-    """Per ``n``-th of an episode (by a state's step over its episode's last scored step + 1): the share of its
-    states that are salient and each policy's mean error there, means over seeds."""
+def _tenth(d: SeedData, n: int) -> np.ndarray:
+    """Each state's ``n``-th of its episode: its step over the episode's last scored step + 1."""
+    last = {ep: d.t[d.episode == ep].max() + 1 for ep in np.unique(d.episode)}
+    return np.floor(d.t / np.array([last[ep] for ep in d.episode]) * n)
+
+
+def phases(data: list[SeedData], n: int = 10, rescored: dict[int, np.ndarray] | None = None,
+           rescored_name: str = "") -> "pd.DataFrame":  # noqa: F821
+    """Per ``n``-th of an episode: the share of its states that are salient and each policy's mean error
+    there, means over seeds; with ``rescored`` ({seed: salient mask}), that mask's share too."""
     import pandas as pd
 
     rows = []
     for k in range(n):
-        share, errors = [], {}
+        share, again, errors = [], [], {}
         for d in data:
-            last = {ep: d.t[d.episode == ep].max() + 1 for ep in np.unique(d.episode)}
-            m = np.floor(d.t / np.array([last[ep] for ep in d.episode]) * n) == k
+            m = _tenth(d, n) == k
             if not m.any():
                 continue
             share.append(d.salient[m].mean())
+            if rescored is not None:
+                again.append(rescored[d.seed][m].mean())
             for name, err in d.errors.items():
                 errors.setdefault(name, []).append(err[m].mean())
         rows.append({"phase": f"{k / n:.1f}-{(k + 1) / n:.1f}", "salient_share": float(np.mean(share)),
+                     **({f"salient_share_{rescored_name}": float(np.mean(again))} if rescored is not None else {}),
                      **{f"error_{name}": float(np.mean(v)) for name, v in errors.items()}})
     return pd.DataFrame(rows)
+
+
+def sis_check(cfg, by_seed: dict, data: list[SeedData], p: float, samples: int):
+    """SIS scored again on each seed's states, from another draw and from ``samples`` draws averaged, against
+    the SIS the split used: Spearman's rho and the top-p overlap (chance: p), means over seeds; and each
+    seed's top-p mask under the ``samples``-draw SIS."""
+    import pandas as pd
+    from scipy.stats import spearmanr
+
+    from sqil_exp.saliency import top_p_mask
+
+    base = int(cfg.saliency.samples)
+    rows, masks = [], {}
+    for name, draws, offset in ((f"another draw ({base} sample{'s' * (base > 1)})", base, 1),
+                                (f"{samples} samples averaged", samples, 2)):
+        rho, overlap = [], []
+        for d in data:
+            again = score_sis(cfg, by_seed[d.seed], d.obs, int(cfg.saliency.seed) + offset, draws)
+            mask, _ = top_p_mask(again, p)
+            rho.append(spearmanr(d.sis, again).statistic)
+            overlap.append((mask & d.salient).sum() / max(d.salient.sum(), 1))
+            if draws == samples:
+                masks[d.seed] = mask
+        rows.append({"rescoring": name, "samples": draws, "seeds": len(data), "rho_with_sis": float(np.mean(rho)),
+                     "top_p_overlap": float(np.mean(overlap)), "chance": p})
+    return pd.DataFrame(rows), masks
 
 
 def plot(d: SeedData, episode: int, path: Path, title: str) -> None:
@@ -274,6 +329,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--plot-episode", type=int, default=0)
     ap.add_argument("--closed-loop", type=int, default=0, metavar="N",
                     help="on the states FP visits in its first N evaluation episodes of each condition, not the demos'")
+    ap.add_argument("--sis-check", type=int, default=0, metavar="S",
+                    help="score SIS again (another draw; S draws averaged) and compare its top-p set with the one used")
     args = ap.parse_args(argv)
 
     import pandas as pd
@@ -291,7 +348,8 @@ def main(argv: list[str] | None = None) -> None:
         data = [seed_errors(s, by_seed[s], demo_states(s, by_seed[s], sis[s]), p) for s in sorted(by_seed)]
         where = "SIS-scored demo states"
     table, pairs = summary(data)
-    by_phase = phases(data)
+    check, masks = sis_check(cfg, by_seed, data, p, args.sis_check) if args.sis_check else (None, None)
+    by_phase = phases(data, rescored=masks, rescored_name=f"{args.sis_check}_samples")
     unit = "rollout" if args.closed_loop else "demo"
     pairs = pairs.rename(columns={"demo_episodes": f"{unit}_episodes"})
     head = (f"{cfg.env.name}: action error to FP on the {sum(len(d.sis) for d in data)} {where} of "
@@ -301,6 +359,8 @@ def main(argv: list[str] | None = None) -> None:
         print(table.to_string(index=False, float_format=lambda x: f"{x:.4g}"))
         print(pairs.drop(columns="ci_method").to_string(index=False, float_format=lambda x: f"{x:.4g}"))
         print(by_phase.to_string(index=False, float_format=lambda x: f"{x:.4g}"))
+        if check is not None:
+            print(check.to_string(index=False, float_format=lambda x: f"{x:.4g}"))
     if args.out is not None:
         from sqil_exp.provenance import commit
 
@@ -308,6 +368,8 @@ def main(argv: list[str] | None = None) -> None:
         table.to_csv(args.out.with_suffix(".csv"), index=False)
         pairs.to_csv(args.out.parent / f"{args.out.name}_pairs.csv", index=False)
         by_phase.to_csv(args.out.parent / f"{args.out.name}_phases.csv", index=False)
+        if check is not None:
+            check.to_csv(args.out.parent / f"{args.out.name}_sis_check.csv", index=False)
         plot(data[0], args.plot_episode, args.out.with_suffix(".png"), head)
         runs = " ".join(str(r) for r in args.runs)
         made = sorted({json.loads((r / "metrics.json").read_text()).get("commit", "?") for r in args.runs
@@ -317,7 +379,8 @@ def main(argv: list[str] | None = None) -> None:
                  f"commit {', '.join(made)}.")
         md = [f"# {cfg.env.name}: where the action errors fall", "",
               f"Generated by `python scripts/salient_error.py {runs} --out {args.out}"
-              f"{'' if args.p is None else f' --p {args.p:g}'}{f' --closed-loop {args.closed_loop}' if args.closed_loop else ''}`"
+              f"{'' if args.p is None else f' --p {args.p:g}'}{f' --closed-loop {args.closed_loop}' if args.closed_loop else ''}"
+              f"{f' --sis-check {args.sis_check}' if args.sis_check else ''}`"
               f" at commit {commit()}.", "", scale, "", head + ".",
               "Closed-loop states: the FP policy's own, which no fine-tune trained on." if args.closed_loop else
               "The demo states are those the fine-tunes trained on: the errors are in-sample.", "",
@@ -327,6 +390,10 @@ def main(argv: list[str] | None = None) -> None:
               f"By tenth of an episode: the share of its states that are salient (the top {p:g} overall) and each "
               "policy's mean error there (means over seeds):", "",
               by_phase.to_markdown(index=False, floatfmt=".4g"), "",
+              *([f"SIS scored again on the same states (`--sis-check {args.sis_check}`), against the SIS the split used: "
+                 f"Spearman's rho, and the share of its top-{p:g} states that are also the rescoring's (chance: {p:g}); "
+                 f"the phases table's salient_share_{args.sis_check}_samples is the {args.sis_check}-sample SIS's split:", "",
+                 check.to_markdown(index=False, floatfmt=".4g"), ""] if check is not None else []),
               f"Paired differences (units: {unit} episodes; 95 % CI as the tables', training seeds then episodes):", "",
               pairs.to_markdown(index=False, floatfmt=".4g"), "", f"![{args.out.name}]({args.out.name}.png)", ""]
         args.out.with_suffix(".md").write_text("\n".join(md))

@@ -85,3 +85,27 @@ def test_runs_without_a_saliency_stage_are_refused_with_the_fix(tiny, tmp_path):
     qat = _run(tiny, tmp_path, "qat")
     with pytest.raises(SystemExit, match=r"seed\(s\) \[1\].*saliency stage; add the SQIL"):
         salient_error.main([str(qat)])
+
+
+def test_sis_rescored_from_the_stages_seed_is_the_stages_sis(tiny, tmp_path):
+    """score_sis is the saliency stage's computation: from the stage's seed it gives the stage's SIS."""
+    sqil = _run(tiny, tmp_path, "sqil")
+    cfg = OmegaConf.load(sqil / ".hydra" / "config.yaml")
+    by_seed, sis, _, _ = salient_error.load_runs([sqil])
+    obs, _, _, stage_sis = salient_error.demo_states(1, by_seed[1], sis[1])
+    again = salient_error.score_sis(cfg, by_seed[1], obs, cfg.saliency.seed, cfg.saliency.samples)
+    np.testing.assert_allclose(again, stage_sis, rtol=1e-6)
+    other = salient_error.score_sis(cfg, by_seed[1], obs, cfg.saliency.seed + 1, cfg.saliency.samples)
+    assert not np.allclose(other, stage_sis)              # another draw is another score
+
+
+def test_sis_check_compares_the_top_p_set_with_rescorings(tiny, tmp_path):
+    sqil, qat = _run(tiny, tmp_path, "sqil"), _run(tiny, tmp_path, "qat")
+    out = tmp_path / "checked"
+    salient_error.main([str(sqil), str(qat), "--p", "0.25", "--sis-check", "4", "--out", str(out)])
+    check = pd.read_csv(tmp_path / "checked_sis_check.csv")
+    assert list(check.samples) == [1, 4] and (check.chance == 0.25).all()
+    assert check.rho_with_sis.between(-1, 1).all() and check.top_p_overlap.between(0, 1).all()
+    by_phase = pd.read_csv(tmp_path / "checked_phases.csv")
+    assert "salient_share_4_samples" in by_phase and by_phase.salient_share_4_samples.between(0, 1).all()
+    assert "--sis-check 4" in out.with_suffix(".md").read_text()
