@@ -116,7 +116,7 @@ def main(argv=None) -> None:
         f"commit {commit()} from the cache (each expert's own budget and target, below). Curve returns: the greedy actor over 5 episodes of the curve's own seeds at each saved state; "
         "record: the finished expert over 5 episodes of its own seeds. A row whose \"reported at\" is another "
         "commit is carried from the previous report: its stage was trained on another machine's cache.\n\n"
-        + s.astype(object).where(s.notna(), "-").to_markdown(index=False) + f"\n\n![experts]({a.out.name}.png)\n")
+        + s.round(3).astype(object).where(s.notna(), "-").to_markdown(index=False) + f"\n\n![experts]({a.out.name}.png)\n")
     plot(rows, a.out.with_suffix(".png"))
     print(s.to_string(index=False))
 
