@@ -45,7 +45,8 @@ def sweep_dir(spec: TableSpec, extra: list[str] | None = None) -> str:
 
 
 def commands(spec: TableSpec, paper: bool = False, extra: list[str] | None = None) -> list[list[str]]:
-    """The multiruns of a table: each prefetch stage's, then the table's own."""
+    """The multiruns of a table: each prefetch stage's (into ``<sweep dir>_prefetch``), then the table's own.
+    Two sweeps of one table with different sweep dirs so share no run folder."""
     base = [sys.executable, "-m", "sqil_exp", "-m", f"+experiment={spec.experiment}"]
     out = sweep_dir(spec, extra)
     extra = [o for o in extra or [] if not o.startswith("hydra.sweep.dir=")]
@@ -60,7 +61,7 @@ def commands(spec: TableSpec, paper: bool = False, extra: list[str] | None = Non
     cmds = []
     for pre in spec.prefetch:
         cmds.append(base + [f"{k}={params[k]}" for k in pre.keys] + fixed + [f"stop_after={pre.stop_after}"]
-                    + launcher + [f"hydra.sweep.dir=multirun/{spec.name}_prefetch"])
+                    + launcher + [f"hydra.sweep.dir={out}_prefetch"])
     cmds.append(base + [f"{k}={v}" for k, v in params.items()] + fixed
                 + launcher + [f"hydra.sweep.dir={out}"])
     return cmds
