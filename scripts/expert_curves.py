@@ -39,7 +39,7 @@ def experts(cache: Path) -> list[dict]:
 
 
 def summary(rows: list[dict]) -> pd.DataFrame:
-    table = []
+    table, here = [], commit()
     for e in rows:
         if "summary" in e:          # carried from the previous report as it was
             table.append(e["summary"])
@@ -51,7 +51,7 @@ def summary(rows: list[dict]) -> pd.DataFrame:
                       "last curve return": c[-1]["return_mean"] if c else None,
                       "best curve return": max(r["return_mean"] for r in c) if c else None,
                       "record (5 ep)": d.get("expert_return_mean"), "target": e["target"],
-                      "reached": d.get("reached_target") if d else "training", "reported at": commit()})
+                      "reached": d.get("reached_target") if d else "training", "reported at": here})
     return pd.DataFrame(table)
 
 
@@ -65,9 +65,9 @@ def carried(out: Path, rows: list[dict]) -> list[dict]:
     curves = pd.read_csv(out.with_suffix(".csv"), dtype={"stage": str}) if out.with_suffix(".csv").exists() else None
     kept = []
     for r in old[~old["stage"].isin(here)].to_dict("records"):
-        c = [] if curves is None else curves[curves["stage"] == r["stage"]].drop(columns=["task", "stage"])
+        c = [] if curves is None else curves[curves["stage"] == r["stage"]].drop(columns=["task", "stage"]).to_dict("records")
         kept.append({"task": r["task"], "key": r["stage"], "target": None if pd.isna(r["target"]) else r["target"],
-                     "curve": [] if curves is None else c.to_dict("records"), "summary": r})
+                     "curve": c, "summary": r})
     return kept
 
 

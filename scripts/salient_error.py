@@ -122,22 +122,33 @@ def demo_states(seed: int, runs: list[tuple[str, Path]], sis_stage: Path):
     return take(demos.obs, idx), demos.episode[idx], demos.t[idx], table["sis"][idx]
 
 
+_SCORERS: dict[Path, tuple] = {}   # a run folder -> its FP policy and the saliency stage's perturbation
+
+
+def _scorer(cfg, first: Path) -> tuple:
+    """The FP policy of the run folder ``first`` and the saliency stage's perturbation, loaded once."""
+    if first not in _SCORERS:
+        from sqil_exp.checkpoint import load_policy
+        from sqil_exp.demos import load_demos
+        from sqil_exp.domains import obs_spec
+        from sqil_exp.saliency import make_perturbation
+
+        fp = load_policy(_stage(first, "fp") / "policy.pt").eval()
+        demos = load_demos(_demo_file(_stage(first, "demos")))
+        spec = obs_spec(cfg.env, list(demos.obs) if isinstance(demos.obs, dict) else [])
+        _SCORERS[first] = fp, make_perturbation(cfg.saliency, demos.obs, spec)
+    return _SCORERS[first]
+
+
 def score_sis(cfg, runs: list[tuple[str, Path]], obs, seed: int, samples: int) -> np.ndarray:
     """SIS of ``obs`` under the runs' FP policy: the saliency stage's perturbation (its noise scale from the
     demos), ``samples`` noise draws a position from a generator seeded with ``seed``."""
     import torch
 
-    from sqil_exp.checkpoint import load_policy
-    from sqil_exp.demos import load_demos
-    from sqil_exp.domains import obs_spec
     from sqil_exp.obs import take, to_tensor
-    from sqil_exp.saliency import make_perturbation, position_scores
+    from sqil_exp.saliency import position_scores
 
-    first = runs[0][1]
-    fp = load_policy(_stage(first, "fp") / "policy.pt").eval()
-    demos = load_demos(_demo_file(_stage(first, "demos")))
-    spec = obs_spec(cfg.env, list(demos.obs) if isinstance(demos.obs, dict) else [])
-    perturb = make_perturbation(cfg.saliency, demos.obs, spec)
+    fp, perturb = _scorer(cfg, runs[0][1])
     gen = torch.Generator().manual_seed(seed)
     n = len(next(iter(obs.values()))) if isinstance(obs, dict) else len(obs)
     sis = np.zeros(n)
