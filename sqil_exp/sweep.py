@@ -220,8 +220,8 @@ def _rounds(spec: TableSpec, paper: bool, extra: list[str], env: dict, dry_run: 
 
 
 def run(spec: TableSpec, *, paper: bool = False, extra: list[str] | None = None, dry_run: bool = False,
-        report_only: bool = False, command: str = "") -> int:
-    """Run a table's multiruns (on one snapshot of ``conf/``) and write its report; the exit code.
+        report_only: bool = False, command: str = "", out: str | Path = "reports") -> int:
+    """Run a table's multiruns (on one snapshot of ``conf/``) and write its report into ``out``; the exit code.
     With ``eval.target_halfwidth`` set, the multiruns go in rounds of more episodes (:func:`_rounds`)."""
     extra = list(extra or [])
     if not report_only:
@@ -230,9 +230,9 @@ def run(spec: TableSpec, *, paper: bool = False, extra: list[str] | None = None,
             env[CONF_ENV] = str(snapshot_conf(Path(os.environ.get(CONF_ENV, CONF))))
             print(f"config: {env[CONF_ENV]} (a snapshot of conf/ that every job composes from)", flush=True)
         if not dry_run and command:      # so `python -m sqil_exp.report` names it, overrides and all
-            out = Path(sweep_dir(spec, extra))
-            out.mkdir(parents=True, exist_ok=True)
-            (out / COMMAND_FILE).write_text(command + "\n")
+            runs = Path(sweep_dir(spec, extra))
+            runs.mkdir(parents=True, exist_ok=True)
+            (runs / COMMAND_FILE).write_text(command + "\n")
         fixed = spec.overrides + (spec.paper_scale if paper else []) + extra
         target = [o.partition("=")[2] for o in fixed if o.startswith("eval.target_halfwidth=")]
         if target and target[-1] not in ("null", "None"):      # the last one given wins, as in Hydra
@@ -247,7 +247,7 @@ def run(spec: TableSpec, *, paper: bool = False, extra: list[str] | None = None,
         if dry_run:
             return 0
 
-    csv, md = write_report(spec, Path(sweep_dir(spec, extra)), Path("reports"), command)
+    csv, md = write_report(spec, Path(sweep_dir(spec, extra)), Path(out), command)
     print(md.read_text())
     print(f"wrote {csv} and {md}", flush=True)
     return 0
@@ -260,15 +260,18 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--paper", action="store_true", help="the paper's scale (the table's paper_scale)")
     ap.add_argument("--dry-run", action="store_true", help="print the commands only")
     ap.add_argument("--report-only", action="store_true", help="rebuild the report from existing runs")
+    ap.add_argument("--out", default="reports", help="the report's folder (a sweep with extra overrides, e.g. "
+                                                     "one task, can keep the table's own report as it is)")
     a = ap.parse_args(argv)
     try:
         spec = load_table(a.sweep)
         shards(a.overrides)
     except SpecError as e:
         exit_with(e)
-    command = "python -m sqil_exp.sweep " + " ".join([a.sweep] + (["--paper"] if a.paper else []) + a.overrides)
+    out = [f"--out {a.out}"] if Path(a.out) != Path("reports") else []
+    command = "python -m sqil_exp.sweep " + " ".join([a.sweep] + (["--paper"] if a.paper else []) + out + a.overrides)
     raise SystemExit(run(spec, paper=a.paper, extra=a.overrides, dry_run=a.dry_run, report_only=a.report_only,
-                         command=command))
+                         command=command, out=a.out))
 
 
 if __name__ == "__main__":

@@ -253,13 +253,18 @@ def test_a_tables_multiruns_share_one_snapshot_and_its_report_reads_multirun_nam
     launched, reported = [], []
     monkeypatch.setattr(sweep.subprocess, "run", lambda cmd, env: launched.append((cmd, env[sweep.CONF_ENV]))
                         or subprocess.CompletedProcess(cmd, 0))
-    monkeypatch.setattr(sweep, "write_report", lambda spec, root, out, command: reported.append((root, command))
+    monkeypatch.setattr(sweep, "write_report", lambda spec, root, out, command: reported.append((root, out, command))
                         or (shutil.copy(ROOT / "README.md", tmp_path / "t.md"), tmp_path / "t.md"))
     assert sweep.run(load_table(ROOT / "sweeps" / "mujoco.yaml"), command="python -m sqil_exp.sweep mujoco") == 0
     assert len(launched) == 3 and len({snap for _, snap in launched}) == 1          # prefetch x 2, the table
     snap = Path(launched[0][1])
     assert snap.parent == (tmp_path / "cache" / "conf").resolve() and (snap / "method_defaults.yaml").exists()
-    assert reported == [(Path("multirun/mujoco"), "python -m sqil_exp.sweep mujoco")]
+    assert reported == [(Path("multirun/mujoco"), Path("reports"), "python -m sqil_exp.sweep mujoco")]
+    assert (tmp_path / "multirun" / "mujoco" / "sweep_command.txt").read_text() == "python -m sqil_exp.sweep mujoco\n"
+    reported.clear()      # one task into its own folders: the table's own report and runs stay as they are
+    assert sweep.run(load_table(ROOT / "sweeps" / "mujoco.yaml"), extra=["env=dmc/cheetah_run",
+                     "hydra.sweep.dir=multirun/cheetah"], command="c", out="reports/cheetah") == 0
+    assert reported == [(Path("multirun/cheetah"), Path("reports/cheetah"), "c")]
 
 
 # ---------------------------------------------------------------- the method defaults, once
