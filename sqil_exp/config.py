@@ -413,6 +413,8 @@ class StageTrainConfig:
     batch_size: int = 256
     weight_decay: float = 0.0
     augment_shift: int = field(default=0, metadata=KEYED_IF_SET)   # DrQ random shift of images, pixels (0: none)
+    # a random contrast, brightness and noise for each image, of this strength (0: none; 1: obs.PHOTOMETRIC)
+    augment_photometric: float = field(default=0.0, metadata=KEYED_IF_SET)
     lr_schedule: str = field(default="constant", metadata=KEYED_IF_SET)   # constant | cosine (to 0 at `steps`)
     warmup_steps: int = field(default=0, metadata=KEYED_IF_SET)           # linear warm-up from lr / warmup_steps
     ema_decay: float = field(default=0.0, metadata=KEYED_IF_SET)          # > 0: the stage's policy is this EMA of the weights
@@ -427,6 +429,8 @@ class StageTrainConfig:
         _require(self.warmup_steps >= 0, f"{key}.warmup_steps", f"got {self.warmup_steps}; must be >= 0")
         _require(0 <= self.ema_decay < 1, f"{key}.ema_decay", f"got {self.ema_decay}; in [0, 1) (0: no weight average)")
         _require(self.augment_shift >= 0, f"{key}.augment_shift", "must be >= 0 (pixels; 0 turns it off)")
+        _require(0 <= self.augment_photometric <= 2, f"{key}.augment_photometric",
+                 f"got {self.augment_photometric}; a strength in [0, 2] (0 turns it off; 1: obs.PHOTOMETRIC's ranges)")
         _require(self.lr > 0, f"{key}.lr", "must be > 0")
         _require(self.step_lr is None or self.step_lr > 0, f"{key}.step_lr",
                  f"got {self.step_lr}; the quantizer steps' learning rate, > 0 (null: the stage's lr)")

@@ -50,6 +50,32 @@ def random_shift(obs: Obs, pad: int, rng: np.random.Generator) -> Obs:
     return apply(obs, shift)
 
 
+# The ranges of ``photometric`` at strength 1, fixed before any driving run (CIL-style generic jitter):
+# contrast x [0.5, 1.5], brightness +-30 grey levels, sensor noise std 0-8.
+PHOTOMETRIC = {"contrast": 0.5, "brightness": 30.0, "noise_std": 8.0}
+
+
+def photometric(obs: Obs, strength: float, rng: np.random.Generator) -> Obs:
+    """A random look for each uint8 image stack of a batch: ``(x - 127.5) c + 127.5 + b + N(0, s^2)``,
+    rounded and clipped, with c ~ U[1 - 0.5 k, 1 + 0.5 k], b ~ U[-30 k, 30 k] and s ~ U[0, 8 k] drawn once
+    an image (every frame of a stack gets the same look, as a weather keeps it over an episode),
+    k = ``strength``; the same transform family as a driving weather's, the grey conversion aside.
+    Other arrays as they are."""
+    def look(v):
+        v = np.asarray(v)
+        if strength == 0 or v.dtype != np.uint8 or v.ndim != 4:
+            return v
+        n, k = len(v), float(strength)
+        c = rng.uniform(1 - PHOTOMETRIC["contrast"] * k, 1 + PHOTOMETRIC["contrast"] * k, n)
+        b = rng.uniform(-PHOTOMETRIC["brightness"] * k, PHOTOMETRIC["brightness"] * k, n)
+        s = rng.uniform(0, PHOTOMETRIC["noise_std"] * k, n)
+        each = (n, 1, 1, 1)
+        img = (v.astype(np.float32) - 127.5) * c.reshape(each) + 127.5 + b.reshape(each)
+        img += rng.standard_normal(v.shape, dtype=np.float32) * s.reshape(each).astype(np.float32)
+        return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+    return apply(obs, look)
+
+
 def batch_of_one(obs: Obs) -> Obs:
     """One env observation as a batch of one tensor."""
     return apply(to_tensor(obs), lambda v: v[None])

@@ -22,7 +22,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 
 from .cache import CHECKPOINT
 from .demos import load_demos
-from .obs import batched_act, length, random_shift, take, to_tensor
+from .obs import batched_act, length, photometric, random_shift, take, to_tensor
 
 
 def forward(policy: nn.Module, obs, action: torch.Tensor) -> torch.Tensor:
@@ -196,12 +196,15 @@ class ImitationModule(L.LightningModule):
 class DemoSteps(Dataset):
     """(observation, action, distillation weight) of every demo step; fetched a whole batch at a time.
 
-    ``shift`` > 0 shifts every image by up to that many pixels (DrQ), with offsets seeded by the batch's
-    indices: a resumed run sees the very batches an uninterrupted one sees.
+    ``shift`` > 0 shifts every image by up to that many pixels (DrQ); ``photometric`` > 0 gives each image
+    a random contrast, brightness and noise of that strength (:func:`obs.photometric`). Both draw from a
+    generator seeded by the batch's indices: a resumed run sees the very batches an uninterrupted one sees.
     """
 
-    def __init__(self, obs, actions: np.ndarray, weights: np.ndarray, shift: int = 0, seed: int = 0):
+    def __init__(self, obs, actions: np.ndarray, weights: np.ndarray, shift: int = 0, seed: int = 0,
+                 photometric: float = 0.0):
         self.obs, self.actions, self.weights, self.shift, self.seed = obs, actions, weights, shift, seed
+        self.photometric = photometric
 
     def __len__(self) -> int:
         return length(self.obs)
@@ -209,8 +212,11 @@ class DemoSteps(Dataset):
     def __getitems__(self, idx: list[int]):
         idx = np.asarray(idx)
         obs = take(self.obs, idx)
+        rng = np.random.default_rng([self.seed, *idx.tolist()])
         if self.shift:
-            obs = random_shift(obs, self.shift, np.random.default_rng([self.seed, *idx.tolist()]))
+            obs = random_shift(obs, self.shift, rng)
+        if self.photometric:
+            obs = photometric(obs, self.photometric, rng)
         return to_tensor(obs), torch.as_tensor(self.actions[idx]), torch.as_tensor(self.weights[idx])
 
 
@@ -244,7 +250,7 @@ def schedule(train_cfg) -> tuple[str, int, int]:
 
 def _loader(obs, actions, weights, train_cfg, seed: int) -> DataLoader:
     """Batches for ``train_cfg.steps`` steps (from the trainer's step on, once :func:`fit` attaches it)."""
-    ds = DemoSteps(obs, actions, weights, train_cfg.augment_shift, seed)
+    ds = DemoSteps(obs, actions, weights, train_cfg.augment_shift, seed, train_cfg.augment_photometric)
     b = train_cfg.batch_size
     return DataLoader(ds, batch_size=b, sampler=Draws(len(ds), train_cfg.steps * b, seed), drop_last=True,
                       collate_fn=lambda x: x)

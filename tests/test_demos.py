@@ -153,3 +153,39 @@ def test_shifted_batches_depend_only_on_the_drawn_indices():
     a, b = ds.__getitems__([3, 5, 9]), ds.__getitems__([3, 5, 9])
     assert np.array_equal(a[0]["rgb"].numpy(), b[0]["rgb"].numpy())
     assert not np.array_equal(a[0]["rgb"].numpy(), obs["rgb"][[3, 5, 9]])
+
+
+def test_photometric_jitter_gives_each_stack_one_look_and_leaves_other_arrays():
+    """Every frame of an image stack gets one contrast, brightness and noise level, drawn per image within
+    ``obs.PHOTOMETRIC`` x strength; a state vector and a strength of 0 leave the arrays as they are."""
+    from sqil_exp.obs import PHOTOMETRIC, photometric
+
+    flat = np.full((64, 4, 16, 16), 100, np.uint8)      # a stack of 4 uniform grey frames per image
+    state = np.ones((64, 3), np.float32)
+    out = photometric({"image": flat, "speed": state}, 1.0, np.random.default_rng(0))
+    assert out["speed"] is state and out["image"].dtype == np.uint8 and out["image"].shape == flat.shape
+    means = out["image"].reshape(64, 4, -1).mean(-1)      # ~ (100 - 127.5) c + 127.5 + b, one per image
+    assert np.allclose(means, means[:, :1], atol=3.0)    # the frames of one stack share their look
+    lo = (100 - 127.5) * (1 + PHOTOMETRIC["contrast"]) + 127.5 - PHOTOMETRIC["brightness"]
+    hi = (100 - 127.5) * (1 - PHOTOMETRIC["contrast"]) + 127.5 + PHOTOMETRIC["brightness"]
+    assert lo - 3 <= means.min() and means.max() <= hi + 3 and means.std() > 5     # spread within the ranges
+    noise = out["image"].reshape(64, 4, -1).std(-1).mean(-1)
+    assert noise.max() <= PHOTOMETRIC["noise_std"] + 1 and noise.max() > 2 * noise.min()
+    assert photometric({"image": flat}, 0.0, np.random.default_rng(0))["image"] is flat
+
+
+def test_augmented_batches_depend_only_on_the_drawn_indices_and_shifts_draw_as_before():
+    """Photometric jitter after the shift: a batch is a function of its indices, and a shift-only dataset's
+    batches are those it gave before the jitter existed (the shift's offsets come first from the generator)."""
+    from sqil_exp.obs import random_shift
+    from sqil_exp.training import DemoSteps
+
+    rng = np.random.default_rng(0)
+    obs = {"image": rng.integers(0, 255, (20, 4, 16, 16), dtype=np.uint8)}
+    args = (obs, np.zeros((20, 2), np.float32), np.ones(20, np.float32))
+    both = DemoSteps(*args, shift=3, seed=7, photometric=1.0)
+    a, b = both.__getitems__([3, 5, 9]), both.__getitems__([3, 5, 9])
+    assert np.array_equal(a[0]["image"].numpy(), b[0]["image"].numpy())
+    shifted = DemoSteps(*args, shift=3, seed=7).__getitems__([3, 5, 9])[0]["image"].numpy()
+    before = random_shift({"image": obs["image"][[3, 5, 9]]}, 3, np.random.default_rng([7, 3, 5, 9]))["image"]
+    assert np.array_equal(shifted, before) and not np.array_equal(a[0]["image"].numpy(), shifted)
