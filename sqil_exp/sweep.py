@@ -24,7 +24,7 @@ from pathlib import Path
 
 # the report's code is imported with the sweep's, not at its end: a sweep writes its report with the code
 # it started with, whatever changes in the tree while its runs go on
-from .report import COMMAND_FILE, collect, comparisons, task_name, write_report
+from .report import collect, comparisons, record_command, sweep_commands, task_name, write_report
 from .table import CONF, SpecError, TableSpec, exit_with, load_table
 
 CONF_ENV = "SQIL_CONF_DIR"      # the conf/ a run composes from (a sweep sets its snapshot for its jobs)
@@ -230,9 +230,7 @@ def run(spec: TableSpec, *, paper: bool = False, extra: list[str] | None = None,
             env[CONF_ENV] = str(snapshot_conf(Path(os.environ.get(CONF_ENV, CONF))))
             print(f"config: {env[CONF_ENV]} (a snapshot of conf/ that every job composes from)", flush=True)
         if not dry_run and command:      # so `python -m sqil_exp.report` names it, overrides and all
-            runs = Path(sweep_dir(spec, extra))
-            runs.mkdir(parents=True, exist_ok=True)
-            (runs / COMMAND_FILE).write_text(command + "\n")
+            record_command(Path(sweep_dir(spec, extra)), command)
         fixed = spec.overrides + (spec.paper_scale if paper else []) + extra
         target = [o.partition("=")[2] for o in fixed if o.startswith("eval.target_halfwidth=")]
         if target and target[-1] not in ("null", "None"):      # the last one given wins, as in Hydra
@@ -247,7 +245,8 @@ def run(spec: TableSpec, *, paper: bool = False, extra: list[str] | None = None,
         if dry_run:
             return 0
 
-    csv, md = write_report(spec, Path(sweep_dir(spec, extra)), Path(out), command)
+    root = Path(sweep_dir(spec, extra))       # its report names every sweep that wrote into the folder
+    csv, md = write_report(spec, root, Path(out), sweep_commands(root) or command)
     print(md.read_text())
     print(f"wrote {csv} and {md}", flush=True)
     return 0

@@ -259,12 +259,12 @@ def test_a_tables_multiruns_share_one_snapshot_and_its_report_reads_multirun_nam
     assert len(launched) == 3 and len({snap for _, snap in launched}) == 1          # prefetch x 2, the table
     snap = Path(launched[0][1])
     assert snap.parent == (tmp_path / "cache" / "conf").resolve() and (snap / "method_defaults.yaml").exists()
-    assert reported == [(Path("multirun/mujoco"), Path("reports"), "python -m sqil_exp.sweep mujoco")]
+    assert reported == [(Path("multirun/mujoco"), Path("reports"), ["python -m sqil_exp.sweep mujoco"])]
     assert (tmp_path / "multirun" / "mujoco" / "sweep_command.txt").read_text() == "python -m sqil_exp.sweep mujoco\n"
     reported.clear()      # one task into its own folders: the table's own report and runs stay as they are
     assert sweep.run(load_table(ROOT / "sweeps" / "mujoco.yaml"), extra=["env=dmc/cheetah_run",
                      "hydra.sweep.dir=multirun/cheetah"], command="c", out="reports/cheetah") == 0
-    assert reported == [(Path("multirun/cheetah"), Path("reports/cheetah"), "c")]
+    assert reported == [(Path("multirun/cheetah"), Path("reports/cheetah"), ["c"])]
 
 
 # ---------------------------------------------------------------- the method defaults, once
