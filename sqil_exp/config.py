@@ -31,6 +31,8 @@ class DmcEnvConfig:
     expert_steps: int = 100_000  # the expert budget this task needs (read by expert/sac.yaml)
     # the expert return the task needs (read by expert/lean_sac.yaml): training stops once it is reached
     expert_target: Optional[float] = field(default=None, metadata=KEYED_IF_SET)
+    # the SAC expert's entropy target this task needs (read by expert/lean_sac.yaml); null: -|A|
+    expert_target_entropy: Optional[float] = field(default=None, metadata=KEYED_IF_SET)
 
     def check(self, key: str) -> None:
         _require(self.episode_length >= 1, f"{key}.episode_length", "must be >= 1")
@@ -164,6 +166,9 @@ class LeanSacExpertConfig:
     # stop before total_steps once the greedy return at a saved state (eval_episodes episodes of their own
     # seeds, logged in curve.csv with every saved state) reaches this; null: train to total_steps
     target_return: Optional[float] = field(default=None, metadata=KEYED_IF_SET)
+    # the policy entropy the temperature steers to (nats per action); null: -|A| (SB3's). Higher keeps a
+    # task with a sparse reward exploring longer (hopper-stand pays only once the torso is above 0.6 m)
+    target_entropy: Optional[float] = field(default=None, metadata=KEYED_IF_SET)
 
     def check(self, key: str) -> None:
         _require(self.total_steps >= 1, f"{key}.total_steps", "must be >= 1")

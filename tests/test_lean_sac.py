@@ -78,6 +78,27 @@ def test_the_expert_acts_within_the_env_bounds(tmp_path):
     assert a.shape == env.action_space.shape and np.all(a >= env.action_space.low) and np.all(a <= env.action_space.high)
 
 
+def test_the_temperature_steers_the_policy_entropy_toward_its_target():
+    """Below the target entropy alpha rises (more exploration), above it alpha falls; the default target is
+    SB3's -|A|, and a task's ``env.expert_target_entropy`` reaches the expert."""
+    from sqil_exp.config import compose, to_typed
+    from sqil_exp.domains.lean_sac import LeanSac
+
+    def alpha_after(target):
+        sac = LeanSac(5, 2, _cfg(target_entropy=target), capacity=64)
+        for _ in range(64):
+            sac.store(np.random.rand(5), np.random.rand(2) * 2 - 1, 0.0, np.random.rand(5), False)
+        for _ in range(30):
+            sac.update()
+        return float(sac.log_alpha.exp()), sac.target_entropy
+
+    assert alpha_after(None)[1] == -2.0
+    assert alpha_after(10.0)[0] > 1.0 > alpha_after(-10.0)[0]
+    cfg = to_typed(compose(["+experiment=dmc_w4a4", "expert=lean_sac", "env=dmc/hopper_stand",
+                            "env.expert_target_entropy=0.5"]))
+    assert cfg.expert.target_entropy == 0.5
+
+
 def test_the_pipeline_continues_a_lean_expert_from_its_state_folder():
     from sqil_exp.domains import expert_of
     from sqil_exp.config import compose, to_typed

@@ -14,4 +14,5 @@ net_arch: [256, 256]
 checkpoint_every: 25000   # env steps; the state holds the whole replay buffer
 eval_episodes: 5
 target_return: ${oc.select:env.expert_target,null}   # stop once the greedy return reaches the task's need (null: the whole budget)
+target_entropy: ${oc.select:env.expert_target_entropy,null}   # the temperature's entropy goal (null: -|A|)
 seed: 0

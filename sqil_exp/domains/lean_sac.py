@@ -86,6 +86,8 @@ class LeanSac:
     def __init__(self, obs_dim: int, act_dim: int, cfg: Any, capacity: int):
         torch.manual_seed(cfg.seed)
         self.cfg, self.act_dim = cfg, act_dim
+        target = getattr(cfg, "target_entropy", None)          # the temperature's goal; SB3's -|A| unless set
+        self.target_entropy = -float(act_dim) if target is None else float(target)
         hidden = list(cfg.net_arch)
         self.actor = Actor(obs_dim, act_dim, hidden)
         self.critic = TwinCritic(obs_dim + act_dim, hidden)
@@ -132,7 +134,7 @@ class LeanSac:
         rew, term = self.buf["rew"][idx], self.buf["term"][idx]
         a_pi, logp = self.actor.sample(obs, self.gen)
         alpha = self.log_alpha.detach().exp()          # this update's temperature: the one before its own step
-        alpha_loss = -(self.log_alpha * (logp.detach() - self.act_dim)).mean()   # target entropy -|A|
+        alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
         self.opt_alpha.zero_grad(set_to_none=True)
         alpha_loss.backward()
         self.opt_alpha.step()
