@@ -34,7 +34,8 @@ def experts(cache: Path) -> list[dict]:
         folder = cfg_file.parent
         done = json.loads((folder / "_done.json").read_text()) if (folder / "_done.json").exists() else None
         out.append({"task": cfg["env"]["name"], "key": folder.name, "budget": cfg["expert"]["total_steps"],
-                    "target": cfg["expert"].get("target_return"), "curve": read_curve(folder), "done": done})
+                    "target": cfg["expert"].get("target_return"), "curve": read_curve(folder), "done": done,
+                    "entropy": cfg["expert"].get("target_entropy")})
     return out
 
 
@@ -45,14 +46,20 @@ def summary(rows: list[dict]) -> pd.DataFrame:
             table.append(e["summary"])
             continue
         c, d = e["curve"], e["done"] or {}
+        entropy = "-dim(A)" if e.get("entropy") is None else f"{e['entropy']:g}"     # the temperature's goal
         table.append({"task": e["task"], "stage": e["key"], "budget": e["budget"],
                       "steps": d.get("steps", c[-1]["steps"] if c else None),
                       "minutes": round((c[-1]["seconds"] if c else d.get("seconds", float("nan"))) / 60, 1),
                       "last curve return": c[-1]["return_mean"] if c else None,
                       "best curve return": max(r["return_mean"] for r in c) if c else None,
                       "record (5 ep)": d.get("expert_return_mean"), "target": e["target"],
-                      "reached": d.get("reached_target") if d else "training", "reported at": here})
-    return pd.DataFrame(table)
+                      "reached": d.get("reached_target") if d else "training", "entropy target": entropy,
+                      "reported at": here})
+    table = pd.DataFrame(table)
+    if "entropy target" in table:        # rows carried from a report from before the column: SB3's default
+        table["entropy target"] = table["entropy target"].fillna("-dim(A)")
+        table = table[[c for c in table if c != "reported at"] + ["reported at"]]
+    return table
 
 
 def carried(out: Path, rows: list[dict]) -> list[dict]:

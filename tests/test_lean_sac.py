@@ -174,6 +174,7 @@ def test_the_expert_curves_script_reports_each_lean_sac_stage_of_a_cache(tmp_pat
     _expert_curves("--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "e"))
     cells = _md_rows(tmp_path / "e.md")["cartpole_balance"]
     assert cells[:4] == ["cartpole_balance", "abc", "2000", "2000"] and cells[9] == "False"
+    assert cells[10] == "-dim(A)"         # the temperature's entropy goal: SB3's unless the stage set one
     assert float(cells[7]) == pytest.approx(meta["expert_return_mean"], abs=1e-3)
     assert len((tmp_path / "e.csv").read_text().splitlines()) == 3          # a header and two saved states
     assert (tmp_path / "e.png").stat().st_size > 1000
