@@ -67,17 +67,19 @@ def collect(roots: Path | Sequence[Path]) -> tuple[pd.DataFrame, list[Path]]:
     """One row per finished run under the root folder(s) (its metrics, folder and FP policy key); also the
     failed folders. Two roots holding one run folder (the same path inside each) must hold one evaluation."""
     rows, seen = [], {}
-    for root in _roots(roots):
-        for f in sorted(root.rglob("metrics.json")):
-            m = json.loads(f.read_text())
-            keys = _stage_keys(f.parent)
-            m["run_dir"], m["fp_key"], m["eval_key"] = str(f.parent), keys.get("fp"), keys.get("evaluate")
-            cell = f.parent.relative_to(root)
-            if cell in seen and seen[cell][1] != m["eval_key"]:
-                raise SystemExit(f"{seen[cell][0]} and {f.parent}: two evaluations of the run {cell}; "
-                                 "pass only the root folder whose run the report should show")
-            seen.setdefault(cell, (f.parent, m["eval_key"]))
-            rows.append(m)
+    # in the order of the runs' paths inside their roots: the report of several roots is the one of their
+    # run folders copied into one
+    found = sorted((f.parent.relative_to(root), i, f) for i, root in enumerate(_roots(roots))
+                   for f in root.rglob("metrics.json"))
+    for cell, _, f in found:
+        m = json.loads(f.read_text())
+        keys = _stage_keys(f.parent)
+        m["run_dir"], m["fp_key"], m["eval_key"] = str(f.parent), keys.get("fp"), keys.get("evaluate")
+        if cell in seen and seen[cell][1] != m["eval_key"]:
+            raise SystemExit(f"{seen[cell][0]} and {f.parent}: two evaluations of the run {cell}; "
+                             "pass only the root folder whose run the report should show")
+        seen.setdefault(cell, (f.parent, m["eval_key"]))
+        rows.append(m)
     failed = sorted(p.parent for root in _roots(roots) for p in root.rglob("error.txt")
                     if not (p.parent / "metrics.json").exists())
     runs = _with_setting(pd.DataFrame(rows))
