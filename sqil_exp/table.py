@@ -308,7 +308,9 @@ def _fits(tp: Any, v: Any) -> bool:
 
 # ---------------------------------------------------------------- what the types cannot say
 def same_value(a: Any, b: Any) -> bool:
-    """Whether two spellings name one setting: 2 and 2.0 and "2" do, "gaussian" and "gaussian" do."""
+    """Whether two spellings name one setting: 2 and 2.0 and "2" do, "gaussian" and "gaussian" do, YAML's
+    true and the override "true" do."""
+    a, b = (str(x).lower() if isinstance(x, bool) else x for x in (a, b))
     try:
         return float(a) == float(b)
     except (TypeError, ValueError):

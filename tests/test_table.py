@@ -278,3 +278,11 @@ def test_the_methods_share_their_defaults_from_one_file():
         method = compose_cfg([f"method={f.stem}"]).method
         assert {k: method[k] for k in shared} == shared
         assert compose_cfg([f"method={f.stem}", "method.beta=3"]).method.beta == 3.0
+
+
+def test_the_spellings_of_one_setting_name_it():
+    """A table's reference names a swept value as YAML writes it, whatever the override's spelling."""
+    from sqil_exp.table import same_value
+
+    assert same_value(2, "2.0") and same_value("gaussian", "gaussian")
+    assert same_value(True, "true") and same_value(False, "false") and not same_value(True, "false")
