@@ -169,9 +169,12 @@ class LeanSacExpertConfig:
     # the policy entropy the temperature steers to (nats per action); null: -|A| (SB3's). Higher keeps a
     # task with a sparse reward exploring longer (hopper-stand pays only once the torso is above 0.6 m)
     target_entropy: Optional[float] = field(default=None, metadata=KEYED_IF_SET)
+    # rewards the critics' target sums before it bootstraps (within the episode); 1: SB3's one-step target
+    n_step: int = field(default=1, metadata=KEYED_IF_SET)
 
     def check(self, key: str) -> None:
         _require(self.total_steps >= 1, f"{key}.total_steps", "must be >= 1")
+        _require(self.n_step >= 1, f"{key}.n_step", "must be >= 1 (1: the one-step target)")
         _require(self.checkpoint_every >= 1, f"{key}.checkpoint_every", "must be >= 1")
         _require(self.batch_size >= 1, f"{key}.batch_size", "must be >= 1")
         _require(self.train_freq >= 1 and self.gradient_steps >= 0, f"{key}.train_freq",

@@ -192,3 +192,44 @@ def test_an_expert_another_cache_trained_keeps_its_rows_in_the_report(tmp_path):
     assert {line.split(",")[1] for line in (tmp_path / "e.csv").read_text().splitlines()[1:]} == {"abc", "def"}
     _expert_curves("--cache", str(tmp_path / "second"), "--out", str(tmp_path / "e"), "--drop-absent")
     assert set(_md_rows(tmp_path / "e.md")) == {"walker_stand"}
+
+
+def test_an_n_step_target_sums_the_episodes_rewards_and_stops_at_its_end():
+    """Two episodes in the buffer (the first truncated after 3 steps, the second terminated after 2):
+    each transition's 3-step target against the sums written out by hand."""
+    from sqil_exp.domains.lean_sac import GAMMA, LeanSac
+
+    sac = LeanSac(1, 1, _cfg(n_step=3), capacity=8)
+    episodes = [([1.0, 2.0, 4.0], False), ([8.0, 16.0], True)]
+    for rewards, terminal in episodes:
+        for t, r in enumerate(rewards):
+            end = t == len(rewards) - 1
+            sac.store([10 * r], [0.0], r, [10 * r + 1], terminated=terminal and end, last=end)
+    rew, nxt, term, discount = sac.n_step_targets(torch.arange(5))
+    g = GAMMA
+    torch.testing.assert_close(rew, torch.tensor([1 + 2 * g + 4 * g * g, 2 + 4 * g, 4.0, 8 + 16 * g, 16.0]))
+    torch.testing.assert_close(nxt[:, 0], torch.tensor([41.0, 41.0, 41.0, 161.0, 161.0]))   # the sum's last next state
+    torch.testing.assert_close(term, torch.tensor([0.0, 0.0, 0.0, 1.0, 1.0]))
+    torch.testing.assert_close(discount, torch.tensor([g ** 3, g ** 2, g, g ** 2, g]))
+    one = LeanSac(1, 1, _cfg(), capacity=8)
+    assert one.n_step == 1                      # the default: SB3's one-step target, as before
+
+
+def test_the_newest_transitions_bootstrap_from_the_last_state_stored():
+    from sqil_exp.domains.lean_sac import GAMMA, LeanSac
+
+    sac = LeanSac(1, 1, _cfg(n_step=3), capacity=8)
+    for r in (1.0, 2.0):                         # an episode still running
+        sac.store([r], [0.0], r, [r + 0.5], terminated=False)
+    rew, nxt, _, discount = sac.n_step_targets(torch.tensor([0, 1]))
+    torch.testing.assert_close(rew, torch.tensor([1 + 2 * GAMMA, 2.0]))
+    torch.testing.assert_close(nxt[:, 0], torch.tensor([2.5, 2.5]))
+    torch.testing.assert_close(discount, torch.tensor([GAMMA ** 2, GAMMA]))
+
+
+def test_training_with_n_step_targets_runs_and_resumes_into_the_run_made_in_one_go(tmp_path):
+    whole, parts = tmp_path / "whole", tmp_path / "parts"
+    meta = train_lean_sac(_cartpole, _cfg(n_step=3), whole)
+    train_lean_sac(_cartpole, _cfg(total_steps=2000, n_step=3), parts)
+    assert train_lean_sac(_cartpole, _cfg(n_step=3), parts)["expert_returns"] == meta["expert_returns"]
+    assert math.isfinite(meta["expert_return_mean"])

@@ -8,6 +8,9 @@ and the Polyak target (tau 0.005); a tanh-squashed Gaussian actor, log std clipp
 3e-4 everywhere, ``net_arch`` hidden layers for the actor and for each critic. What differs is the
 loop, not the learning: the two critics are one batched network (``baddbmm``), Adam is fused, the
 replay buffer is preallocated tensors and there is no callback, logger or wrapper per step.
+Two options leave SB3's algorithm, each off by default: ``target_entropy`` (the temperature's goal) and
+``n_step`` (the critics' target sums n rewards of the episode before it bootstraps, as DrQ-v2 does; the
+sum stops at the episode's end, and a terminal transition bootstraps nothing).
 
 Resumable and exactly so: the state (networks, optimizers, replay buffer, generators, step) is saved
 under ``ckpt/`` at the end of the first episode after every ``checkpoint_every`` steps, and episode i
@@ -102,7 +105,8 @@ class LeanSac:
         self.explore = np.random.default_rng([cfg.seed, 1])              # the random warm-up actions
         self.buf = {k: torch.zeros((capacity, d)) for k, d in
                     (("obs", obs_dim), ("act", act_dim), ("next", obs_dim))}
-        self.buf |= {"rew": torch.zeros(capacity), "term": torch.zeros(capacity)}
+        self.buf |= {"rew": torch.zeros(capacity), "term": torch.zeros(capacity), "last": torch.zeros(capacity)}
+        self.n_step = int(getattr(cfg, "n_step", None) or 1)
         self.size, self.steps, self.episodes = 0, 0, 0
 
     # -- acting and storing
@@ -113,13 +117,14 @@ class LeanSac:
         with torch.no_grad():
             return self.actor.sample(torch.as_tensor(obs, dtype=torch.float32)[None], self.gen)[0][0].numpy()
 
-    def store(self, obs, act, rew: float, nxt, terminated: bool) -> None:
+    def store(self, obs, act, rew: float, nxt, terminated: bool, last: bool = False) -> None:
+        """One transition; ``last``: the episode's final one (terminated or truncated), where n-step sums stop."""
         if self.size == len(self.buf["rew"]):
             self.grow(2 * self.size)
         i = self.size
         self.buf["obs"][i], self.buf["act"][i], self.buf["next"][i] = (torch.as_tensor(obs), torch.as_tensor(act),
                                                                         torch.as_tensor(nxt))
-        self.buf["rew"][i], self.buf["term"][i] = float(rew), float(terminated)
+        self.buf["rew"][i], self.buf["term"][i], self.buf["last"][i] = float(rew), float(terminated), float(last)
         self.size += 1
 
     def grow(self, capacity: int) -> None:
@@ -128,10 +133,26 @@ class LeanSac:
                 self.buf[k] = torch.cat([v, v.new_zeros((capacity - len(v), *v.shape[1:]))])
 
     # -- learning
+    def n_step_targets(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """For transitions ``idx``: the discounted sum of up to ``n_step`` rewards within the episode (fewer at
+        its end or the buffer's newest transition), the state it bootstraps from, whether that one terminated,
+        and the bootstrap's discount gamma^m."""
+        n = self.n_step
+        j = idx[:, None] + torch.arange(n)                                   # (B, n) the transitions summed
+        ended = torch.cumsum(self.buf["last"][j.clamp(max=self.size - 1)], 1)
+        keep = (j < self.size) & (torch.cat([torch.zeros_like(ended[:, :1]), ended[:, :-1]], 1) == 0)
+        m = keep.sum(1)                                                      # >= 1: the transition itself
+        rew = (self.buf["rew"][j.clamp(max=self.size - 1)] * GAMMA ** torch.arange(n) * keep).sum(1)
+        end = idx + m - 1
+        return rew, self.buf["next"][end], self.buf["term"][end], GAMMA ** m.to(rew.dtype)
+
     def update(self) -> None:
         idx = torch.randint(self.size, (self.cfg.batch_size,), generator=self.gen)
-        obs, act, nxt = self.buf["obs"][idx], self.buf["act"][idx], self.buf["next"][idx]
-        rew, term = self.buf["rew"][idx], self.buf["term"][idx]
+        obs, act = self.buf["obs"][idx], self.buf["act"][idx]
+        if self.n_step == 1:
+            nxt, rew, term, discount = self.buf["next"][idx], self.buf["rew"][idx], self.buf["term"][idx], GAMMA
+        else:
+            rew, nxt, term, discount = self.n_step_targets(idx)
         a_pi, logp = self.actor.sample(obs, self.gen)
         alpha = self.log_alpha.detach().exp()          # this update's temperature: the one before its own step
         alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
@@ -141,7 +162,7 @@ class LeanSac:
         with torch.no_grad():
             a_next, logp_next = self.actor.sample(nxt, self.gen)
             q_next = self.target(torch.cat([nxt, a_next], -1)).min(0).values - alpha * logp_next
-            y = rew + (1 - term) * GAMMA * q_next
+            y = rew + (1 - term) * discount * q_next
         q = self.critic(torch.cat([obs, act], -1))
         critic_loss = 0.5 * (q - y).pow(2).mean(-1).sum()
         self.opt_critic.zero_grad(set_to_none=True)
@@ -176,7 +197,7 @@ class LeanSac:
         self.gen.set_state(s["gen"])
         self.explore.bit_generator.state = s["explore"]
         self.grow(s["size"])
-        for k, v in s["buf"].items():
+        for k, v in s["buf"].items():         # a state from before "last" leaves it 0 (read by n_step > 1 only)
             self.buf[k][:len(v)] = v
         self.size, self.steps, self.episodes = s["size"], s["steps"], s["episodes"]
 
@@ -268,7 +289,7 @@ def train_lean_sac(env_factory, cfg: Any, out: Path, threads: int = 1) -> dict:
         while not done and sac.steps < cfg.total_steps:
             a = sac.action(obs)
             nxt, r, term, trunc, _ = env.step(scale(a))
-            sac.store(obs, a, r, nxt, term)
+            sac.store(obs, a, r, nxt, term, last=term or trunc or sac.steps + 1 >= cfg.total_steps)
             sac.steps += 1
             if sac.steps >= cfg.learning_starts and sac.steps % cfg.train_freq == 0:
                 for _ in range(cfg.gradient_steps):
