@@ -375,7 +375,8 @@ def render(spec: TableSpec, runs: pd.DataFrame, failed: list[Path],
     if cols == "steps":
         wide = wide.rename(columns={0: "no fine-tune"})
     if cols == "demo_noise" or cols in config_pivots(table):   # a default (noise-free, null) first, numbers in order
-        wide = wide[sorted(wide.columns, key=_rank)]
+        ref = table.reference.get(cols, object())                 # ... or the table's reference setting first
+        wide = wide[sorted(wide.columns, key=lambda c: (not same_value(c, ref), _rank(c)))]
     if order and cols == "method":
         wide = wide[[c for c in order if c in wide.columns]]
     if order and rows == "method" and index == rows:

@@ -20,6 +20,7 @@ from dataclasses import MISSING, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Union
 
+import numpy as np
 import yaml
 
 from .errors import UserError, full_error
@@ -310,7 +311,7 @@ def _fits(tp: Any, v: Any) -> bool:
 def same_value(a: Any, b: Any) -> bool:
     """Whether two spellings name one setting: 2 and 2.0 and "2" do, "gaussian" and "gaussian" do, YAML's
     true and the override "true" do."""
-    a, b = (str(x).lower() if isinstance(x, bool) else x for x in (a, b))
+    a, b = (str(x).lower() if isinstance(x, (bool, np.bool_)) or x in ("True", "False") else x for x in (a, b))
     try:
         return float(a) == float(b)
     except (TypeError, ValueError):

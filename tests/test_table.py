@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -286,3 +287,4 @@ def test_the_spellings_of_one_setting_name_it():
 
     assert same_value(2, "2.0") and same_value("gaussian", "gaussian")
     assert same_value(True, "true") and same_value(False, "false") and not same_value(True, "false")
+    assert same_value(np.bool_(True), True) and same_value("True", True)   # values read back from the runs
