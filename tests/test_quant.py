@@ -223,3 +223,29 @@ def test_the_kept_weight_follows_training_and_loading():
         other(x)                                                     # fills other's cache
         other.load_state_dict(net.state_dict())
         assert torch.equal(other(x), after)
+
+
+def test_the_input_grid_report_reads_each_quantized_layers_step_range_and_clipping():
+    """``scripts/input_grid.py``: PTQ's range comes from the calibration batch's extremes, so on that batch
+    nothing is clipped; a grid made 4x finer clips, and its error is the clipping's, larger than rounding's."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "input_grid.py"
+    spec = importlib.util.spec_from_file_location("input_grid", path)
+    input_grid = sys.modules["input_grid"] = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(input_grid)
+
+    x = torch.randn(512, 5)
+    model = quantize_(_mlp(), QuantizerConfig(weight_bits=4, act_bits=4), x)
+    rows = input_grid.grid_rows(model, x.numpy())
+    assert [r["layer"] for r in rows] == ["0", "2", "4"] and rows[0]["code"] == "int4" and rows[1]["code"] == "uint4"
+    first = rows[0]
+    assert first["clipped %"] == 0.0 and 0 < first["error var / input var"] < 0.05
+    # int4 codes are -8..7 and the max-calibrated step is max|x| / 7, here in units of the median std
+    assert first["step / spread"] == pytest.approx(float(x.abs().max() / 7 / x.std(0).median()), rel=1e-5)
+    with torch.no_grad():
+        model[0].aq.step /= 4
+    finer = input_grid.grid_rows(model, x.numpy())[0]
+    assert finer["clipped %"] > 1.0 and finer["error var / input var"] > first["error var / input var"]
