@@ -670,7 +670,7 @@ def write(rows: list[dict], info: dict, a, out: Path) -> None:
 
 
 def vla_markdown(rows: list[dict]) -> list[str]:
-    """The vla section's own table (stages, decode bandwidth) and the issue's targets as measured ratios."""
+    """The vla section's own table (stages, decode bandwidth) and the deployment goals as measured ratios."""
     if not rows:
         return []
     out = ["", "## VLA (CompactVLA, ORT three-graph deployment)", "",
@@ -732,7 +732,7 @@ def vla_markdown(rows: list[dict]) -> list[str]:
     best_step = [v for v in (whole, whole_m, whole_b) if v is not None] + [r["speedup_vs_fp32"] for r in fast.values()]
     best_step = best_step or [0]
     ok = lambda v, t, ge=True: "-" if v is None else ("met" if (v >= t if ge else v <= t) else "not met")  # noqa: E731
-    out += ["", f"Targets (the issue's, at the {size} size, ORT INT4 vs ORT FP32, measured ratios):", "",
+    out += ["", f"Targets (the deployment goals, at the {size} size, ORT INT4 vs ORT FP32, measured ratios):", "",
             "| target | measured | |", "|---|---|---|",
             f"| INT4 decode >= 6x FP32 | {_f(dec, '.2f')}x (accuracy_level 4) | {ok(dec, 6)} |",
             f"| whole action step >= 4x | {_f(whole, '.2f')}x (accuracy_level 4); {_f(whole_m, '.2f')}x "

@@ -442,7 +442,7 @@ def policy_fit(runs: pd.DataFrame, order: list | None, variants: list[str] = ())
 
 def _stage_seconds(folder: Path) -> float:
     """A finished stage's wall time, with the shorter-budget runs it continued from (their steps are part of
-    it; see cache.py). A stage resumed after a kill counts its last session only."""
+    it; see cache.py). A stage resumed after a kill counts its last process only."""
     from .cache import DONE
 
     meta = json.loads((folder / DONE).read_text())

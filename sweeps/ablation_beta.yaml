@@ -1,6 +1,7 @@
-# The paper's Table "hyperparameter", saliency weight beta, on walker-stand at W4A4: the DMC regime where
-# PTQ loses most of the FP return and the fine-tunes win it back (reports/mujoco_quick.md), so a setting
-# has a loss to recover. SQIL at each beta, paired with the FP and PTQ policies its runs evaluate on the
+# The paper's Table "hyperparameter", saliency weight beta, on walker-stand at W4A4: a DMC regime where
+# PTQ loses much of the FP return and the fine-tunes win it back (reports/mujoco_quick.md), so a setting
+# has a loss to recover (cheetah and finger lose more, reports/mujoco.md; cheetah's beta is
+# sweeps/cheetah_beta.yaml). SQIL at each beta, paired with the FP and PTQ policies its runs evaluate on the
 # same episodes. The paper's figures are on LIBERO-Long with OpenVLA (notes), not this task.
 # Run:     python -m sqil_exp.sweep sweeps/ablation_beta.yaml
 # Report:  python -m sqil_exp.report sweeps/ablation_beta.yaml

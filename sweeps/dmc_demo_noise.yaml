@@ -2,7 +2,8 @@
 # The table's rows on noise-free demos and on demos recorded under DART-style noise injection (the
 # executed action is the expert's plus Ornstein-Uhlenbeck noise of std 0.3, the recorded one the
 # expert's own), on the same tasks, seeds and evaluation episodes; each method is paired with the FP
-# policy of its own demos. The noise-free cells are those of sweeps/mujoco_quick.yaml (cache hits).
+# policy of its own demos. Run with 3k-step fine-tunes, the default of the time (then the noise-free
+# cells were sweeps/mujoco_quick.yaml's, cache hits).
 # The rule, fixed before the runs: the noisy demos become the DMC default (conf/experiment/dmc_w4a4.yaml)
 # if, on a task here, QAT or SQIL on the noise-free demos loses more than the table's effect (50) against
 # the FP policy of those demos, with a 95 % CI that excludes 0, and the same method on the noisy demos
@@ -12,6 +13,7 @@
 name: dmc_demo_noise
 title: "DeepMind Control, W4A4, noise-free demos against demos with noise injection (std 0.3)"
 experiment: dmc_w4a4
+overrides: [trainer.finetune.steps=3000]   # the budget it was run at
 params:
   env: dmc/cartpole_balance,dmc/walker_stand
   demos.action_noise: "[],[0.3]"

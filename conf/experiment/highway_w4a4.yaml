@@ -16,5 +16,5 @@ demos:
 quantizer:
   calib_samples: 512
 eval:
-  episodes: 50       # per condition and training seed: 100 per condition and method over sweeps/cilrs_main.yaml's 2 seeds
+  episodes: 50       # per condition and training seed: 150 per condition and method over sweeps/cilrs_main.yaml's 3 seeds
   episode_timeout: 300.0
