@@ -27,3 +27,4 @@ table:
   metric: return
   effect: 50
   fit: true
+  paired: [[qat, ptq]]           # the rule's second test
