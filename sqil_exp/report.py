@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
+import textwrap
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -707,7 +708,7 @@ def plot(agg: pd.DataFrame, path: Path, title: str) -> None:
     ax.axhline(1.0, color="k", lw=0.6, ls="--")
     ax.set_xticks(range(len(tasks)), tasks)
     ax.set_ylabel("return / FP return")
-    ax.set_title(title, fontsize=9)
+    ax.set_title(textwrap.fill(title, 12 + 14 * len(tasks)), fontsize=9)   # a narrow figure (few tasks) wraps it
     ax.legend(ncol=len(methods), fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.1), frameon=False)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -786,7 +787,6 @@ def plot_settings(pairs: pd.DataFrame, path: Path, title: str, unit: str) -> Non
     to the FP and to the PTQ policy its runs evaluated on the same episodes, and (``table.contrast``) to the
     method at the reference setting, with the 95 % CI; 0 is the other policy's own level, so a setting whose
     interval clears 0 is resolved from it."""
-    import textwrap
 
     import matplotlib
 
