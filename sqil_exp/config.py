@@ -246,6 +246,8 @@ class QuantizerConfig:
     calib_samples: int = 2048
     quantize_first: bool = True
     quantize_last: bool = True
+    # the first layer's weight and input bits (rtn_lsq; null: weight_bits / act_bits like every other layer)
+    first_bits: Optional[int] = field(default=None, metadata=KEYED_IF_SET)
     step_init: str = "ptq"         # LSQ steps start from the PTQ scales (ptq) or LSQ's 2 mean|x|/sqrt(Qp)
     learn_steps: bool = True
     # weight-only PTQ of the VLA (AwqConfig, QuaRotConfig) and its QLoRA fine-tuning
@@ -269,6 +271,9 @@ class QuantizerConfig:
             handler(self.name)
         except KeyError as e:
             raise ConfigError(f"{key}.name: got {self.name!r}; {e.args[0]}") from None
+        _require(self.first_bits is None or (self.quantize_first and self.first_bits >= 2), f"{key}.first_bits",
+                 f"got {self.first_bits}; the first layer's bits (>= 2) need quantizer.quantize_first=true "
+                 "(false keeps that layer at full precision)")
         own = type(self).__dataclass_fields__["name"].default
         _require(self.name == own, f"{key}.name",
                  f"got {self.name!r} on the {type(self).__name__} schema, which is {own!r}'s "

@@ -162,3 +162,19 @@ def test_a_recipe_that_no_longer_fits_names_the_file_and_the_fix(tmp_path):
     torch.save({"weights": torch.zeros(2)}, tmp_path / "other.pt")
     with pytest.raises(UserError, match=r"other\.pt: not a policy checkpoint"):
         load_policy(tmp_path / "other.pt")
+
+
+def test_a_fine_tuned_policy_with_its_own_first_layer_bits_loads_with_them(tiny, tmp_path):
+    """``quantizer.first_bits`` through the pipeline: the fine-tuned policy on disk has an 8-bit first layer
+    and the table's bits elsewhere."""
+    from sqil_exp import pipeline
+    from sqil_exp.checkpoint import load_policy
+    from sqil_exp.quant import QuantLinear
+
+    cfg = tiny("method=qat", "seed=3", "quantizer.first_bits=8")
+    pipeline.run(cfg, tmp_path / "run")
+    policy = load_policy(tmp_path / "run" / "stages" / "finetune" / "policy.pt").eval()
+    layers = [m for m in policy.modules() if isinstance(m, QuantLinear)]
+    assert layers[0].wq.bits == 8 and layers[0].aq.bits == 8
+    assert all(m.wq.bits == cfg.quantizer.weight_bits for m in layers[1:])
+    assert len({m.wq.bits for m in layers[1:]}) == 1 and cfg.quantizer.weight_bits != 8

@@ -78,6 +78,7 @@ def test_every_method_builds_its_objective(name, tiny):
     ("saliency.score=logits", "saliency.score"),
     ("saliency.score=mean_action", "saliency.score"),       # the default MLP policy has no action tokens
     ("method.distance=logits_mse", "method.distance"),      # ... nor logits over action bins
+    ("quantizer.first_bits=1", "quantizer.first_bits"),
 ])
 def test_out_of_range_values_fail_naming_the_key(override, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
@@ -124,3 +125,8 @@ def test_the_libero_validation_split_starts_at_initial_state_40_and_is_its_own_s
     with pytest.raises(ConfigError, match="eval.first_episode: got 45: with eval.episodes=10 episodes would start "
                                           "from initial states up to 54"):
         to_typed(compose_cfg(["+experiment=libero_awq", "eval=libero_validation", "eval.first_episode=45"]))
+
+
+def test_the_first_layers_own_bits_need_that_layer_quantized():
+    with pytest.raises(ConfigError, match=r"quantizer\.first_bits: got 8; .*quantize_first=true"):
+        to_typed(compose_cfg(["quantizer.first_bits=8", "quantizer.quantize_first=false"]))

@@ -170,6 +170,21 @@ def test_quantize_can_keep_first_and_last_layer_in_full_precision():
     assert kinds == ["Linear", "ReLU", "QuantLinear", "ReLU", "Linear"]
 
 
+def test_the_first_layer_can_have_its_own_bits():
+    """``first_bits`` sets the first layer's weight and input codes; every other layer keeps the table's. A
+    finer first layer makes a closer PTQ policy on its calibration batch."""
+    x = torch.randn(512, 5)
+    ref = _mlp()(x)
+    coarse = quantize_(_mlp(), QuantizerConfig(weight_bits=4, act_bits=4), x)
+    fine = quantize_(_mlp(), QuantizerConfig(weight_bits=4, act_bits=4, first_bits=8), x)
+    layers = [m for m in fine.modules() if isinstance(m, QuantLinear)]
+    assert [(m.wq.bits, m.aq.bits) for m in layers] == [(8, 8), (4, 4), (4, 4)]
+    with torch.no_grad():
+        assert float((fine(x) - ref).pow(2).mean()) < float((coarse(x) - ref).pow(2).mean())
+    weight_only = quantize_(_mlp(), QuantizerConfig(weight_bits=4, act_bits=None, first_bits=8), x)
+    assert weight_only[0].wq.bits == 8 and weight_only[0].aq is None
+
+
 def test_ptq_error_shrinks_with_bits():
     x = torch.randn(512, 5)
     with torch.no_grad():

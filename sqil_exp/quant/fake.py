@@ -116,17 +116,27 @@ def _chosen(model: nn.Module, cfg: Any) -> list[str]:
     return [n for i, (n, _) in enumerate(layers) if (i > 0 or cfg.quantize_first) and (n not in last or cfg.quantize_last)]
 
 
+def _bits(cfg: Any, first: bool) -> tuple[int, int | None]:
+    """A chosen layer's (weight bits, input bits): ``cfg.first_bits`` for the model's first layer where set."""
+    bits = getattr(cfg, "first_bits", None)
+    if first and bits is not None:
+        return bits, bits if cfg.act_bits else None
+    return cfg.weight_bits, cfg.act_bits
+
+
 def quantize_layout_(model: nn.Module, cfg: Any) -> nn.Module:
     """The layers ``quantize_(model, cfg, calib)`` makes, in place, without calibration: the steps are
     placeholders of the right shapes, an activation quantizer's sign comes with its state (a checkpoint)."""
+    first = quant_layers(model)[0][0]
     for name in _chosen(model, cfg):
         layer = model.get_submodule(name)
         w = layer.weight
+        w_bits, a_bits = _bits(cfg, name == first)
         per_channel = cfg.step_init != "lsq" and cfg.granularity == "channel"
         w_step = torch.ones([w.shape[0]] + [1] * (w.dim() - 1)) if per_channel else torch.ones(())
-        wq = LsqQuantizer(cfg.weight_bits, True, w_step, per_sample=False, learn=cfg.learn_steps)
-        aq = (LsqQuantizer(cfg.act_bits, True, torch.ones(()), per_sample=True, learn=cfg.learn_steps)
-              if cfg.act_bits else None)
+        wq = LsqQuantizer(w_bits, True, w_step, per_sample=False, learn=cfg.learn_steps)
+        aq = (LsqQuantizer(a_bits, True, torch.ones(()), per_sample=True, learn=cfg.learn_steps)
+              if a_bits else None)
         _set(model, name, _WRAP[type(layer)](layer, wq, aq))
     return model
 
@@ -140,20 +150,22 @@ def quantize_(model: nn.Module, cfg: Any, calib: Any) -> nn.Module:
     inputs = _calibrate_inputs(model, chosen, calib) if cfg.act_bits else {}
     channel_dim = 0 if cfg.granularity == "channel" else None
     pct = cfg.act_percentile if cfg.act_range == "percentile" else None
+    first = quant_layers(model)[0][0]
     for name in chosen:
         layer = model.get_submodule(name)
         w = layer.weight
+        w_bits, a_bits = _bits(cfg, name == first)
         if cfg.step_init == "lsq":
-            w_step = LsqQuantizer.lsq_init(w, cfg.weight_bits, True)
+            w_step = LsqQuantizer.lsq_init(w, w_bits, True)
         else:
-            w_step = rtn_step(w, cfg.weight_bits, True, channel_dim)
-        wq = LsqQuantizer(cfg.weight_bits, True, w_step, per_sample=False, learn=cfg.learn_steps)
+            w_step = rtn_step(w, w_bits, True, channel_dim)
+        wq = LsqQuantizer(w_bits, True, w_step, per_sample=False, learn=cfg.learn_steps)
         aq = None
-        if cfg.act_bits:
+        if a_bits:
             x = inputs[name]
             signed = bool((x < 0).any())
-            a_step = (LsqQuantizer.lsq_init(x, cfg.act_bits, signed) if cfg.step_init == "lsq"
-                      else rtn_step(x, cfg.act_bits, signed, None, pct))
-            aq = LsqQuantizer(cfg.act_bits, signed, a_step, per_sample=True, learn=cfg.learn_steps)
+            a_step = (LsqQuantizer.lsq_init(x, a_bits, signed) if cfg.step_init == "lsq"
+                      else rtn_step(x, a_bits, signed, None, pct))
+            aq = LsqQuantizer(a_bits, signed, a_step, per_sample=True, learn=cfg.learn_steps)
         _set(model, name, _WRAP[type(layer)](layer, wq, aq))
     return model
