@@ -171,7 +171,7 @@ def test_a_fine_tuned_policy_with_its_own_first_layer_bits_loads_with_them(tiny,
     from sqil_exp.checkpoint import load_policy
     from sqil_exp.quant import QuantLinear
 
-    cfg = tiny("method=qat", "seed=3", "quantizer.first_bits=8")
+    cfg = tiny("method=qat", "seed=61", "quantizer.first_bits=8")   # its own seed: other tests look up theirs in the shared cache
     pipeline.run(cfg, tmp_path / "run")
     policy = load_policy(tmp_path / "run" / "stages" / "finetune" / "policy.pt").eval()
     layers = [m for m in policy.modules() if isinstance(m, QuantLinear)]
