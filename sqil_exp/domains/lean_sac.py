@@ -139,10 +139,11 @@ class LeanSac:
         and the bootstrap's discount gamma^m."""
         n = self.n_step
         j = idx[:, None] + torch.arange(n)                                   # (B, n) the transitions summed
-        ended = torch.cumsum(self.buf["last"][j.clamp(max=self.size - 1)], 1)
+        stored = j.clamp(max=self.size - 1)                                  # past the newest: masked below
+        ended = torch.cumsum(self.buf["last"][stored], 1)
         keep = (j < self.size) & (torch.cat([torch.zeros_like(ended[:, :1]), ended[:, :-1]], 1) == 0)
         m = keep.sum(1)                                                      # >= 1: the transition itself
-        rew = (self.buf["rew"][j.clamp(max=self.size - 1)] * GAMMA ** torch.arange(n) * keep).sum(1)
+        rew = (self.buf["rew"][stored] * GAMMA ** torch.arange(n) * keep).sum(1)
         end = idx + m - 1
         return rew, self.buf["next"][end], self.buf["term"][end], GAMMA ** m.to(rew.dtype)
 

@@ -107,31 +107,24 @@ def fold_batchnorm_(model: nn.Module) -> nn.Module:
     return model
 
 
-def _chosen(model: nn.Module, cfg: Any) -> list[str]:
-    """The layers ``quantize_`` replaces: every Linear and Conv2d but the first / the outputs as ``cfg`` says."""
+def _chosen(model: nn.Module, cfg: Any) -> list[tuple[str, int, int | None]]:
+    """The layers ``quantize_`` replaces, each with its (weight bits, input bits): every Linear and Conv2d but
+    the first / the outputs as ``cfg`` says; the first layer at ``cfg.first_bits`` where that is set."""
     layers = quant_layers(model)
     if not layers:
         raise ValueError("quantize_: the model has no Linear or Conv2d layer to quantize")
     last = set(getattr(model, "output_layers", [layers[-1][0]]))   # e.g. every action branch's output
-    return [n for i, (n, _) in enumerate(layers) if (i > 0 or cfg.quantize_first) and (n not in last or cfg.quantize_last)]
-
-
-def _bits(cfg: Any, first: bool) -> tuple[int, int | None]:
-    """A chosen layer's (weight bits, input bits): ``cfg.first_bits`` for the model's first layer where set."""
-    bits = getattr(cfg, "first_bits", None)
-    if first and bits is not None:
-        return bits, bits if cfg.act_bits else None
-    return cfg.weight_bits, cfg.act_bits
+    first = getattr(cfg, "first_bits", None)
+    return [(n, cfg.weight_bits, cfg.act_bits) if i > 0 or first is None else (n, first, first if cfg.act_bits else None)
+            for i, (n, _) in enumerate(layers) if (i > 0 or cfg.quantize_first) and (n not in last or cfg.quantize_last)]
 
 
 def quantize_layout_(model: nn.Module, cfg: Any) -> nn.Module:
     """The layers ``quantize_(model, cfg, calib)`` makes, in place, without calibration: the steps are
     placeholders of the right shapes, an activation quantizer's sign comes with its state (a checkpoint)."""
-    first = quant_layers(model)[0][0]
-    for name in _chosen(model, cfg):
+    for name, w_bits, a_bits in _chosen(model, cfg):
         layer = model.get_submodule(name)
         w = layer.weight
-        w_bits, a_bits = _bits(cfg, name == first)
         per_channel = cfg.step_init != "lsq" and cfg.granularity == "channel"
         w_step = torch.ones([w.shape[0]] + [1] * (w.dim() - 1)) if per_channel else torch.ones(())
         wq = LsqQuantizer(w_bits, True, w_step, per_sample=False, learn=cfg.learn_steps)
@@ -147,14 +140,12 @@ def quantize_(model: nn.Module, cfg: Any, calib: Any) -> nn.Module:
     ``calib``: a batch of observations (a tensor, or a dict of tensors) the activation ranges come from.
     """
     chosen = _chosen(model, cfg)
-    inputs = _calibrate_inputs(model, chosen, calib) if cfg.act_bits else {}
+    inputs = _calibrate_inputs(model, [name for name, *_ in chosen], calib) if cfg.act_bits else {}
     channel_dim = 0 if cfg.granularity == "channel" else None
     pct = cfg.act_percentile if cfg.act_range == "percentile" else None
-    first = quant_layers(model)[0][0]
-    for name in chosen:
+    for name, w_bits, a_bits in chosen:
         layer = model.get_submodule(name)
         w = layer.weight
-        w_bits, a_bits = _bits(cfg, name == first)
         if cfg.step_init == "lsq":
             w_step = LsqQuantizer.lsq_init(w, w_bits, True)
         else:
