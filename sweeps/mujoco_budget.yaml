@@ -2,11 +2,14 @@
 # fine-tune's steps, with FP and PTQ as references, on walker-stand and finger-spin. The fine-tune's rate
 # is constant (trainer=dmc), so a longer budget continues the shorter one's checkpoint: the 100k runs
 # cost 100k steps each, not 143k. --paper adds the paper's 1M.
+# The default budget is picked from this table, so it runs on validation episodes (eval.first_episode=1000),
+# which no other report shows; Table "mujoco" then reports the chosen budget on its own episodes.
 # Run:     python -m sqil_exp.sweep sweeps/mujoco_budget.yaml
 # Report:  python -m sqil_exp.report sweeps/mujoco_budget.yaml
 name: mujoco_budget
-title: "DeepMind Control, W4A4: return against fine-tune steps"
+title: "DeepMind Control, W4A4: return against fine-tune steps (validation episodes)"
 experiment: dmc_w4a4
+overrides: [eval.first_episode=1000]
 params:
   env: dmc/walker_stand,dmc/finger_spin
   method: fp,ptq,qat,lppd,qrd,sqil
