@@ -336,6 +336,11 @@ def render_scan(spec: TableSpec, runs: pd.DataFrame, failed: list[Path], source:
     return pd.DataFrame(), "\n".join(lines) + "\n", pd.DataFrame(columns=PAIR_COLUMNS)
 
 
+def _label(table, value):
+    """The name ``table.labels`` gives a swept value (the value itself without one)."""
+    return next((name for k, name in table.labels.items() if same_value(k, value)), value)
+
+
 def binomial_se(agg: pd.DataFrame, scale: float) -> pd.DataFrame:
     """Where one seed stands behind a success rate, its spread is the binomial standard error of the
     episodes, sqrt(p (1 - p) / n), not a (zero) std over seeds; ``error`` says which one a cell shows."""
@@ -383,6 +388,8 @@ def render(spec: TableSpec, runs: pd.DataFrame, failed: list[Path],
         wide = wide[[c for c in order if c in wide.columns]]
     if order and rows == "method" and index == rows:
         wide = wide.loc[[r for r in order if r in wide.index]]
+    if table.labels:
+        wide = wide.rename(columns=lambda c: _label(table, c), index=lambda r: _label(table, r))
     if rows == "method" and index == rows:
         wide.insert(0, "episodes", agg.groupby("method")["n_episodes"].min().reindex(wide.index).astype(int))
     if "expert.expert_return_mean" in runs and rows == "task":

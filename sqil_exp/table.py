@@ -87,6 +87,9 @@ class Layout:
     # the setting a contrast sets every other against (pivot key -> value, e.g. {method.beta: 2}, the paper's
     # default in an ablation); without it, the first setting (a default such as null, else the smallest number)
     reference: Dict[str, Any] = field(default_factory=dict)
+    # the name a swept value of the rows or columns shows in the table (value -> name, e.g. {"null": 4 (every
+    # layer)}); the csv and the pairs keep the value
+    labels: Dict[str, str] = field(default_factory=dict)
     effect: Optional[float] = None  # the difference the table is meant to resolve, in the metric's units
     target_pairs: List[List[str]] = field(default_factory=list)   # eval.target_halfwidth's pairs (default: all)
     fit: bool = False               # each policy on the demo states (action MSE, final losses)
@@ -379,6 +382,11 @@ def _check(spec: TableSpec, file: str, full: bool = True) -> None:
         values = spec.swept(k)
         if values and not any(same_value(v, x) for x in values):
             fail(f"table.reference.{k}", f"got {v!r}; one of the values the spec sweeps ({', '.join(values)})")
+    shown = [x for k in (t.rows, t.columns) for x in spec.swept(k)]
+    for k in t.labels:
+        if shown and not any(same_value(k, x) for x in shown):
+            fail(f"table.labels.{k}", f"not a value the table's rows or columns sweep ({', '.join(shown)}); "
+                                      "a label names one of them")
     if t.rows == t.columns and not t.conditions:
         fail("table.columns", f"the same as table.rows ({t.rows}); one of them is method, the other task")
     if t.scale <= 0:

@@ -27,3 +27,4 @@ table:
   effect: 50
   fit: true
   contrast: true                # each method with an 8-bit first layer against itself at 4 bits
+  labels: {"null": 4 (every layer), "8": 8 (first layer)}

@@ -366,6 +366,9 @@ def test_a_run_folder_deploys_end_to_end(tmp_path):
     entry = deploy(DeployConfig(run_dir=str(run), check_states=300, calib_states=200, rollout=1))
     saved = json.loads((run / "deploy" / "check.json").read_text())["learned"]
     assert saved["integer_kernels_run"] and entry["kernels"]["integer_kernels"] == {"MatMulInteger": 3}
+    # a run saved before quantizer.first_bits existed: every layer at the quantizer's bits
+    assert saved["quantizer"] == {"weight_bits": 4, "act_bits": 4, "granularity": "tensor", "quantize_first": True,
+                                  "first_bits": None}
     c = saved["action_check"]
     assert c["int8_ort_vs_reference"]["max_abs"] < FLOAT_TOL and c["int8_ort_vs_reference"]["frac_states_over_tol"] == 0
     assert c["code_flips"]["same_actions_as_deployed_session"] and c["explanation"]

@@ -333,6 +333,23 @@ def test_a_table_can_pivot_on_any_config_key_it_sweeps(tmp_path):
     assert df.loc["sqil (method.beta=2.0) vs fp", "variant"] == "method.beta=2.0"
 
 
+def test_a_label_names_a_swept_value_in_the_table_and_the_pairs_keep_the_value(tmp_path):
+    """``table.labels: {"2.0": "2 (default)"}`` renames that column's header; the csv and the pairs' names
+    keep the swept value, so a report's rows still say what was run."""
+    spec = _ablation(tmp_path, "{rows: method, columns: method.beta, metric: return, labels: {'2': 2 (default)}}")
+    _, md = write_report(load_spec(spec), tmp_path / "runs", tmp_path / "reports", command="x")
+    header = next(line for line in md.read_text().splitlines() if line.startswith("| method"))
+    assert [c.strip() for c in header.strip("|").split("|")] == ["method", "episodes", "1.5", "2 (default)", "10.0"]
+    pairs = pd.read_csv(tmp_path / "reports" / "ablation_pairs.csv")["pair"]
+    assert "sqil (method.beta=2.0) vs fp" in set(pairs)
+
+
+def test_a_label_for_a_value_the_table_does_not_sweep_is_refused():
+    with pytest.raises(SpecError, match=r"table.labels.3: not a value the table's rows or columns sweep"):
+        parse({"name": "x", "experiment": "dmc_w4a4", "params": {"method": "sqil", "method.beta": "1.5,2,10"},
+               "table": {"rows": "method", "columns": "method.beta", "labels": {"3": "three"}}}, "x.yaml")
+
+
 def test_an_ablation_sets_each_setting_against_the_named_reference_and_plots_them(tmp_path):
     """``table.reference: {method.beta: 2}`` (the default beta) makes it the contrast's reference instead of
     the smallest beta; ``plot: true`` draws each beta's paired difference to FP with its CI."""
