@@ -1,27 +1,26 @@
 """Reports from run folders alone: ``python -m sqil_exp.report TABLE [RUN_ROOT ...]``.
 
 Every run folder holds ``metrics.json``; this module collects them (from one table's folder, or from
-several, e.g. one per task a sweep ran apart) into a tidy frame (one row per run), aggregates over seeds, and writes ``reports/<name>.csv`` and ``reports/<name>.md`` in the
-layout the table spec's ``table`` asks for (:mod:`sqil_exp.table`), with the paper's figure beside
-ours where it has one.
+several, e.g. one per task a sweep ran apart) into a tidy frame (one row per run), aggregates over seeds,
+and writes ``reports/<name>.csv`` and ``reports/<name>.md`` in the layout the table spec's ``table`` asks
+for (:mod:`sqil_exp.table`), with the paper's figure beside ours where it has one, the paired comparisons
+of :mod:`sqil_exp.paired` and the figures of :mod:`sqil_exp.plots`.
 """
 from __future__ import annotations
 
 import argparse
 import datetime as dt
 import json
-import textwrap
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import pandas as pd
 
-from . import stats
+from .paired import PAIR_COLUMNS, REFERENCES, bits_label, comparisons, paired_section, rank, variant_keys, variant_labels
+from .plots import plot, plot_budget, plot_conditions, plot_settings
 from .provenance import commit
-from .stats import sign_test  # noqa: F401  (the name the tests know)
 from .table import CONF, PIVOTS, REQUIRED_FOR_REPORT, SpecError, TableSpec, exit_with, load_table, parse, same_value
-from .table import pairs as table_pairs
 
 COMMAND_FILE = "sweep_command.txt"   # in a table's run folder: the sweep commands that made it, one a line
 KEYS = ["task", "method", "quantizer", "weight_bits", "act_bits", "beta", "p", "distance", "weighting",
@@ -35,10 +34,6 @@ def _with_setting(runs: pd.DataFrame) -> pd.DataFrame:
         return runs
     setting = runs["setting"] if "setting" in runs else pd.Series(None, index=runs.index, dtype=object)
     return runs.assign(setting=setting.where(setting.notna(), runs["quantizer"]))
-
-
-def _bits(runs: pd.DataFrame) -> pd.Series:
-    return "W" + runs["weight_bits"].astype(str) + "A" + runs["act_bits"].astype(str)
 
 
 def _stage_keys(run_dir: str | Path) -> dict[str, str]:
@@ -156,7 +151,7 @@ def aggregate(runs: pd.DataFrame, metric: str, prefix: str = "evaluate.", scale:
                 n_seeds=("seed", "nunique")).reset_index()
     out["std"] = out["std"].fillna(0.0)
     out.insert(keys.index("act_bits") + 1, "metric", metric)
-    out["bits"] = _bits(out)
+    out["bits"] = bits_label(out)
     return out
 
 
@@ -270,7 +265,7 @@ def render_conditions(spec: TableSpec, runs: pd.DataFrame, failed: list[Path],
                       source: Provenance) -> tuple[pd.DataFrame, str, pd.DataFrame]:
     """Methods as rows, (condition, metric) pairs as columns: the layout of NoCrash-style tables."""
     table = spec.table
-    pivots = _variant_keys(table)      # e.g. a recipe table's demos.episodes: a row per method and value
+    pivots = variant_keys(table)      # e.g. a recipe table's demos.episodes: a row per method and value
     runs = with_pivots(table, runs)
     extra = [k for k in pivots if k not in KEYS]
     parts = []
@@ -331,7 +326,7 @@ def render_scan(spec: TableSpec, runs: pd.DataFrame, failed: list[Path], source:
     lines = _header(spec, runs, source, "none yet: these runs stopped before their evaluation")
     lines += ["No evaluation in these runs (they stopped before it, e.g. `stop_after=quantize`): the table's "
               f"{table.metric} and its paired comparisons come once the sweep runs in full.", "",
-              policy_fit(runs, table.order, _variant_keys(table))]
+              policy_fit(runs, table.order, variant_keys(table))]
     lines += _footer(spec, failed)
     return pd.DataFrame(), "\n".join(lines) + "\n", pd.DataFrame(columns=PAIR_COLUMNS)
 
@@ -383,7 +378,7 @@ def render(spec: TableSpec, runs: pd.DataFrame, failed: list[Path],
         wide = wide.rename(columns={0: "no fine-tune"})
     if cols == "demo_noise" or cols in config_pivots(table):   # a default (noise-free, null) first, numbers in order
         ref = table.reference.get(cols, object())                 # ... or the table's reference setting first
-        wide = wide[sorted(wide.columns, key=lambda c: (not same_value(c, ref), _rank(c)))]
+        wide = wide[sorted(wide.columns, key=lambda c: (not same_value(c, ref), rank(c)))]
     if order and cols == "method":
         wide = wide[[c for c in order if c in wide.columns]]
     if order and rows == "method" and index == rows:
@@ -405,7 +400,7 @@ def render(spec: TableSpec, runs: pd.DataFrame, failed: list[Path],
     pairs, notes = comparisons(spec, runs)
     lines += ["", paired_section(spec, pairs, notes)]
     if table.fit:
-        lines += ["", policy_fit(runs, order, _variant_keys(table))]
+        lines += ["", policy_fit(runs, order, variant_keys(table))]
     if table.stage_times:
         lines += ["", stage_times(runs)]
     lines += _footer(spec, failed, runs)
@@ -424,7 +419,7 @@ def policy_fit(runs: pd.DataFrame, order: list | None, variants: list[str] = ())
     (SQIL), the ratio of the distillation term's gradient norm to the BC term's. Precise where tens of
     rollouts are not: it shows whether a fine-tune moved the quantized policy towards FP or away."""
     rows = []
-    labels = _variants(runs, list(variants)) if variants else pd.Series("", index=runs.index)
+    labels = variant_labels(runs, list(variants)) if variants else pd.Series("", index=runs.index)
     for r, v in zip(runs.to_dict("records"), labels):
         stage = next((s for s in ("finetune", "quantize", "fp") if pd.notna(r.get(f"{s}.action_mse"))), None)
         if stage is not None:
@@ -483,206 +478,6 @@ def stage_times(runs: pd.DataFrame) -> str:
             "minutes in all):\n\n" + t.to_markdown(index=False))
 
 
-def _field(metric: str) -> str:
-    """The episodes.jsonl field behind a table metric: success_rate -> success, return_mean -> return."""
-    return {"success_rate": "success", "return": "return"}.get(metric, metric.removesuffix("_mean"))
-
-
-def _methods(spec: TableSpec, runs: pd.DataFrame) -> list[str]:
-    present = list(dict.fromkeys(runs["method"]))
-    return [m for m in spec.table.order if m in present] + [m for m in present if m not in spec.table.order]
-
-
-def _same_fp(x, y) -> bool:
-    return x == y or (pd.isna(x) and pd.isna(y))
-
-
-def _variant_keys(layout) -> list[str]:
-    """A table's pivots other than task and method: each value of them is its own variant of a method."""
-    return [k for k in (layout.rows, layout.columns) if k not in ("task", "method")]
-
-
-def _variants(runs: pd.DataFrame, keys: list[str]) -> pd.Series:
-    """Each run's values of the table's pivots other than task and method (e.g. setting and bits in a PTQ map),
-    as one label; "" when the table has none: then a method is one row of the table."""
-    if not keys:
-        return pd.Series("", index=runs.index)
-    label = {"bits": _bits, "steps": lambda r: r["steps"].map(lambda n: f"{n} steps" if n else "no fine-tune"),
-             "fp_steps": lambda r: r["fp_steps"].map(lambda n: f"FP {n} steps")}
-    named = lambda k: runs[k].astype(str) if k in PIVOTS else k + "=" + runs[k].astype(str)   # noqa: E731
-    cols = [label[k](runs) if k in label else named(k) for k in keys]
-    return pd.Series([" ".join(v) for v in zip(*cols)], index=runs.index)
-
-
-DEFAULTS = ("null", "noise-free", "none", "")   # pivot values that name a default: a contrast's reference
-
-
-def _rank(v) -> tuple:
-    """A pivot value's place: a default (null, noise-free) first, then numbers ascending, then names."""
-    if v is None or isinstance(v, str) and v in DEFAULTS:
-        return (0, 0.0, "")
-    try:
-        return (1, float(v), "")
-    except (TypeError, ValueError):
-        return (2, 0.0, str(v))
-
-
-def _default_first(runs: pd.DataFrame, keys: list[str], reference: Mapping | None = None) -> pd.Series:
-    """Each run's rank by its values of ``keys`` (:func:`_rank`), the ``reference`` setting (``table.reference``)
-    before all; a contrast (``table.contrast``) sets every variant against the first."""
-    def is_reference(r: dict) -> bool:
-        return bool(reference) and all(k in r and same_value(r[k], v) for k, v in reference.items())
-
-    ranks = [(not is_reference(r),) + tuple(_rank(r[k]) for k in keys if k in r) for r in runs.to_dict("records")]
-    order = {r: i for i, r in enumerate(sorted(set(ranks)))}
-    return pd.Series([order[r] for r in ranks], index=runs.index, dtype=int)
-
-
-REFERENCE = "\0reference"   # b's side of a pair is each a-run's own evaluation of b's policy (see REFERENCES)
-REFERENCES = {"fp": "evaluate_fp", "ptq": "evaluate_quantize"}   # the reference evaluations a run makes
-
-
-def _variant_pairs(runs: pd.DataFrame, pairs: list[tuple[str, str]],
-                   contrast: bool = False) -> list[tuple[str, str, str, str]]:
-    """(a, b, a's variant, b's variant): each variant of a against b's same variant, or against b's only one
-    (the FP policy of a PTQ map is one row however many quantizer settings the map has). A table that runs
-    no FP (or PTQ) row, e.g. a PTQ map or a sweep of SQIL's settings, pairs each method with the FP (PTQ)
-    evaluation its own runs made of the same episodes."""
-    out, methods = [], set(runs["method"])
-    if contrast:       # each variant against the method's first: the same policy family under two settings
-        for a in dict.fromkeys(runs.sort_values("_rank", kind="stable")["method"]):
-            mine = runs[runs["method"] == a].sort_values("_rank", kind="stable")
-            va = list(dict.fromkeys(mine["_variant"]))
-            out += [(a, a, v, va[0]) for v in va[1:]]
-    for a, b in pairs:
-        vb_all = list(dict.fromkeys(runs.loc[runs["method"] == b, "_variant"]))
-        for va in dict.fromkeys(runs.loc[runs["method"] == a, "_variant"]):
-            if va in vb_all:
-                out.append((a, b, va, va))
-            elif len(vb_all) == 1:
-                out.append((a, b, va, vb_all[0]))
-    for b in REFERENCES:
-        if b not in methods:
-            out += [(a, b, va, REFERENCE) for a in sorted(methods, key=str) if a not in ("fp", b)
-                    for va in dict.fromkeys(runs.loc[runs["method"] == a, "_variant"])]
-    return out
-
-
-def comparisons(spec: TableSpec, runs: pd.DataFrame) -> tuple[pd.DataFrame, list[str]]:
-    """Every pair of :func:`sqil_exp.table.pairs` on the same episodes (same task, training seed, condition,
-    eval seed and episode; two runs from different FP policies are not paired, see _mixed_fp), for each task
-    (and each condition and metric of a table over conditions): :func:`sqil_exp.stats.compare`. Also the
-    report's notes on what could not be paired."""
-    t = spec.table
-    if t.conditions:
-        cells = [(c, m.label or m.name, _field(m.name), m.scale, m.name == "success_rate",
-                  m.effect if m.effect is not None else t.effect) for m in t.metrics for c in t.conditions]
-    else:
-        cells = [(None, t.metric, _field(t.metric), t.scale, t.rate or t.metric == "success_rate", t.effect)]
-    logs = {d: stats.read_episodes(d) for d in runs["run_dir"]}            # each run's episodes, read once
-    missing = runs[[logs[d] is None for d in runs["run_dir"]]]
-    runs = runs.assign(_variant=_variants(runs, _variant_keys(t)), _rank=_default_first(runs, _variant_keys(t), t.reference))
-    rows, dropped = [], 0
-    for a, b, va, vb in _variant_pairs(runs, table_pairs(_methods(spec, runs), t.paired), t.contrast):
-        own = a == b       # a contrast: two settings of one method, each with the FP policy its setting trains
-        for task, g in runs.groupby("task", sort=False):
-            data = {cell[:2]: ([], [], [], []) for cell in cells}         # seed, stratum, a, b
-            for seed, gs in g.groupby("seed"):
-                ra = gs[(gs["method"] == a) & (gs["_variant"] == va)]
-                rb = ra if vb == REFERENCE else gs[(gs["method"] == b) & (gs["_variant"] == vb)]
-                if ra.empty or rb.empty or not (own or _same_fp(ra["fp_key"].iloc[0], rb["fp_key"].iloc[0])):
-                    continue
-                la = logs[ra["run_dir"].iloc[0]]
-                lb = stats.read_episodes(ra["run_dir"].iloc[0], REFERENCES[b]) if vb == REFERENCE \
-                    else logs[rb["run_dir"].iloc[0]]
-                if la is None or lb is None:
-                    continue
-                for cond, label, fld, scale, *_ in cells:
-                    ea = stats.episode_values([r for r in la if cond is None or r.get("condition") == cond], fld, scale)
-                    eb = stats.episode_values([r for r in lb if cond is None or r.get("condition") == cond], fld, scale)
-                    both = stats.pair_episodes(ea, eb, f"{task}, seed {seed}, {a} vs {b}")
-                    dropped += len(ea) + len(eb) - 2 * len(both)
-                    cols = data[cond, label]
-                    for key, xa, xb in both:
-                        cols[0].append(seed), cols[1].append(key[0]), cols[2].append(xa), cols[3].append(xb)
-            for cond, label, _, _, rate, effect in cells:
-                seeds, strata, xa, xb = data[cond, label]
-                if not xa:
-                    continue
-                c = stats.compare(seeds, strata, xa, xb, rate=rate)
-                verdict = "resolved" if c.resolved else f"not resolved at n = {c.n} (MDE {c.mde:.1f})"
-                shown_b = "" if vb in ("", va, REFERENCE) else f" ({vb})"
-                name = f"{a}{f' ({va})' if va else ''} vs {b}{shown_b}"
-                rows.append({"pair": name, "first": a, "second": b, "variant": va, "task": task, "condition": cond,
-                             "metric": label, "seeds": c.seeds, "episodes": c.n, "both": c.both,
-                             "first_only": c.first_only, "second_only": c.second_only, "neither": c.neither,
-                             "sign_p": c.sign_p, "difference": c.difference, "ci_low": c.ci_low,
-                             "ci_high": c.ci_high, "se": c.se, "mde": c.mde, "effect": effect,
-                             "mde_below_effect": None if effect is None else bool(c.mde < effect),
-                             "resolved": c.resolved, "verdict": verdict, "interval": c.method})
-    notes = []
-    if len(missing) == len(runs):
-        notes.append(f"No run of the table has per-episode results (stages/evaluate/episodes.jsonl, written by "
-                     f"evaluations since the episode log), so none of its {len(runs)} runs can be paired.")
-    elif len(missing):
-        shown = ", ".join(f"{r.task}/{r.method}/seed {r.seed}" for r in missing.head(6).itertuples())
-        notes.append(f"{len(missing)} of {len(runs)} runs have no per-episode results "
-                     f"(stages/evaluate/episodes.jsonl): {shown}{', ...' if len(missing) > 6 else ''}; "
-                     "their pairs are left out.")
-    if dropped:
-        notes.append(f"{dropped} episodes that only one run of a pair has were left out of its pair.")
-    return pd.DataFrame(rows, columns=PAIR_COLUMNS), notes
-
-
-PAIR_COLUMNS = ["pair", "first", "second", "variant", "task", "condition", "metric", "seeds", "episodes", "both", "first_only",
-                "second_only", "neither", "sign_p", "difference", "ci_low", "ci_high", "se", "mde", "effect",
-                "mde_below_effect", "resolved", "verdict", "interval"]
-
-
-def paired_section(spec: TableSpec, pairs: pd.DataFrame, notes: list[str]) -> str:
-    """The report's "Paired comparisons": each pair's difference, 95 % CI, MDE and verdict (:mod:`sqil_exp.stats`)."""
-    t = spec.table
-    head = "Paired comparisons"
-    if pairs.empty:
-        return "\n\n".join([f"{head}: none (no two methods of the table on the same episodes)."] + notes)
-
-    effects = sorted({e for e in pairs["effect"].dropna()})
-    unit = "points" if (t.scale == 100 or any(m.scale == 100 for m in t.metrics)) else "in the metric's units"
-    meant = (f"; the table is meant to resolve {', '.join(f'{e:g}' for e in effects)} {unit}" if effects
-             else "; the table declares no effect to resolve (table.effect)")
-    rate = pairs["both"].notna().any()
-    text = (f"{head} (first method - second on the same episodes and training seeds; 95 % CI from a "
-            "bootstrap over training seeds, then episodes within each task/condition; MDE = 2.80 s.e., the "
-            "difference seen with 80 % power at alpha 0.05 and this n; resolved = the CI excludes 0"
-            f"{meant}" + ("; for success rates the episodes solved by both, by the first only, by the second "
-                          "only, by neither, and the exact sign test on those solved by one only" if rate else "")
-            + "):")
-    out = pd.DataFrame({"pair": pairs["pair"]})
-    if pairs["task"].nunique() > 1:
-        out["task"] = pairs["task"]
-    if pairs["condition"].notna().any():
-        out["condition"] = pairs["condition"]
-    if pairs["metric"].nunique() > 1:
-        out["metric"] = pairs["metric"]
-    out["seeds"], out["episodes"] = pairs["seeds"], pairs["episodes"]
-    if rate:
-        for c, name in [("both", "both"), ("first_only", "first only"), ("second_only", "second only"),
-                        ("neither", "neither")]:
-            out[name] = [("-" if pd.isna(v) else str(int(v))) for v in pairs[c]]
-        out["sign-test p"] = ["-" if pd.isna(v) else f"{v:.3g}" for v in pairs["sign_p"]]
-    out["difference"] = [f"{v:+.1f}" for v in pairs["difference"]]
-    out["95 % CI"] = [f"[{lo:+.1f}, {hi:+.1f}]" for lo, hi in zip(pairs["ci_low"], pairs["ci_high"])]
-    out["MDE"] = [f"{v:.1f}" for v in pairs["mde"]]
-    out["MDE < effect"] = ["-" if pd.isna(e) else ("yes" if m < e else "no") + f" ({e:g})"
-                           for m, e in zip(pairs["mde"], pairs["effect"])]
-    out["verdict"] = pairs["verdict"]
-    align = ["left" if c in ("pair", "task", "condition", "metric", "verdict") else "right" for c in out]
-    lines = [text, out.to_markdown(index=False, disable_numparse=True, colalign=align)]
-    if (pairs["seeds"] == 1).all():
-        notes = ["One training seed: the intervals are over the evaluation episodes only, not over training runs."] + notes
-    return "\n\n".join(lines + notes)
-
-
 def per_condition(runs: pd.DataFrame, metric: str, scale: float, order: list | None, label: str) -> str:
     """Each condition's (e.g. each LIBERO task's) metric per method, pooled over seeds."""
     cols = sorted({c.split(".")[1] for c in runs if c.startswith("evaluate.") and c.count(".") == 2
@@ -694,145 +489,6 @@ def per_condition(runs: pd.DataFrame, metric: str, scale: float, order: list | N
     if order:
         g = g.loc[[m for m in order if m in g.index]]
     return f"{metric}{' (%)' if scale == 100 else ''} per {label}:\n\n" + g.round(0).astype(int).to_markdown()
-
-
-def plot(agg: pd.DataFrame, path: Path, title: str) -> None:
-    """Grouped bars: each task's methods as a fraction of that task's FP return, std as error bars."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    tasks = list(dict.fromkeys(agg["task"]))
-    methods = list(dict.fromkeys(agg["method"]))
-    fp = agg[agg["method"] == "fp"].set_index("task")["mean"]
-    fig, ax = plt.subplots(figsize=(1.6 + 1.4 * len(tasks), 3.6))
-    width = 0.8 / len(methods)
-    for i, m in enumerate(methods):
-        sub = agg[agg["method"] == m].set_index("task").reindex(tasks)
-        denom = fp.reindex(tasks).where(lambda v: v.abs() > 1e-9)
-        ax.bar([t + (i - len(methods) / 2 + 0.5) * width for t in range(len(tasks))], sub["mean"] / denom,
-               width, yerr=sub["std"] / denom, label=m, capsize=2)
-    ax.axhline(1.0, color="k", lw=0.6, ls="--")
-    ax.set_xticks(range(len(tasks)), tasks)
-    ax.set_ylabel("return / FP return")
-    ax.set_title(textwrap.fill(title, 12 + 14 * len(tasks)), fontsize=9)   # a narrow figure (few tasks) wraps it
-    ax.legend(ncol=len(methods), fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.1), frameon=False)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def plot_budget(agg: pd.DataFrame, path: Path, title: str) -> None:
-    """One panel per task: each fine-tuned method's metric against its fine-tune steps (log axis), std over
-    seeds as error bars; the policies without a fine-tune (FP, PTQ) as horizontal lines."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    tasks = list(dict.fromkeys(agg["task"]))
-    fig, axes = plt.subplots(1, len(tasks), figsize=(0.6 + 3.6 * len(tasks), 3.4), squeeze=False)
-    for ax, task in zip(axes[0], tasks):
-        sub = agg[agg["task"] == task]
-        for m, g in sub.groupby("method", sort=False):
-            g = g.sort_values("steps")
-            if (g["steps"] == 0).all():
-                ax.axhline(g["mean"].iloc[0], lw=0.8, ls="--" if m == "fp" else ":", color="k" if m == "fp" else "grey",
-                           label=m)
-            else:
-                g = g[g["steps"] > 0]
-                ax.errorbar(g["steps"], g["mean"], yerr=g["std"], marker="o", ms=3, capsize=2, label=m)
-        ax.set_xscale("log")
-        budgets = sorted(set(sub.loc[sub["steps"] > 0, "steps"]))
-        ax.set_xticks(budgets, [f"{b / 1000:g}k" for b in budgets])    # the budgets run, not log decades
-        ax.minorticks_off()
-        ax.set_xlabel("fine-tune steps")
-        ax.set_title(task, fontsize=9)
-    axes[0][0].set_ylabel(str(agg["metric"].iloc[0]))
-    axes[0][-1].legend(fontsize=7, frameon=False, loc="center left", bbox_to_anchor=(1.0, 0.5))
-    fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def plot_conditions(agg: pd.DataFrame, path: Path, title: str) -> None:
-    """One panel per metric: each condition's methods as grouped bars, std over seeds as error bars."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    metrics = list(dict.fromkeys(agg["metric"]))
-    conds = list(dict.fromkeys(agg["condition"]))
-    methods = list(dict.fromkeys(agg["method"]))
-    fig, axes = plt.subplots(1, len(metrics), figsize=(1.5 + 2.2 * len(conds) * len(metrics) / 2, 3.4), squeeze=False)
-    width = 0.8 / len(methods)
-    for ax, metric in zip(axes[0], metrics):
-        for i, m in enumerate(methods):
-            sub = agg[(agg["metric"] == metric) & (agg["method"] == m)].set_index("condition").reindex(conds)
-            ax.bar([c + (i - len(methods) / 2 + 0.5) * width for c in range(len(conds))], sub["mean"], width,
-                   yerr=sub["std"], label=m, capsize=2)
-        ax.set_xticks(range(len(conds)), conds)
-        ax.set_ylim(0, 105)
-        ax.set_title(metric, fontsize=9)
-    axes[0][0].legend(ncol=len(methods), fontsize=7, loc="upper center", bbox_to_anchor=(0.5 * len(metrics), -0.1),
-                      frameon=False)
-    fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def _setting_rank(label: str) -> tuple:
-    """A variant label's place (``method.beta=1.5`` before ``method.beta=10``): its values' :func:`_rank`."""
-    return tuple(_rank(part.split("=", 1)[1]) if "=" in part else (2, 0.0, part) for part in label.split(" "))
-
-
-def plot_settings(pairs: pd.DataFrame, path: Path, title: str, unit: str) -> None:
-    """One panel per task: each setting of a method (an ablation's beta, p, k, ...) as its paired difference
-    to the FP and to the PTQ policy its runs evaluated on the same episodes, and (``table.contrast``) to the
-    method at the reference setting, with the 95 % CI; 0 is the other policy's own level, so a setting whose
-    interval clears 0 is resolved from it."""
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    refs = pairs[pairs["second"].isin(list(REFERENCES)) | (pairs["first"] == pairs["second"])]   # and the contrasts
-    tasks = list(dict.fromkeys(refs["task"]))
-    settings = sorted(dict.fromkeys(refs["variant"].fillna("")), key=_setting_rank)
-    keys = list(dict.fromkeys(part.split("=", 1)[0] for v in settings for part in v.split(" ") if "=" in part))
-
-    def values(label: str, sep: str) -> str:        # "a.b=1.5 c=d" -> "1.5<sep>d": the keys go on the axis
-        return sep.join(part.split("=", 1)[-1] for part in label.split(" "))
-
-    series = list(dict.fromkeys(zip(refs["first"], refs["second"])))
-    versus = {(a, b): p.split(" vs ", 1)[1] for a, b, p in zip(refs["first"], refs["second"], refs["pair"])}
-    versus = {k: v if "(" not in v else v.split(" (", 1)[0] + f" ({values(v.split(' (', 1)[1].rstrip(')'), ', ')})"
-              for k, v in versus.items()}
-    fig, axes = plt.subplots(1, len(tasks), figsize=(1.2 + (1.0 + 0.55 * len(settings)) * len(tasks), 3.4),
-                             squeeze=False)
-    for ax, task in zip(axes[0], tasks):
-        for i, (a, b) in enumerate(series):
-            g = refs[(refs["task"] == task) & (refs["first"] == a) & (refs["second"] == b)].set_index("variant")
-            g = g.reindex(settings)
-            x = [j + (i - (len(series) - 1) / 2) * 0.18 for j in range(len(settings))]
-            ax.errorbar(x, g["difference"], yerr=[g["difference"] - g["ci_low"], g["ci_high"] - g["difference"]],
-                        marker="o", ms=3, capsize=2, ls="none",
-                        label=f"{a} - {versus[a, b]}")
-        ax.axhline(0.0, color="k", lw=0.6, ls="--")
-        ax.set_xticks(range(len(settings)), [values(v, "\n") for v in settings], fontsize=7)
-        ax.set_xlabel(" / ".join(keys) or "setting", fontsize=8)
-        ax.set_title(task, fontsize=9)
-    axes[0][0].set_ylabel(f"paired difference ({unit}), 95 % CI", fontsize=8)
-    axes[0][-1].legend(fontsize=7, frameon=False, loc="center left", bbox_to_anchor=(1.0, 0.5))
-    fig.suptitle(textwrap.fill(title, 60), fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 load_spec = load_table      # the name the tests and scripts know

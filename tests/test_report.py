@@ -7,7 +7,8 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from sqil_exp.report import load_spec, sign_test, write_report
+from sqil_exp.report import load_spec, write_report
+from sqil_exp.stats import sign_test
 from sqil_exp.sweep import commands
 
 ROOT = Path(__file__).resolve().parents[1]
