@@ -35,7 +35,7 @@ def experts(cache: Path) -> list[dict]:
         done = json.loads((folder / "_done.json").read_text()) if (folder / "_done.json").exists() else None
         out.append({"task": cfg["env"]["name"], "key": folder.name, "budget": cfg["expert"]["total_steps"],
                     "target": cfg["expert"].get("target_return"), "curve": read_curve(folder), "done": done,
-                    "entropy": cfg["expert"].get("target_entropy")})
+                    "entropy": cfg["expert"].get("target_entropy"), "n_step": cfg["expert"].get("n_step", 1)})
     return out
 
 
@@ -54,10 +54,12 @@ def summary(rows: list[dict]) -> pd.DataFrame:
                       "best curve return": max(r["return_mean"] for r in c) if c else None,
                       "record (5 ep)": d.get("expert_return_mean"), "target": e["target"],
                       "reached": d.get("reached_target") if d else "training", "entropy target": entropy,
-                      "reported at": here})
+                      "n-step": e["n_step"], "reported at": here})
     table = pd.DataFrame(table)
     if "entropy target" in table:        # rows carried from a report from before the column: SB3's default
         table["entropy target"] = table["entropy target"].fillna("-dim(A)")
+        if "n-step" in table:        # ... and from before n-step targets: SB3's one-step target
+            table["n-step"] = table["n-step"].fillna(1).astype(int)
         table = table[[c for c in table if c != "reported at"] + ["reported at"]]
     return table
 
