@@ -89,22 +89,25 @@ def _variant_pairs(runs: pd.DataFrame, pairs: list[tuple[str, str]],
     no FP (or PTQ) row, e.g. a PTQ map or a sweep of SQIL's settings, pairs each method with the FP (PTQ)
     evaluation its own runs made of the same episodes."""
     out, methods = [], set(runs["method"])
+    ranked = runs.sort_values("_rank", kind="stable")      # each method's variants in the table's order
+
+    def variants(m: str) -> list[str]:
+        return list(dict.fromkeys(ranked.loc[ranked["method"] == m, "_variant"]))
+
     if contrast:       # each variant against the method's first: the same policy family under two settings
-        for a in dict.fromkeys(runs.sort_values("rank", kind="stable")["method"]):
-            mine = runs[runs["method"] == a].sort_values("rank", kind="stable")
-            va = list(dict.fromkeys(mine["_variant"]))
+        for a in dict.fromkeys(ranked["method"]):
+            va = variants(a)
             out += [(a, a, v, va[0]) for v in va[1:]]
     for a, b in pairs:
-        vb_all = list(dict.fromkeys(runs.loc[runs["method"] == b, "_variant"]))
-        for va in dict.fromkeys(runs.loc[runs["method"] == a, "_variant"]):
+        vb_all = variants(b)
+        for va in variants(a):
             if va in vb_all:
                 out.append((a, b, va, va))
             elif len(vb_all) == 1:
                 out.append((a, b, va, vb_all[0]))
     for b in REFERENCES:
         if b not in methods:
-            out += [(a, b, va, REFERENCE) for a in sorted(methods, key=str) if a not in ("fp", b)
-                    for va in dict.fromkeys(runs.loc[runs["method"] == a, "_variant"])]
+            out += [(a, b, va, REFERENCE) for a in sorted(methods, key=str) if a not in ("fp", b) for va in variants(a)]
     return out
 
 
@@ -121,7 +124,7 @@ def comparisons(spec: TableSpec, runs: pd.DataFrame) -> tuple[pd.DataFrame, list
         cells = [(None, t.metric, _field(t.metric), t.scale, t.rate or t.metric == "success_rate", t.effect)]
     logs = {d: stats.read_episodes(d) for d in runs["run_dir"]}            # each run's episodes, read once
     missing = runs[[logs[d] is None for d in runs["run_dir"]]]
-    runs = runs.assign(_variant=variant_labels(runs, variant_keys(t)), rank=_default_first(runs, variant_keys(t), t.reference))
+    runs = runs.assign(_variant=variant_labels(runs, variant_keys(t)), _rank=_default_first(runs, variant_keys(t), t.reference))
     rows, dropped = [], 0
     for a, b, va, vb in _variant_pairs(runs, table_pairs(_methods(spec, runs), t.paired), t.contrast):
         own = a == b       # a contrast: two settings of one method, each with the FP policy its setting trains

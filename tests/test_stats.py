@@ -331,6 +331,8 @@ def test_a_table_can_pivot_on_any_config_key_it_sweeps(tmp_path):
     assert df.loc["sqil (method.beta=10.0) vs fp", "difference"] == pytest.approx(-100)
     assert df.loc["sqil (method.beta=2.0) vs fp", "difference"] == pytest.approx(-20)
     assert df.loc["sqil (method.beta=2.0) vs fp", "variant"] == "method.beta=2.0"
+    assert [p for p in df.index if p.endswith("vs fp")] == [      # in the table's order, not the folders'
+        "sqil (method.beta=1.5) vs fp", "sqil (method.beta=2.0) vs fp", "sqil (method.beta=10.0) vs fp"]
 
 
 def test_a_label_names_a_swept_value_in_the_table_and_the_pairs_keep_the_value(tmp_path):
