@@ -56,10 +56,10 @@ def summary(rows: list[dict]) -> pd.DataFrame:
                       "reached": d.get("reached_target") if d else "training", "entropy target": entropy,
                       "n-step": e["n_step"], "reported at": here})
     table = pd.DataFrame(table)
-    if "entropy target" in table:        # rows carried from a report from before the column: SB3's default
+    if "n-step" in table:                # rows carried from a report from before the column: SB3's one step
+        table["n-step"] = table["n-step"].fillna(1).astype(int)
+    if "entropy target" in table:        # ... and SB3's entropy goal
         table["entropy target"] = table["entropy target"].fillna("-dim(A)")
-        if "n-step" in table:        # ... and from before n-step targets: SB3's one-step target
-            table["n-step"] = table["n-step"].fillna(1).astype(int)
         table = table[[c for c in table if c != "reported at"] + ["reported at"]]
     return table
 
