@@ -9,12 +9,26 @@ import pandas as pd
 from .paired import REFERENCES, rank
 
 
-def plot(agg: pd.DataFrame, path: Path, title: str) -> None:
-    """Grouped bars: each task's methods as a fraction of that task's FP return, std as error bars."""
+def _pyplot():
+    """matplotlib's pyplot on the file backend, imported when a report draws (not when it is imported)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    return plt
+
+
+def _save(fig, path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot(agg: pd.DataFrame, path: Path, title: str) -> None:
+    """Grouped bars: each task's methods as a fraction of that task's FP return, std as error bars."""
+    plt = _pyplot()
 
     tasks = list(dict.fromkeys(agg["task"]))
     methods = list(dict.fromkeys(agg["method"]))
@@ -31,18 +45,13 @@ def plot(agg: pd.DataFrame, path: Path, title: str) -> None:
     ax.set_ylabel("return / FP return")
     ax.set_title(textwrap.fill(title, 12 + 14 * len(tasks)), fontsize=9)   # a narrow figure (few tasks) wraps it
     ax.legend(ncol=len(methods), fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.1), frameon=False)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def plot_budget(agg: pd.DataFrame, path: Path, title: str) -> None:
     """One panel per task: each fine-tuned method's metric against its fine-tune steps (log axis), std over
     seeds as error bars; the policies without a fine-tune (FP, PTQ) as horizontal lines."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     tasks = list(dict.fromkeys(agg["task"]))
     fig, axes = plt.subplots(1, len(tasks), figsize=(0.6 + 3.6 * len(tasks), 3.4), squeeze=False)
@@ -65,17 +74,12 @@ def plot_budget(agg: pd.DataFrame, path: Path, title: str) -> None:
     axes[0][0].set_ylabel(str(agg["metric"].iloc[0]))
     axes[0][-1].legend(fontsize=7, frameon=False, loc="center left", bbox_to_anchor=(1.0, 0.5))
     fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def plot_conditions(agg: pd.DataFrame, path: Path, title: str) -> None:
     """One panel per metric: each condition's methods as grouped bars, std over seeds as error bars."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     metrics = list(dict.fromkeys(agg["metric"]))
     conds = list(dict.fromkeys(agg["condition"]))
@@ -93,9 +97,7 @@ def plot_conditions(agg: pd.DataFrame, path: Path, title: str) -> None:
     axes[0][0].legend(ncol=len(methods), fontsize=7, loc="upper center", bbox_to_anchor=(0.5 * len(metrics), -0.1),
                       frameon=False)
     fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def _setting_rank(label: str) -> tuple:
@@ -108,12 +110,7 @@ def plot_settings(pairs: pd.DataFrame, path: Path, title: str, unit: str) -> Non
     to the FP and to the PTQ policy its runs evaluated on the same episodes, and (``table.contrast``) to the
     method at the reference setting, with the 95 % CI; 0 is the other policy's own level, so a setting whose
     interval clears 0 is resolved from it."""
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     refs = pairs[pairs["second"].isin(list(REFERENCES)) | (pairs["first"] == pairs["second"])]   # and the contrasts
     tasks = list(dict.fromkeys(refs["task"]))
     settings = sorted(dict.fromkeys(refs["variant"].fillna("")), key=_setting_rank)
@@ -143,6 +140,4 @@ def plot_settings(pairs: pd.DataFrame, path: Path, title: str, unit: str) -> Non
     axes[0][0].set_ylabel(f"paired difference ({unit}), 95 % CI", fontsize=8)
     axes[0][-1].legend(fontsize=7, frameon=False, loc="center left", bbox_to_anchor=(1.0, 0.5))
     fig.suptitle(textwrap.fill(title, 60), fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path)
