@@ -33,6 +33,9 @@ class DmcEnvConfig:
     expert_target: Optional[float] = field(default=None, metadata=KEYED_IF_SET)
     # the SAC expert's entropy target this task needs (read by expert/lean_sac.yaml); null: -|A|
     expert_target_entropy: Optional[float] = field(default=None, metadata=KEYED_IF_SET)
+    # the SAC expert's n-step target this task uses (read by expert/lean_sac.yaml). Not keyed here:
+    # expert.n_step carries it into the expert's key, so a task's default keeps the key of the override
+    expert_n_step: int = field(default=1, metadata=NOT_KEYED)
 
     def check(self, key: str) -> None:
         _require(self.episode_length >= 1, f"{key}.episode_length", "must be >= 1")

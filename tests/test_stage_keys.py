@@ -61,3 +61,16 @@ def test_beta_and_p_enter_the_fine_tune_key_only_where_the_sis_weighting_reads_t
     lppd = plan(tiny("method=lppd"))                     # uniform weights: beta and p are not read
     assert plan(tiny("method=lppd", "method.beta=4", "method.p=0.3"))["finetune"] == lppd["finetune"]
     assert plan(tiny("method=qrd", "method.beta=4"))["finetune"] != plan(tiny("method=qrd"))["finetune"]
+
+
+def test_a_tasks_n_step_default_is_the_expert_override_under_the_same_key():
+    """Hopper-stand's ``env.expert_n_step`` reaches ``expert.n_step``, and its expert keeps the key the
+    ``expert.n_step=3`` override gave it (the task field itself is not keyed); a task without it is 1-step."""
+    hopper = to_typed(compose_cfg(["+experiment=dmc_w4a4", "env=dmc/hopper_stand"]))
+    override = to_typed(compose_cfg(["+experiment=dmc_w4a4", "env=dmc/hopper_stand", "env.expert_n_step=1",
+                                     "expert.n_step=3"]))
+    one_step = to_typed(compose_cfg(["+experiment=dmc_w4a4", "env=dmc/hopper_stand", "env.expert_n_step=1"]))
+    assert hopper.expert.n_step == 3 and one_step.expert.n_step == 1
+    assert plan(hopper)["expert"] == plan(override)["expert"] == "9896d356d1a9763e"
+    assert plan(one_step)["expert"] != plan(hopper)["expert"]
+    assert to_typed(compose_cfg(["+experiment=dmc_w4a4", "env=dmc/walker_stand"])).expert.n_step == 1

@@ -15,5 +15,5 @@ checkpoint_every: 25000   # env steps; the state holds the whole replay buffer
 eval_episodes: 5
 target_return: ${oc.select:env.expert_target,null}   # stop once the greedy return reaches the task's need (null: the whole budget)
 target_entropy: ${oc.select:env.expert_target_entropy,null}   # the temperature's entropy goal (null: -|A|)
-n_step: 1                 # rewards summed in the critics' target before it bootstraps (1: SB3's)
+n_step: ${oc.select:env.expert_n_step,1}   # rewards summed in the critics' target before it bootstraps (1: SB3's)
 seed: 0
