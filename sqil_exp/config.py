@@ -244,8 +244,10 @@ class QuantizerConfig:
     weight_bits: int = 4
     act_bits: Optional[int] = 4    # null: weight-only
     granularity: str = "tensor"    # tensor | channel
-    act_range: str = "max"         # calibration range of activations: max | percentile
+    act_range: str = "max"         # calibration range of activations: max | percentile | mse
     act_percentile: float = 99.99
+    # the weights' range (rtn_lsq): max | mse (the step of least round-trip error; act_range=mse likewise)
+    weight_range: str = field(default="max", metadata=KEYED_IF_SET)
     calib_samples: int = 2048
     quantize_first: bool = True
     quantize_last: bool = True
@@ -313,7 +315,8 @@ class RtnLsqConfig(QuantizerConfig):
     def check(self, key: str) -> None:
         super().check(key)
         _require(self.granularity in ("tensor", "channel"), f"{key}.granularity", "tensor | channel")
-        _require(self.act_range in ("max", "percentile"), f"{key}.act_range", "max | percentile")
+        _require(self.act_range in ("max", "percentile", "mse"), f"{key}.act_range", "max | percentile | mse")
+        _require(self.weight_range in ("max", "mse"), f"{key}.weight_range", "max | mse")
         _require(0 < self.act_percentile <= 100, f"{key}.act_percentile", "must lie in (0, 100]")
         _require(self.step_init in ("ptq", "lsq"), f"{key}.step_init", "ptq | lsq")
 

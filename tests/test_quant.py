@@ -185,6 +185,51 @@ def test_the_first_layer_can_have_its_own_bits():
     assert weight_only[0].wq.bits == 8 and weight_only[0].aq is None
 
 
+@pytest.mark.parametrize("channel_dim", [None, 0])
+def test_the_mse_step_is_the_grids_least_round_trip_error(channel_dim):
+    """``mse_step`` picks, among k/100 of the max range, the step of least mean squared round-trip
+    error: no other candidate, the max range included, does better (per channel when channel-wise)."""
+    from sqil_exp.quant.rtn import mse_step
+    w = torch.randn(8, 64) * torch.linspace(0.1, 2.0, 8)[:, None]
+    qn, qp = qrange(2, True)
+    best = mse_step(w, 2, True, channel_dim)
+    full = rtn_step(w, 2, True, channel_dim)
+    assert best.shape == full.shape
+
+    def err(step):
+        return (fake_quant(w, step, qn, qp) - w).pow(2).mean(dim=None if channel_dim is None else 1)
+
+    for k in (1, 13, 50, 77, 100):
+        assert (err(best) <= err(full * k / 100) + 1e-9).all()
+    assert (err(best) < err(full)).all()
+
+
+def test_a_two_bit_max_range_rounds_a_long_tailed_relu_input_to_zero_and_the_mse_range_does_not():
+    """Why ``act_range=mse`` exists: a ReLU layer's input with a long tail (most values small, a few
+    large) puts the max range's step above twice nearly every value at 2 bits, so the layer reads
+    zeros; the MSE step keeps most of them on the grid."""
+    from sqil_exp.quant.rtn import mse_step
+    gen = torch.Generator().manual_seed(0)
+    x = torch.relu(torch.randn(2048, 256, generator=gen)) ** 2
+    qn, qp = qrange(2, False)
+    on_max, on_mse = (float((fake_quant(x, step, qn, qp) != 0).float().mean())
+                      for step in (rtn_step(x, 2, False), mse_step(x, 2, False)))
+    assert on_max < 0.05 and on_mse > 5 * on_max
+
+
+def test_the_mse_ranges_reach_the_quantized_layers():
+    x = torch.randn(512, 5)
+    fp = _mlp()
+    cfg = QuantizerConfig(weight_bits=2, act_bits=2, act_range="mse", weight_range="mse")
+    qm, qmse = quantize_(copy.deepcopy(fp), QuantizerConfig(weight_bits=2, act_bits=2), x), quantize_(fp, cfg, x)
+    from sqil_exp.quant.rtn import mse_step
+    layer = [m for m in qmse.modules() if isinstance(m, QuantLinear)][0]
+    torch.testing.assert_close(layer.wq.step.reshape(()), mse_step(layer.weight, 2, True))
+    steps = [(a.wq.step.item(), b.wq.step.item()) for a, b in zip(
+        [m for m in qm.modules() if isinstance(m, QuantLinear)], [m for m in qmse.modules() if isinstance(m, QuantLinear)])]
+    assert all(mse <= mx for mx, mse in steps)
+
+
 def test_ptq_error_shrinks_with_bits():
     x = torch.randn(512, 5)
     with torch.no_grad():

@@ -188,6 +188,7 @@ BAD_OVERRIDES = [
     (["quantizer.granularity=row"], "quantizer.granularity"),
     (["quantizer.act_range=mean"], "quantizer.act_range"),
     (["quantizer.act_percentile=0"], "quantizer.act_percentile"),
+    (["quantizer.weight_range=percentile"], "quantizer.weight_range"),
     (["quantizer.calib_samples=0"], "quantizer.calib_samples"),
     (["quantizer.step_init=zero"], "quantizer.step_init"),
     (["saliency.every_k=0"], "saliency.every_k: got 0"),

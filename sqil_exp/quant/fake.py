@@ -14,7 +14,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .lsq import LsqQuantizer
-from .rtn import rtn_step
+from .rtn import mse_step, rtn_step
 
 
 class QuantLinear(nn.Module):
@@ -148,6 +148,8 @@ def quantize_(model: nn.Module, cfg: Any, calib: Any) -> nn.Module:
         w = layer.weight
         if cfg.step_init == "lsq":
             w_step = LsqQuantizer.lsq_init(w, w_bits, True)
+        elif cfg.weight_range == "mse":
+            w_step = mse_step(w, w_bits, True, channel_dim)
         else:
             w_step = rtn_step(w, w_bits, True, channel_dim)
         wq = LsqQuantizer(w_bits, True, w_step, per_sample=False, learn=cfg.learn_steps)
@@ -155,8 +157,12 @@ def quantize_(model: nn.Module, cfg: Any, calib: Any) -> nn.Module:
         if a_bits:
             x = inputs[name]
             signed = bool((x < 0).any())
-            a_step = (LsqQuantizer.lsq_init(x, a_bits, signed) if cfg.step_init == "lsq"
-                      else rtn_step(x, a_bits, signed, None, pct))
+            if cfg.step_init == "lsq":
+                a_step = LsqQuantizer.lsq_init(x, a_bits, signed)
+            elif cfg.act_range == "mse":
+                a_step = mse_step(x, a_bits, signed)
+            else:
+                a_step = rtn_step(x, a_bits, signed, None, pct)
             aq = LsqQuantizer(a_bits, signed, a_step, per_sample=True, learn=cfg.learn_steps)
         _set(model, name, _WRAP[type(layer)](layer, wq, aq))
     return model

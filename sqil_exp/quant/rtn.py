@@ -36,6 +36,35 @@ def rtn_step(x: torch.Tensor, bits: int, signed: bool, channel_dim: int | None =
     return step.reshape(shape)
 
 
+@torch.no_grad()
+def mse_step(x: torch.Tensor, bits: int, signed: bool, channel_dim: int | None = None,
+             grid: int = 100) -> torch.Tensor:
+    """The step of the clipping range that minimises the round-trip error ``mean((q(x) - x)^2)``.
+
+    The candidates are ``k / grid`` of :func:`rtn_step`'s max range, k = 1..grid (tensor-wise one step,
+    channel-wise one per slice of ``channel_dim``). At two bits a max range can round almost every value
+    of a layer's input to 0 (a ReLU layer's long tail sets it); the MSE range keeps the bulk on the grid.
+    """
+    qn, qp = qrange(bits, signed)
+    full = rtn_step(x, bits, signed, channel_dim)
+    xf = x.detach().float()
+    if channel_dim is None:
+        dims = tuple(range(xf.dim()))
+    else:
+        dims = tuple(d for d in range(xf.dim()) if d != channel_dim % xf.dim())
+    best_err, best = None, full
+    for k in range(1, grid + 1):
+        step = (full * (k / grid)).clamp_min(1e-8)
+        err = (fake_quant(xf, step, qn, qp) - xf).pow(2).mean(dim=dims, keepdim=channel_dim is not None)
+        if best_err is None:
+            best_err, best = err, step.expand_as(err).clone()
+        else:
+            better = err < best_err
+            best_err = torch.where(better, err, best_err)
+            best = torch.where(better, step.expand_as(err), best)
+    return best.reshape(full.shape)
+
+
 def fake_quant(x: torch.Tensor, step: torch.Tensor, qn: int, qp: int) -> torch.Tensor:
     """Quantize-dequantize without gradients through the rounding (plain RTN)."""
     return torch.clamp(torch.round(x / step), -qn, qp) * step
