@@ -1,11 +1,11 @@
 # Does the W2A2 fine-tune start from a dead layer? At W2A2 with the first layer at full precision, RTN's max
-# ranges round the last layer's input to 0 on 97-100 % of the demo states, at every training seed of both
-# tasks (0.0 % nonzero on finger, 0.3-1.4 % on cheetah, on the PTQ policies of reports/mujoco_lowbit_30k_*:
-# reports/quant_ranges_w2a2.md): the layer starts with no signal, the fine-tune must first shrink its step,
+# ranges round the last layer's input to 0 on 99.4-100 % of the demo states, at every training seed of both
+# tasks (0.0 % nonzero on finger, 0.1-0.6 % on cheetah; reports/quant_ranges_w2a2.md, on the runs of
+# reports/mujoco_lowbit_30k_*): the layer starts with no signal, the fine-tune must first shrink its step,
 # and on one finger seed (8) no method ever does, at 10k or 30k steps (every fine-tune returns 0). Ranges of
 # least round-trip error (quantizer.weight_range=mse and act_range=mse, sqil_exp/quant/rtn.py's mse_step) keep
-# ~30 % of that input nonzero and cut PTQ's action error to FP on the demo states ~2-19x on the same
-# policies (the activations' range alone changes neither: the weights' max range is what empties the layer).
+# 35-43 % of that input nonzero and cut PTQ's action error to FP on the demo states 1.6-4.2x on nine of the
+# ten policies (finger seed 6: 1.8x larger).
 # PTQ, QAT and SQIL at 10k steps with the max and the MSE ranges, on validation episodes
 # (eval.first_episode=1000) and training seeds 1-4, whose max-range stages are reports/dmc_lowbit_budget.md's.
 # The rule, written before the runs: the MSE ranges become the W2A2 quantizer's (conf/quantizer/w2a2.yaml) if
