@@ -1,6 +1,6 @@
 # Does the W2A2 fine-tune start from a dead layer? At W2A2 with the first layer at full precision, RTN's max
 # ranges round the last layer's input to 0 on 99.4-100 % of the demo states, at every training seed of both
-# tasks (0.0 % nonzero on finger, 0.1-0.6 % on cheetah; reports/quant_ranges_w2a2.md, on the runs of
+# tasks (0.0 % nonzero on finger, 0.1-0.6 % on cheetah; reports/input_grid_w2a2.md, on the runs of
 # reports/mujoco_lowbit_30k_*): the layer starts with no signal, the fine-tune must first shrink its step,
 # and on one finger seed (8) no method ever does, at 10k or 30k steps (every fine-tune returns 0). Ranges of
 # least round-trip error (quantizer.weight_range=mse and act_range=mse, sqil_exp/quant/rtn.py's mse_step) keep

@@ -309,3 +309,7 @@ def test_the_input_grid_report_reads_each_quantized_layers_step_range_and_clippi
         model[0].aq.step /= 4
     finer = input_grid.grid_rows(model, x.numpy())[0]
     assert finer["clipped %"] > 1.0 and finer["error var / input var"] > first["error var / input var"]
+    assert 50 < first["nonzero %"] <= 100
+    with torch.no_grad():
+        model[0].aq.step *= 4 * 100          # a step above twice every input: the layer reads zeros
+    assert input_grid.grid_rows(model, x.numpy())[0]["nonzero %"] == 0.0
