@@ -47,22 +47,18 @@ def mse_step(x: torch.Tensor, bits: int, signed: bool, channel_dim: int | None =
     """
     qn, qp = qrange(bits, signed)
     full = rtn_step(x, bits, signed, channel_dim)
-    xf = x.detach().float()
-    if channel_dim is None:
-        dims = tuple(range(xf.dim()))
-    else:
-        dims = tuple(d for d in range(xf.dim()) if d != channel_dim % xf.dim())
-    best_err, best = None, full
-    for k in range(1, grid + 1):
+    xf, keep = x.detach().float(), channel_dim is not None
+    dims = tuple(d for d in range(xf.dim()) if not keep or d != channel_dim % xf.dim())
+
+    def error(step: torch.Tensor) -> torch.Tensor:
+        return (fake_quant(xf, step, qn, qp) - xf).pow(2).mean(dim=dims, keepdim=keep)
+
+    best, least = full, error(full)
+    for k in range(1, grid):
         step = (full * (k / grid)).clamp_min(1e-8)
-        err = (fake_quant(xf, step, qn, qp) - xf).pow(2).mean(dim=dims, keepdim=channel_dim is not None)
-        if best_err is None:
-            best_err, best = err, step.expand_as(err).clone()
-        else:
-            better = err < best_err
-            best_err = torch.where(better, err, best_err)
-            best = torch.where(better, step.expand_as(err), best)
-    return best.reshape(full.shape)
+        err = error(step)
+        best, least = torch.where(err < least, step, best), torch.minimum(err, least)
+    return best
 
 
 def fake_quant(x: torch.Tensor, step: torch.Tensor, qn: int, qp: int) -> torch.Tensor:
