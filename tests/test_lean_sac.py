@@ -104,7 +104,7 @@ def test_the_pipeline_continues_a_lean_expert_from_its_state_folder():
     from sqil_exp.config import compose, to_typed
 
     cfg = to_typed(compose(["+experiment=dmc_w4a4", "expert=lean_sac"]))
-    assert cfg.expert.kind == "lean_sac" and expert_of(cfg.expert).state == ("ckpt",)
+    assert cfg.expert.kind == "lean_sac" and expert_of(cfg.expert).state == ("ckpt", "curve.csv")
     assert cfg.expert.total_steps == cfg.env.expert_steps
 
 

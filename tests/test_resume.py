@@ -88,15 +88,24 @@ def test_a_raised_fp_budget_continues_to_the_policy_of_one_longer_run(tiny, tmp_
     assert continued["fp.final_loss"] == reference["fp.final_loss"]
 
 
-def test_a_raised_expert_budget_continues_its_checkpoint_and_replay_buffer(tiny, tmp_path):
+@pytest.mark.parametrize("expert", ["sac", "lean_sac"])
+def test_a_raised_expert_budget_continues_its_checkpoint_and_replay_buffer(tiny, tmp_path, expert):
     """env.expert_steps=1600 after the 1200-step expert: SAC resumes at step 1200 from the shorter run's final
     checkpoint and replay buffer (a new stage, since the budget is in its key) instead of training from 0."""
-    short = pipeline.run(tiny("stop_after=expert"), tmp_path / "short")
-    longer = pipeline.run(tiny("stop_after=expert", "env.expert_steps=1600"), tmp_path / "long")
+    short = pipeline.run(tiny("stop_after=expert", f"expert={expert}"), tmp_path / "short")
+    longer = pipeline.run(tiny("stop_after=expert", f"expert={expert}", "env.expert_steps=1600"), tmp_path / "long")
     assert longer["computed"] == ["expert"]
     assert longer["expert.started_at_step"] == 1200 and longer["expert.steps"] == 1600
     assert longer["expert.continued_from"] == (tmp_path / "short" / "stages" / "expert").resolve().name
     assert short["expert.steps"] == 1200
+    if expert == "sac":
+        return
+    # the lean expert's learning curve goes on from the shorter run's: its saved states, then the new ones,
+    # its clock counting the shorter run's seconds too
+    from sqil_exp.domains.lean_sac import read_curve
+    before, after = (read_curve((tmp_path / run / "stages" / "expert").resolve()) for run in ("short", "long"))
+    assert [r["steps"] for r in after] == [r["steps"] for r in before] + [1600]
+    assert after[:len(before)] == before and after[-1]["seconds"] >= before[-1]["seconds"]
 
 
 @pytest.mark.parametrize("full", [False, True])

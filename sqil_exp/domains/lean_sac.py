@@ -333,7 +333,7 @@ from .sac_expert import episode_return  # noqa: E402
 class LeanSacExpert(Expert):
     """SAC in plain torch on the domain's env (state vectors), resumable in its stage folder."""
 
-    state = ("ckpt",)
+    state = ("ckpt", CURVE)   # a raised budget continues the state and the learning curve (its clock too)
 
     def train(self, cfg, domain, out: Path) -> dict:
         return train_lean_sac(lambda seed: domain.make_env(cfg.env, seed), cfg.expert, out, threads=cfg.trainer.threads)
