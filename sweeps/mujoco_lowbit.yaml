@@ -3,7 +3,9 @@
 # than 50 and resolved above PTQ. On cheetah-run and finger-spin that is W2A2 (at W3A3 QAT was 14.5 and
 # 11.0 below FP; at W2A2 113.4 and 463.3: reports/dmc_bits.md). All six rows on training seeds 5-9 (whose
 # FP policies are reports/mujoco_fp_input.md's) and the tables' own episodes; its question is SQIL against
-# QAT, LPPD and QRD where a fine-tune loses return, answered by this table's intervals alone.
+# QAT, LPPD and QRD where a fine-tune loses return, answered by this table's intervals alone. W2A2 is the
+# quantizer's preset, whose ranges are the MSE ones since sweeps/dmc_lowbit_range.yaml's rule chose them
+# (the report of the max ranges is reports/mujoco_lowbit.md at 779067b, and reports/mujoco_lowbit_30k_* at 30k steps).
 # Run:     python -m sqil_exp.sweep sweeps/mujoco_lowbit.yaml
 # Report:  python -m sqil_exp.report sweeps/mujoco_lowbit.yaml
 name: mujoco_lowbit
