@@ -7,9 +7,10 @@
 # (reports/dmc_obs_quant.md), is set by its largest value. PTQ, QAT and SQIL at 10k steps, max against MSE
 # ranges (weights and activations alike), on validation episodes (eval.first_episode=1000) and training
 # seeds 1-4 of cheetah-run and finger-spin (the max-range fine-tunes are reports/dmc_obs_quant.md's stages).
-# The rule, written before the runs: the MSE ranges become W4A4's (conf/quantizer/w4a4.yaml; every W4A4
-# table is then made again) if PTQ's, QAT's or SQIL's return gains by a resolved amount on a task and none
-# of the three loses a resolved amount on either task.
+# The rule, written before the runs: the MSE ranges become the DMC experiment's W4A4 ranges
+# (conf/experiment/dmc_w4a4.yaml; every DMC W4A4 table is then made again; driving keeps its ranges until
+# measured there) if PTQ's, QAT's or SQIL's return gains by a resolved amount on a task and none of the
+# three loses a resolved amount on either task.
 # Run:     python -m sqil_exp.sweep sweeps/dmc_w4a4_range.yaml
 # Report:  python -m sqil_exp.report sweeps/dmc_w4a4_range.yaml
 name: dmc_w4a4_range
