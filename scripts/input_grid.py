@@ -64,8 +64,9 @@ def grid_rows(policy, states: np.ndarray) -> list[dict]:
     return rows
 
 
-def policies(run: Path, stages: list[str], ranges: list[str]):
-    """``(stage, policy)``: the run's named stages, then its FP policy quantized again with each range."""
+def policies(run: Path, stages: list[str], ranges: list[str], demos, fp):
+    """``(stage, policy)``: the run's named stages, then its FP policy ``fp`` quantized again with each range
+    (calibrated on the run's ``demos``)."""
     from sqil_exp.checkpoint import load_policy
 
     for stage in stages:
@@ -76,15 +77,12 @@ def policies(run: Path, stages: list[str], ranges: list[str]):
         import yaml
 
         from sqil_exp.config import compose, to_typed
-        from sqil_exp.demos import load_demos
         from sqil_exp.quant.stage import quantized
 
         overrides = yaml.safe_load((run / ".hydra" / "overrides.yaml").read_text())
-        d = load_demos(run / "stages" / "demos" / "demos.hdf5")
-        fp = load_policy(run / "stages" / "fp" / "policy.pt").eval()
         for r in ranges:
             cfg = to_typed(compose(overrides + [f"quantizer.weight_range={r}", f"quantizer.act_range={r}"]))
-            yield f"PTQ, {r} ranges", quantized(cfg, d, fp, {}).eval()
+            yield f"PTQ, {r} ranges", quantized(cfg, demos, fp, {}).eval()
 
 
 def main() -> None:
@@ -113,7 +111,7 @@ def main() -> None:
         states = np.asarray(d.obs, np.float32)[::args.every]
         fp = load_policy(stages / "fp" / "policy.pt").eval()
         for stage, policy in policies(run, [s for s in args.stages.split(",") if s],
-                                      [r for r in args.ranges.split(",") if r]):
+                                      [r for r in args.ranges.split(",") if r], d, fp):
             to_fp = action_errors(policy, d, fp)["action_mse_to_fp"]
             for row in grid_rows(policy, states):
                 rows.append({"run": run.name, "task": cfg.env.name, "seed": cfg.seed, "method": cfg.method.name,
