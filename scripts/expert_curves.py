@@ -70,7 +70,7 @@ def carried(out: Path, rows: list[dict]) -> list[dict]:
     if not summary_csv.exists():
         return []
     here = {e["key"] for e in rows}
-    old = pd.read_csv(summary_csv, dtype={"stage": str})
+    old = pd.read_csv(summary_csv, dtype={"stage": str, "reported at": str})   # a commit such as 48e5768 is no float
     curves = pd.read_csv(out.with_suffix(".csv"), dtype={"stage": str}) if out.with_suffix(".csv").exists() else None
     kept = []
     for r in old[~old["stage"].isin(here)].to_dict("records"):

@@ -195,6 +195,18 @@ def test_an_expert_another_cache_trained_keeps_its_rows_in_the_report(tmp_path):
     assert set(_md_rows(tmp_path / "e.md")) == {"walker_stand"}
 
 
+def test_a_carried_rows_commit_stays_a_commit_when_it_reads_as_a_number(tmp_path, monkeypatch):
+    """A commit such as 48e5768 reads as 4.8e5774 (inf) unless the report reads it as text."""
+    import sqil_exp.provenance
+
+    monkeypatch.setattr(sqil_exp.provenance, "commit", lambda: "48e5768")
+    _expert_stage(tmp_path / "first", "abc", "cartpole_balance", 1000)
+    _expert_curves("--cache", str(tmp_path / "first"), "--out", str(tmp_path / "e"))
+    _expert_stage(tmp_path / "second", "def", "walker_stand", 1000)
+    _expert_curves("--cache", str(tmp_path / "second"), "--out", str(tmp_path / "e"))
+    assert _md_rows(tmp_path / "e.md")["cartpole_balance"][-1] == "48e5768"
+
+
 def test_an_n_step_target_sums_the_episodes_rewards_and_stops_at_its_end():
     """Two episodes in the buffer (the first truncated after 3 steps, the second terminated after 2):
     each transition's 3-step target against the sums written out by hand."""
