@@ -11,7 +11,7 @@ from torch import nn
 
 from sqil_exp.config import QuantizerConfig
 from sqil_exp.quant import LsqQuantizer, QuantLinear, fake_quant, qrange, quantize_, rtn_step
-from sqil_exp.quant.rtn import codes
+from sqil_exp.quant.rtn import codes, mse_step
 
 
 @pytest.mark.parametrize("bits", range(2, 9))
@@ -189,7 +189,6 @@ def test_the_first_layer_can_have_its_own_bits():
 def test_the_mse_step_is_the_grids_least_round_trip_error(channel_dim):
     """``mse_step`` picks, among k/100 of the max range, the step of least mean squared round-trip
     error: no other candidate, the max range included, does better (per channel when channel-wise)."""
-    from sqil_exp.quant.rtn import mse_step
     w = torch.randn(8, 64) * torch.linspace(0.1, 2.0, 8)[:, None]
     qn, qp = qrange(2, True)
     best = mse_step(w, 2, True, channel_dim)
@@ -208,7 +207,6 @@ def test_a_two_bit_max_range_rounds_a_long_tailed_relu_input_to_zero_and_the_mse
     """Why ``act_range=mse`` exists: a ReLU layer's input with a long tail (most values small, a few
     large) puts the max range's step above twice nearly every value at 2 bits, so the layer reads
     zeros; the MSE step keeps most of them on the grid."""
-    from sqil_exp.quant.rtn import mse_step
     gen = torch.Generator().manual_seed(0)
     x = torch.relu(torch.randn(2048, 256, generator=gen)) ** 2
     qn, qp = qrange(2, False)
@@ -222,7 +220,6 @@ def test_the_mse_ranges_reach_the_quantized_layers():
     fp = _mlp()
     cfg = QuantizerConfig(weight_bits=2, act_bits=2, act_range="mse", weight_range="mse")
     qm, qmse = quantize_(copy.deepcopy(fp), QuantizerConfig(weight_bits=2, act_bits=2), x), quantize_(fp, cfg, x)
-    from sqil_exp.quant.rtn import mse_step
     layer = [m for m in qmse.modules() if isinstance(m, QuantLinear)][0]
     torch.testing.assert_close(layer.wq.step.reshape(()), mse_step(layer.weight, 2, True))
     steps = [(a.wq.step.item(), b.wq.step.item()) for a, b in zip(

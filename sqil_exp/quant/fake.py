@@ -143,26 +143,22 @@ def quantize_(model: nn.Module, cfg: Any, calib: Any) -> nn.Module:
     inputs = _calibrate_inputs(model, [name for name, *_ in chosen], calib) if cfg.act_bits else {}
     channel_dim = 0 if cfg.granularity == "channel" else None
     pct = cfg.act_percentile if cfg.act_range == "percentile" else None
+
+    def step(x: torch.Tensor, bits: int, signed: bool, rng: str, dim: int | None, pct: float | None = None):
+        """The PTQ step: LSQ's own init, the range of least round-trip error, or the max (percentile) range."""
+        if cfg.step_init == "lsq":
+            return LsqQuantizer.lsq_init(x, bits, signed)
+        return mse_step(x, bits, signed, dim) if rng == "mse" else rtn_step(x, bits, signed, dim, pct)
+
     for name, w_bits, a_bits in chosen:
         layer = model.get_submodule(name)
-        w = layer.weight
-        if cfg.step_init == "lsq":
-            w_step = LsqQuantizer.lsq_init(w, w_bits, True)
-        elif cfg.weight_range == "mse":
-            w_step = mse_step(w, w_bits, True, channel_dim)
-        else:
-            w_step = rtn_step(w, w_bits, True, channel_dim)
+        w_step = step(layer.weight, w_bits, True, cfg.weight_range, channel_dim)
         wq = LsqQuantizer(w_bits, True, w_step, per_sample=False, learn=cfg.learn_steps)
         aq = None
         if a_bits:
             x = inputs[name]
             signed = bool((x < 0).any())
-            if cfg.step_init == "lsq":
-                a_step = LsqQuantizer.lsq_init(x, a_bits, signed)
-            elif cfg.act_range == "mse":
-                a_step = mse_step(x, a_bits, signed)
-            else:
-                a_step = rtn_step(x, a_bits, signed, None, pct)
+            a_step = step(x, a_bits, signed, cfg.act_range, None, pct)
             aq = LsqQuantizer(a_bits, signed, a_step, per_sample=True, learn=cfg.learn_steps)
         _set(model, name, _WRAP[type(layer)](layer, wq, aq))
     return model
