@@ -1,6 +1,6 @@
 """Training step cost of the DMC MLP: a baseline commit's code and this tree's, side by side in one run.
 
-    python benchmarks/train_step.py [--baseline 940a96a] [--steps 1000] [--batch 256]
+    python benchmarks/train_step.py [--baseline 940a96a] [--steps 1000] [--batch 256] [--rounds 3]
 
 Each side runs in its own process, one torch thread, with its own ``sqil_exp`` on ``sys.path``, and
 trains through ``training.fit`` as a pipeline stage does (Lightning, the stage's checkpoints and
@@ -12,7 +12,9 @@ log), on the same synthetic demos at walker_stand's shape (24 -> 6, 50k states):
 
 A step's cost is the CPU time of ``fit`` to ``--steps`` + 200 steps minus that of ``fit`` to 200
 (fresh folders): Lightning's set-up and the first steps' warm-up cancel out. CPU time is the side's
-process time, so another load on the machine costs wall time, not this. The same seeds give both
+process time, so another load on the machine costs wall time more than this, though not nothing (a
+neighbour shares caches and memory bandwidth): the sides run in alternating rounds and each reports
+its median (``--rounds``). The same seeds give both
 sides the same batches; a quantized fine-tune is chaotic at rounding level (one rounding flip
 changes the trajectory), so "numerics" compares where both runs end: the mean loss over the last
 10 % of steps, and the two trained policies' action MSE against each other next to each one's to FP.
@@ -56,7 +58,8 @@ def _train(method: str, steps: int, out: Path, batch: int) -> tuple[float, objec
     torch.manual_seed(0)
     fp = GaussianMlpPolicy(OBS, ACT, [256, 256], -5.0, 2.0, std="fixed")
     tc = OmegaConf.create(dict(steps=steps, lr=3e-4, batch_size=batch, weight_decay=0.0, lr_schedule="constant",
-                               warmup_steps=0, augment_shift=0, ema_decay=0.0, step_lr=None))
+                               warmup_steps=0, augment_shift=0, augment_photometric=0.0, ema_decay=0.0,
+                               step_lr=None))
     cfg = OmegaConf.create(dict(trainer=dict(checkpoint_every=10 ** 9, log_every=100, progress_bar=False,
                                              accelerator="cpu", devices=1, strategy="auto", precision="32-true")))
     if method == "fp":
@@ -100,6 +103,7 @@ def main() -> None:
     ap.add_argument("--baseline", default="940a96a", help="the commit whose code is the old side")
     ap.add_argument("--steps", type=int, default=1000, help="steps timed per method (beyond the first 200)")
     ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--rounds", type=int, default=3, help="old and new runs, alternating; each side's median")
     ap.add_argument("--side", metavar="DIR", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.side:
@@ -108,14 +112,18 @@ def main() -> None:
     print(cpu_info())
     with tempfile.TemporaryDirectory() as tmp:
         old_code = baseline_tree(args.baseline, Path(tmp) / "baseline")
-        sides = {}
-        for label, code in (("old", old_code), ("new", REPO)):
-            (Path(tmp) / label).mkdir()
-            sides[label] = run_side(code, args.steps, args.batch, Path(tmp) / label)
+        runs: dict[str, list[dict]] = {"old": [], "new": []}
+        for r in range(args.rounds):     # alternating, so a change of load on the machine falls on both sides
+            for label in (("old", "new") if r % 2 == 0 else ("new", "old")):
+                code = old_code if label == "old" else REPO
+                (Path(tmp) / f"{label}{r}").mkdir()
+                runs[label].append(run_side(code, args.steps, args.batch, Path(tmp) / f"{label}{r}"))
+    sides = {label: {m: {**rs[0][m], "ms": float(np.median([x[m]["ms"] for x in rs]))} for m in METHODS}
+             for label, rs in runs.items()}
     o, n = sides["old"], sides["new"]
     fp_new = np.asarray(n["fp"]["actions"])
     print(f"\nMLP {OBS}-256-256-{ACT}, batch {args.batch}, one thread; CPU ms per step through training.fit "
-          f"({args.steps} steps); old = {args.baseline}, new = this tree:")
+          f"({args.steps} steps, median of {args.rounds} alternating rounds); old = {args.baseline}, new = this tree:")
     print(f"  {'method':8s} {'old ms':>8s} {'new ms':>8s} {'ratio':>6s}   {'old loss':>9s} {'new loss':>9s}   "
           f"{'MSE old-new':>11s} {'MSE old-FP':>10s} {'MSE new-FP':>10s}")
     for m in METHODS:

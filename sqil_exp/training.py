@@ -212,11 +212,12 @@ class DemoSteps(Dataset):
     def __getitems__(self, idx: list[int]):
         idx = np.asarray(idx)
         obs = take(self.obs, idx)
-        rng = np.random.default_rng([self.seed, *idx.tolist()])
-        if self.shift:
-            obs = random_shift(obs, self.shift, rng)
-        if self.photometric:
-            obs = photometric(obs, self.photometric, rng)
+        if self.shift or self.photometric:   # seeding by 256 indices is ~0.2 ms: only where it is drawn from
+            rng = np.random.default_rng([self.seed, *idx.tolist()])
+            if self.shift:
+                obs = random_shift(obs, self.shift, rng)
+            if self.photometric:
+                obs = photometric(obs, self.photometric, rng)
         return to_tensor(obs), torch.as_tensor(self.actions[idx]), torch.as_tensor(self.weights[idx])
 
 

@@ -32,7 +32,9 @@ class LsqFn(torch.autograd.Function):
     instead of a dozen. Forward bits are those of the composed operators (``s`` is computed the same
     way); the gradients are the same formulas, in fewer roundings:
     d/dx = 1 inside [-Qn, Qp] (bounds included, as ``clamp``'s), else 0;
-    d/ds = g * (round(x/s) - x/s) inside, g * (the clipped bound) outside.
+    d/ds = g * (round(x/s) - x/s) inside, g * (the clipped bound) outside,
+    summed as g * (grad . round(c) - (grad * inside) . c), c = clamp(x/s): inside c = x/s, outside
+    round(c) = c is the bound, so the two terms are the two cases.
     """
 
     @staticmethod
@@ -42,24 +44,24 @@ class LsqFn(torch.autograd.Function):
         c = v.clamp(-qn, qp)
         q = c.round()
         if ctx.needs_input_grad[0] or ctx.needs_input_grad[1]:
-            # 1 where clamp left v (inside [-Qn, Qp], bounds included), else 0; in float arithmetic, as
-            # a boolean mask (where, masked_fill, bool * float) costs ~30x a float op on CPU
-            inside = (v - c).abs_().sign_().neg_().add_(1.0)
-            coef = q - c * inside if ctx.needs_input_grad[1] else None   # round(v) - v inside, the bound outside
-            ctx.save_for_backward(inside if ctx.needs_input_grad[0] else None, coef)
+            # 1 where clamp left v (inside [-Qn, Qp], bounds included), else 0: a comparison written into
+            # a float tensor; a boolean mask (its own output, where, bool * float) costs ~6x that on CPU
+            inside = torch.eq(v, c, out=torch.empty_like(v))
+            ctx.save_for_backward(inside, q if ctx.needs_input_grad[1] else None,
+                                  c if ctx.needs_input_grad[1] else None)
             ctx.g, ctx.step_shape = g, step.shape
-        return q.mul_(s)
+        return q * s
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
-        inside, coef = ctx.saved_tensors
-        dx = grad * inside if ctx.needs_input_grad[0] else None
+        inside, q, c = ctx.saved_tensors
+        dx = grad * inside
         ds = None
         if ctx.needs_input_grad[1]:
-            ds = ((grad.reshape(-1) @ coef.reshape(-1)).reshape(ctx.step_shape) if ctx.step_shape.numel() == 1
-                  else (grad * coef).sum_to_size(ctx.step_shape))
+            ds = ((grad.reshape(-1) @ q.reshape(-1) - dx.reshape(-1) @ c.reshape(-1)).reshape(ctx.step_shape)
+                  if ctx.step_shape.numel() == 1 else (grad * q - dx * c).sum_to_size(ctx.step_shape))
             ds = ds * ctx.g
-        return dx, ds, None, None, None
+        return dx if ctx.needs_input_grad[0] else None, ds, None, None, None
 
 
 class LsqQuantizer(nn.Module):
