@@ -382,8 +382,18 @@ class MethodConfig:
     beta: float = field(default=2.0, metadata=keyed_if(lambda m: m.weighting == "sis"))
     p: float = field(default=0.2, metadata=keyed_if(lambda m: m.weighting == "sis"))
     distance: str = "l2"           # D: l2 | kl | logits_mse (token policies: the authors' code's QRD)
+    # the distillation term also on the states the student visits: R rounds of visit_episodes episodes each,
+    # labelled by FP (sqil_exp/visits.py; 0: the demo states only, the paper's objective)
+    visit_rounds: int = field(default=0, metadata=KEYED_IF_SET)
+    visit_episodes: int = field(default=10, metadata=keyed_if(lambda m: m.visit_rounds > 0))
 
     def check(self, key: str) -> None:
+        _require(self.visit_rounds >= 0, f"{key}.visit_rounds", f"got {self.visit_rounds}; rounds, >= 0 (0: none)")
+        _require(self.visit_episodes >= 1, f"{key}.visit_episodes", f"got {self.visit_episodes}; must be >= 1")
+        if self.visit_rounds:
+            _require(self.finetune and self.distill_weight > 0, f"{key}.visit_rounds",
+                     "visited states carry the distillation term only (no expert action there): it needs a "
+                     "fine-tune with distill_weight > 0 (method=sqil, qrd or lppd)")
         _require(self.name in ("fp", "ptq", "qat", "qrd", "sqil", "lppd"), f"{key}.name",
                  f"unknown method {self.name!r}; choose fp, ptq, qat, qrd, sqil or lppd")
         _require(self.beta >= 1.0, f"{key}.beta",
@@ -650,6 +660,9 @@ def to_typed(cfg: DictConfig) -> Config:
     _require(obj.method.distance in offers.distances, "method.distance",
              f"got {obj.method.distance!r}; policy={obj.policy.kind} offers {', '.join(offers.distances)}"
              + (" (logits_mse needs a token policy, e.g. policy=vla)" if obj.method.distance == "logits_mse" else ""))
+    _require(not obj.method.visit_rounds or obj.env.domain == "dmc", "method.visit_rounds",
+             f"visited states are recorded on state-vector envs of one condition (env.domain=dmc), "
+             f"not env.domain={obj.env.domain}")
     from .domains import check
 
     check(obj)   # the domain's own cross-checks (LIBERO: no more episodes than fixed initial states)

@@ -111,7 +111,8 @@ def finetune(cache: Cache, cfg: Config, demo_stage: Stage, fp_stage: Stage, ptq_
 
     return cache.run("finetune", {"objective": cfg.method, "quantizer": cfg.quantizer,
                                   "train": cfg.trainer.finetune, "seed": cfg.seed}, inputs, compute,
-                     budget=_budget(cfg.trainer.finetune))
+                     # visit rounds split the steps by the budget: a longer one is not the shorter one trained on
+                     budget=None if cfg.method.visit_rounds else _budget(cfg.trainer.finetune))
 
 
 def evaluate(cache: Cache, cfg: Config, policy_stage: Stage) -> Stage:

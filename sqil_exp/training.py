@@ -76,17 +76,24 @@ class ImitationModule(L.LightningModule):
         if self.ema is not None:
             self.register_buffer("ema_updates", torch.zeros((), dtype=torch.long))
 
-    def loss(self, obs: torch.Tensor, action: torch.Tensor, weight: torch.Tensor) -> dict[str, torch.Tensor]:
+    def loss(self, obs: torch.Tensor, action: torch.Tensor, weight: torch.Tensor,
+             demo: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """The batch's terms; ``demo`` (1 for a demo state, 0 for a visited one, see :mod:`visits`) limits BC
+        to the states that have an expert action: its mean is over those."""
         out = forward(self.student, obs, action)
         head = self.student.head
+
+        def bc_mean(per_state: torch.Tensor) -> torch.Tensor:
+            return per_state.mean() if demo is None else (demo * per_state).sum() / demo.sum().clamp_min(1.0)
+
         terms: dict[str, torch.Tensor] = {}
         loss = torch.zeros((), device=action.device)
         if self.objective.bc_weight > 0:
-            terms["bc"] = head.nll(out, action).mean()
+            terms["bc"] = bc_mean(head.nll(out, action))
             loss = loss + self.objective.bc_weight * terms["bc"]
             aux = self.student.aux_loss(out)   # e.g. CILRS's speed prediction, part of its imitation loss
             if aux is not None:
-                terms["aux"] = aux.mean()
+                terms["aux"] = bc_mean(aux)
                 loss = loss + self.objective.bc_weight * terms["aux"]
         if self.objective.distill_weight > 0:
             with torch.no_grad():
@@ -202,9 +209,9 @@ class DemoSteps(Dataset):
     """
 
     def __init__(self, obs, actions: np.ndarray, weights: np.ndarray, shift: int = 0, seed: int = 0,
-                 photometric: float = 0.0):
+                 photometric: float = 0.0, demo: np.ndarray | None = None):
         self.obs, self.actions, self.weights, self.shift, self.seed = obs, actions, weights, shift, seed
-        self.photometric = photometric
+        self.photometric, self.demo = photometric, demo    # demo: 1 where a step has an expert action (BC)
 
     def __len__(self) -> int:
         return length(self.obs)
@@ -218,7 +225,8 @@ class DemoSteps(Dataset):
                 obs = random_shift(obs, self.shift, rng)
             if self.photometric:
                 obs = photometric(obs, self.photometric, rng)
-        return to_tensor(obs), torch.as_tensor(self.actions[idx]), torch.as_tensor(self.weights[idx])
+        batch = to_tensor(obs), torch.as_tensor(self.actions[idx]), torch.as_tensor(self.weights[idx])
+        return batch if self.demo is None else (*batch, torch.as_tensor(self.demo[idx]))
 
 
 class Draws(Sampler):
@@ -249,9 +257,9 @@ def schedule(train_cfg) -> tuple[str, int, int]:
     return train_cfg.lr_schedule, train_cfg.warmup_steps, train_cfg.steps
 
 
-def _loader(obs, actions, weights, train_cfg, seed: int) -> DataLoader:
+def _loader(obs, actions, weights, train_cfg, seed: int, demo: np.ndarray | None = None) -> DataLoader:
     """Batches for ``train_cfg.steps`` steps (from the trainer's step on, once :func:`fit` attaches it)."""
-    ds = DemoSteps(obs, actions, weights, train_cfg.augment_shift, seed, train_cfg.augment_photometric)
+    ds = DemoSteps(obs, actions, weights, train_cfg.augment_shift, seed, train_cfg.augment_photometric, demo)
     b = train_cfg.batch_size
     return DataLoader(ds, batch_size=b, sampler=Draws(len(ds), train_cfg.steps * b, seed), drop_last=True,
                       collate_fn=lambda x: x)
@@ -394,13 +402,48 @@ def train_quantized(cfg: Any, demo_file: Path, fp_dir: Path, ptq_dir: Path, sis_
                              teacher=teacher if m.distill_weight > 0 else None,
                              schedule=schedule(cfg.trainer.finetune), ema_decay=cfg.trainer.finetune.ema_decay,
                              step_lr=cfg.trainer.finetune.step_lr)
-    meta = fit(module, _loader(d.obs, student.action_targets(d), weights, cfg.trainer.finetune, cfg.seed),
-               cfg, cfg.trainer.finetune, out, "finetune")
+    targets = student.action_targets(d)
+    if m.visit_rounds:
+        meta, weights, visited = _fit_with_visits(cfg, module, d, targets, weights, sis, out)
+    else:
+        meta, visited = fit(module, _loader(d.obs, targets, weights, cfg.trainer.finetune, cfg.seed),
+                            cfg, cfg.trainer.finetune, out, "finetune"), {}
     student = module.trained().eval()
     save_policy(student, out / "policy.pt",
                 demo_recipe(cfg.policy, d, [quantize_step(cfg.quantizer), finetune_step(cfg.quantizer)]))
-    extra = {"weight_mean": float(weights.mean()), "weight_max": float(weights.max()),
+    extra = {"weight_mean": float(weights.mean()), "weight_max": float(weights.max()), **visited,
              "floored_updates": int(module.floored)}    # quantizer steps lifted back to their floor (0: none)
     if sis is not None and m.weighting == "sis":
         extra["sis_threshold"] = top_p_mask(sis, m.p)[1]
     return {**meta, **extra, **action_errors(student, d, teacher.eval())}
+
+
+def _fit_with_visits(cfg: Any, module: ImitationModule, d, targets: np.ndarray, weights: np.ndarray,
+                     sis: np.ndarray | None, out: Path) -> tuple[dict, np.ndarray, dict]:
+    """The fine-tune in ``method.visit_rounds`` + 1 parts, the states the student visits before each part
+    after the first joining the distillation term (:mod:`visits`). Returns fit's summary, every state's
+    weight and the visits' summary (states and the student's return in each round: training episodes, not
+    an evaluation)."""
+    import dataclasses
+
+    from .visits import load_or_play, segment_ends, visit_weights
+
+    train_cfg, teacher = cfg.trainer.finetune, module.teacher
+    demo_obs = np.asarray(d.obs, np.float32)
+    obs, acts, w, demo = [demo_obs], [np.asarray(targets, np.float32)], [weights], [np.ones(len(d), np.float32)]
+    summary: dict = {}
+    meta: dict = {}
+    for r, end in enumerate(segment_ends(train_cfg.steps, cfg.method.visit_rounds)):
+        if r > 0:     # the student as it stands after the part before (a resumed run: as its checkpoint restored it)
+            v = load_or_play(cfg, module.trained(), r, out)
+            with torch.no_grad():
+                acts.append(teacher.act(torch.as_tensor(v["obs"])).numpy())   # no BC there: a finite stand-in
+            obs.append(v["obs"])
+            w.append(visit_weights(cfg, teacher, demo_obs, v["obs"], sis))
+            demo.append(np.zeros(len(v["obs"]), np.float32))
+            summary |= {f"visit_states_{r}": len(v["obs"]), f"visit_return_{r}": float(v["returns"].mean())}
+        part = dataclasses.replace(train_cfg, steps=end)
+        loader = _loader(np.concatenate(obs), np.concatenate(acts), np.concatenate(w), part, cfg.seed,
+                         np.concatenate(demo))
+        meta = fit(module, loader, cfg, part, out, "finetune")
+    return meta, np.concatenate(w), summary
