@@ -5,7 +5,7 @@ cartpole question: do the fine-tunes drift off the narrow demo distribution?).
 
 For the run's FP policy and each named stage's policy (``stages/<stage>/policy.pt``): the action MSE
 to FP on the demo states (every 10th), and on the states each policy visits itself, driving
-``--episodes`` episodes from the evaluation's own env seeds; with each policy's return, and how wide
+``--episodes`` episodes from the evaluation's own env seeds (from its ``eval.first_episode`` on); with each policy's return, and how wide
 its visited states are against the demos' (the mean over state dimensions of visited std / demo std).
 """
 from __future__ import annotations
@@ -52,7 +52,8 @@ def main() -> None:
     demo = np.asarray(load_demos(stages / "demos" / "demos.hdf5").obs, np.float32)[::10]
     demo_std = demo.std(0).clip(1e-6)
     env = make_env(cfg.env, eval_cfg=cfg.eval)
-    seeds = [cfg.eval.seed + i for i in range(args.episodes)]
+    first = int(cfg.eval.get("first_episode", 0))   # the run's own evaluation episodes (validation ones if it had them)
+    seeds = [cfg.eval.seed + first + i for i in range(args.episodes)]
 
     def mse(p, states) -> float:
         with torch.no_grad():
