@@ -96,3 +96,31 @@ def test_the_default_keeps_every_fine_tune_key(tiny):
     assert pipeline.plan(tiny("method=sqil")) == pipeline.plan(tiny("method=sqil", "method.visit_rounds=0"))
     assert pipeline.plan(tiny("method=sqil"))["finetune"] != pipeline.plan(tiny("method=sqil",
                                                                                 "method.visit_rounds=1"))["finetune"]
+
+
+class _Square(torch.nn.Module):
+    """A policy whose action is its state squared: far from 0 a state's action moves most under noise."""
+
+    def saliency_output(self, obs, score="action"):
+        return lambda x: x.pow(2)
+
+
+@pytest.mark.parametrize("weighting", ["sis", "raw_sis", "uniform"])
+def test_a_visited_state_is_weighted_by_the_demos_saliency_numbers(tiny, weighting):
+    from sqil_exp.saliency import make_perturbation, position_scores, state_weights
+    from sqil_exp.visits import visit_weights
+
+    cfg = tiny("method=sqil", f"method.weighting={weighting}", "saliency.samples=16")
+    demo = np.random.default_rng(0).standard_normal((400, 3)).astype(np.float32)
+    gen = torch.Generator().manual_seed(0)
+    sis = position_scores(lambda x: x.pow(2), torch.as_tensor(demo), make_perturbation(cfg.saliency, demo), gen,
+                          16).mean(1).numpy()
+    far, near = np.full((5, 3), 10.0, np.float32), np.zeros((5, 3), np.float32)
+    w = visit_weights(cfg, _Square(), demo, np.concatenate([far, near]), sis)
+    if weighting == "sis":      # beta beyond the demos' top-p threshold, 1 below it, as state_weights gives demos
+        assert w.tolist() == [2.0] * 5 + [1.0] * 5
+        assert set(state_weights(sis, len(sis), "sis", 2.0, 0.2).tolist()) == {1.0, 2.0}
+    elif weighting == "raw_sis":
+        assert (w[:5] > 10).all() and (w[5:] < 2).all(), w    # SIS / the demos' mean SIS: ~50 and ~0.4
+    else:
+        assert (w == 1).all()
