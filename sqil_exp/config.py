@@ -389,7 +389,8 @@ class MethodConfig:
 
     def check(self, key: str) -> None:
         _require(self.visit_rounds >= 0, f"{key}.visit_rounds", f"got {self.visit_rounds}; rounds, >= 0 (0: none)")
-        _require(self.visit_episodes >= 1, f"{key}.visit_episodes", f"got {self.visit_episodes}; must be >= 1")
+        _require(1 <= self.visit_episodes <= 10_000, f"{key}.visit_episodes",
+                 f"got {self.visit_episodes}; episodes a round, 1-10000 (each round's env seeds are 10000 apart)")
         if self.visit_rounds:
             _require(self.finetune and self.distill_weight > 0, f"{key}.visit_rounds",
                      "visited states carry the distillation term only (no expert action there): it needs a "

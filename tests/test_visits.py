@@ -77,6 +77,7 @@ def test_a_fine_tune_with_visits_killed_resumes_to_the_same_policy(tiny, tmp_pat
 @pytest.mark.parametrize("extra, match", [
     (("method=qat", "method.visit_rounds=1"), "distill_weight > 0"),
     (("method=sqil", "method.visit_rounds=-1"), "method.visit_rounds"),
+    (("method=sqil", "method.visit_rounds=1", "method.visit_episodes=20000"), "method.visit_episodes"),
 ])
 def test_visits_need_a_distillation_term(tiny, extra, match):
     with pytest.raises(ConfigError, match=match):
