@@ -74,3 +74,11 @@ def test_a_tasks_n_step_default_is_the_expert_override_under_the_same_key():
     assert plan(hopper)["expert"] == plan(override)["expert"] == "9896d356d1a9763e"
     assert plan(one_step)["expert"] != plan(hopper)["expert"]
     assert to_typed(compose_cfg(["+experiment=dmc_w4a4", "env=dmc/walker_stand"])).expert.n_step == 1
+
+
+def test_a_visiting_fine_tune_keeps_the_key_its_report_was_made_under():
+    """``reports/dmc_w4a4_visits_max_heldout.*``'s cheetah seed-5 SQIL + 3 visit rounds: the fine-tune
+    stage its run folder names; a change to how the visits enter the key would orphan it."""
+    cfg = to_typed(compose_cfg(["+experiment=dmc_w4a4", "env=dmc/cheetah_run", "method=sqil", "seed=5",
+                                "method.visit_rounds=3"]))
+    assert plan(cfg)["finetune"] == "934d93d2fd611935"
