@@ -402,12 +402,12 @@ def train_quantized(cfg: Any, demo_file: Path, fp_dir: Path, ptq_dir: Path, sis_
                              teacher=teacher if m.distill_weight > 0 else None,
                              schedule=schedule(cfg.trainer.finetune), ema_decay=cfg.trainer.finetune.ema_decay,
                              step_lr=cfg.trainer.finetune.step_lr)
-    targets = student.action_targets(d)
+    targets, visited = student.action_targets(d), {}
     if m.visit_rounds:
         meta, weights, visited = _fit_with_visits(cfg, module, d, targets, weights, sis, out)
     else:
-        meta, visited = fit(module, _loader(d.obs, targets, weights, cfg.trainer.finetune, cfg.seed),
-                            cfg, cfg.trainer.finetune, out, "finetune"), {}
+        meta = fit(module, _loader(d.obs, targets, weights, cfg.trainer.finetune, cfg.seed),
+                   cfg, cfg.trainer.finetune, out, "finetune")
     student = module.trained().eval()
     save_policy(student, out / "policy.pt",
                 demo_recipe(cfg.policy, d, [quantize_step(cfg.quantizer), finetune_step(cfg.quantizer)]))
