@@ -274,7 +274,9 @@ def render_conditions(spec: TableSpec, runs: pd.DataFrame, failed: list[Path],
             a = aggregate(runs, m.name, f"evaluate.{cond}.", m.scale, extra=extra)
             parts.append(a.assign(condition=cond, label=f"{cond} {m.label or m.name}"))
     agg = _ordered(pd.concat(parts, ignore_index=True), table.order, ["task", "method", *pivots])
-    agg["cell"] = [f"{m:.1f} ± {s:.1f}" for m, s in zip(agg["mean"], agg["std"])]
+    paper = [table.paper.get(m, {}).get(c) for m, c in zip(agg["method"], agg["label"])]
+    agg["cell"] = [f"{m:.1f} ± {s:.1f}" + (f" ({p:g})" if p is not None else "")
+                   for m, s, p in zip(agg["mean"], agg["std"], paper)]
     labels = list(dict.fromkeys(agg["label"]))
     index = ["method", *pivots]
     wide = agg.pivot_table(index=index, columns="label", values="cell", aggfunc="first", sort=False)[labels]
@@ -293,7 +295,8 @@ def render_conditions(spec: TableSpec, runs: pd.DataFrame, failed: list[Path],
     else:
         expert = ""
     metrics = ", ".join(f"{m.label or m.name} = {m.doc or m.name}" for m in table.metrics)
-    lines = _header(spec, runs, source, f"mean ± std over training seeds; {metrics}")
+    paper_note = " (the paper's figure in parentheses where it has one)" if table.paper else ""
+    lines = _header(spec, runs, source, f"mean ± std over training seeds{paper_note}; {metrics}")
     lines += [wide.to_markdown(index=not pivots), "", _counts(agg.drop_duplicates(["method", *pivots, "condition"])),
               expert]
     pairs, notes = comparisons(spec, runs)

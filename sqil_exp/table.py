@@ -95,7 +95,8 @@ class Layout:
     fit: bool = False               # each policy on the demo states (action MSE, final losses)
     stage_times: bool = False       # the wall time of every stage
     order: List[str] = field(default_factory=list)        # the methods' order in the table
-    paper: Dict[str, Dict[str, float]] = field(default_factory=dict)   # method -> task -> the paper's figure
+    # method -> task -> the paper's figure; over conditions: method -> column ("tt SR") -> figure
+    paper: Dict[str, Dict[str, float]] = field(default_factory=dict)
     plot: bool = False              # a png beside the markdown
 
 
@@ -418,6 +419,11 @@ def _check(spec: TableSpec, file: str, full: bool = True) -> None:
         if e is not None and e <= 0:
             fail(key, f"got {e:g}; the difference the table is meant to resolve, in the metric's units "
                       f"(> 0), e.g. 3 for 3 points of success rate")
-    for m in t.paper:
+    columns = [f"{c} {m.label or m.name}" for c in t.conditions for m in t.metrics]
+    for m, figures in t.paper.items():
         if m not in methods:
             fail(f"table.paper.{m}", f"no method {m!r}; the paper's figures go under a method: {', '.join(methods)}")
+        for col in figures if columns else ():
+            if col not in columns:
+                fail(f"table.paper.{m}.{col}", f"no column {col!r}; a table over conditions names its "
+                                               f"figures by column: {', '.join(columns)}")

@@ -6,7 +6,7 @@ title: "Driving (NoCrash-dense on highway-env), CILRS-style policy at W4A4 (pape
 experiment: highway_w4a4
 params:
   method: fp,ptq,qat,qrd,sqil
-  seed: 0,1,2                   # 3 training seeds: the seed level of the CIs rests on k - 1 degrees of freedom
+  seed: 0,1,2                   # 3 training seeds x eval.episodes (50) = 150 episodes per condition and method
 prefetch:                       # the demos once, then one FP policy per seed, in parallel
   - {stop_after: fp, keys: [seed]}
 launcher: {name: joblib, n_jobs: 2}
@@ -19,9 +19,13 @@ table:
   effect: 18                    # points (SR) and driving score: the paper's SQIL - QAT in tt is ~18
   order: [fp, ptq, qat, qrd, sqil]
   plot: true                    # success and driving score per condition, bars per method
+  paper:                        # the paper's Table "cilrs_main" (CILRS on CARLA NoCrash-dense)
+    fp: {tt SR: 82, tn SR: 74, nt SR: 80, nn SR: 68, tt DS: 78, tn DS: 71, nt DS: 80, nn DS: 64}
+    ptq: {tt SR: 34, tn SR: 43, nt SR: 36, nn SR: 29, tt DS: 30, tn DS: 38, nt DS: 35, nn DS: 31}
+    qat: {tt SR: 62, tn SR: 58, nt SR: 58, nn SR: 48, tt DS: 62, tn DS: 62, nt DS: 58, nn DS: 58}
+    sqil: {tt SR: 80, tn SR: 72, nt SR: 72, nn SR: 68, tt DS: 76, tn DS: 70, nt DS: 74, nn DS: 61}
 notes: |
   Conditions: t = train, n = new; town first, weather second (tt = training conditions). The paper's
-  CILRS on CARLA NoCrash-dense reports success FP 82/74/80/68, PTQ 34/43/36/29, QAT 62/58/58/48,
-  SQIL 80/72/72/68 (tt/tn/nt/nn); this benchmark is a highway-env analogue, so only the ordering
-  is comparable, not the numbers. Per-episode results (route completion, collisions, road
+  figures (in parentheses) are CILRS on CARLA NoCrash-dense; this benchmark is a highway-env analogue,
+  so only the ordering is comparable, not the numbers. Per-episode results (route completion, collisions, road
   departures, infractions per km) are in each run's stages/evaluate*/episodes.jsonl.

@@ -116,7 +116,7 @@ def test_the_navigator_steers_with_the_configured_time_constants():
     """Slower lateral time constants give the 5 Hz expert a gentler correction of the same offset."""
     def correction(*overrides):
         env = make_env(_cfg(*overrides).env, condition="tt")
-        env.reset(seed=4)
+        env.reset(seed=0)
         env._env.vehicle.position[1] += 1.5                      # 1.5 m right of the lane centre
         command, action = env._navigator.decide()
         assert command == 0                                      # still the same lane: keep it
@@ -132,7 +132,7 @@ def test_the_navigator_is_highway_envs_lane_follower_and_caps_its_heading_offset
     """At the default cap (pi / 4) the navigator steers as highway-env's own controller; a cap of
     0.05 rad turns a lane-change-sized offset into a gentler turn, and leaves a small offset's as it was."""
     env = make_env(_cfg("env.navigator.tau_heading=0.2", "env.navigator.tau_lateral=0.6").env, condition="tt")
-    env.reset(seed=4)
+    env.reset(seed=0)
     nav, twin = env._navigator, env._navigator.twin
     for offset in (0.2, 1.5, -1.8):                              # metres off the lane centre (4 m lanes)
         env._env.vehicle.position[1] += offset

@@ -25,7 +25,9 @@ PINNED = {
         "expert": "6e0fe077ad7a2e20", "demos": "333a3f8d6f2b52bf", "fp": "739275793c746df0",
         "quantize": "0860339bc0b3a06f", "finetune": "05f0408e478ebb85", "evaluate": "12c2384996c343a6",
         "evaluate_fp": "b63a4e122529a487", "evaluate_quantize": "25c1d3139e36a589"}),
-    "driving, qat": (["+experiment=highway_w4a4", "method=qat", "eval.episodes=10"], {   # the pinned protocol
+    # the pinned protocol: one train layout, 80 demos, 3000 FP steps (the defaults are the four-layout recipe since)
+    "driving, qat": (["+experiment=highway_w4a4", "method=qat", "eval.episodes=10", "env=highway/nocrash_dense",
+                      "demos.episodes=80", "trainer.fp.steps=3000", "expert.conditions=[]"], {
         "expert": "d337a2ecf363e6a3", "demos": "ea2bfb5f2d7e475b", "fp": "cabd2071571d1f21",
         "quantize": "ea786eebd4de45b5", "finetune": "f250f2655836e028", "evaluate": "99583c8a76c59047",
         "evaluate_fp": "6cb3abbd080fedd2", "evaluate_quantize": "578dc6cc61944f48"}),

@@ -1,10 +1,10 @@
-# CILRS on highway-env at a budget sized for a 2-core CPU. Fine-tuning as the paper's CILRS:
-# 15 epochs at lr 1e-4 (15 x ~10k frames of the default 80 demos / batch 64 = 2400 steps).
+# CILRS on highway-env at a budget sized for a 2-core CPU. Fine-tuning at the paper's CILRS lr 1e-4 for
+# 2400 steps: its 15 epochs of 80 demos (~10k frames / batch 64); ~4 epochs of the default 320 demos' ~39k.
 defaults:
   - cpu
   - _self_
 fp:
-  steps: 3000      # ~19 epochs of the default demos
+  steps: 6000      # ~10 epochs of the default 320 demos (reports/driving_recipe.md)
   lr: 3.0e-4
   batch_size: 64
 finetune:
