@@ -174,10 +174,16 @@ class LeanSacExpertConfig:
     target_entropy: Optional[float] = field(default=None, metadata=KEYED_IF_SET)
     # rewards the critics' target sums before it bootstraps (within the episode); 1: SB3's one-step target
     n_step: int = field(default=1, metadata=KEYED_IF_SET)
+    # hopper-stand only: the reward the critics learn from pays the stand term below 0.6 m too, a Gaussian
+    # tolerance with this margin (m), as walker-stand's own reward does; 0: the task's reward (0 until the
+    # torso is above 0.6 m). The curve, the record and every evaluation keep the task's reward.
+    stand_margin: float = field(default=0.0, metadata=KEYED_IF_SET)
 
     def check(self, key: str) -> None:
         _require(self.total_steps >= 1, f"{key}.total_steps", "must be >= 1")
         _require(self.n_step >= 1, f"{key}.n_step", "must be >= 1 (1: the one-step target)")
+        _require(0 <= self.stand_margin <= 0.6, f"{key}.stand_margin",
+                 f"got {self.stand_margin}; metres below the 0.6 m stand height, 0-0.6 (0: the task's reward)")
         _require(self.checkpoint_every >= 1, f"{key}.checkpoint_every", "must be >= 1")
         _require(self.batch_size >= 1, f"{key}.batch_size", "must be >= 1")
         _require(self.train_freq >= 1 and self.gradient_steps >= 0, f"{key}.train_freq",
@@ -664,6 +670,9 @@ def to_typed(cfg: DictConfig) -> Config:
     _require(not obj.method.visit_rounds or obj.env.domain == "dmc", "method.visit_rounds",
              f"visited states are recorded on state-vector envs of one condition (env.domain=dmc), "
              f"not env.domain={obj.env.domain}")
+    margin = getattr(obj.expert, "stand_margin", 0.0)
+    _require(not margin or (getattr(obj.env, "dmc_domain", None), getattr(obj.env, "dmc_task", None)) == ("hopper", "stand"),
+             "expert.stand_margin", f"a margin of hopper-stand's stand term; env={obj.env.name} has none (leave it 0)")
     from .domains import check
 
     check(obj)   # the domain's own cross-checks (LIBERO: no more episodes than fixed initial states)

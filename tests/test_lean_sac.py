@@ -12,7 +12,9 @@ from omegaconf import OmegaConf
 from torch import nn
 
 from sqil_exp.domains.dmc import DmcEnv
+from sqil_exp.config import compose
 from sqil_exp.domains.lean_sac import STATE, Actor, TwinCritic, load_lean_sac, train_lean_sac
+from sqil_exp.domains.sac_expert import episode_return
 
 
 def _cfg(**kw):
@@ -246,3 +248,45 @@ def test_training_with_n_step_targets_runs_and_resumes_into_the_run_made_in_one_
     train_lean_sac(_cartpole, _cfg(total_steps=2000, n_step=3), parts)
     assert train_lean_sac(_cartpole, _cfg(n_step=3), parts)["expert_returns"] == meta["expert_returns"]
     assert math.isfinite(meta["expert_return_mean"])
+
+
+def _hopper(seed):
+    return DmcEnv("hopper", "stand", episode_length=200, seed=seed)
+
+
+def test_hopper_stands_reward_with_no_margin_is_the_tasks_own_and_a_margin_pays_below_the_stand_height():
+    from sqil_exp.domains.dmc import hopper_stand_reward
+
+    env, rng = _hopper(0), np.random.default_rng(0)
+    own, shaped, heights = [], [], []
+    for seed in range(3):
+        env.reset(seed=seed)
+        for _ in range(100):
+            _, r, *_ = env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+            assert hopper_stand_reward(env.physics) == r                 # margin 0: the task's reward, bit for bit
+            own.append(r)
+            shaped.append(hopper_stand_reward(env.physics, margin=0.3))
+            heights.append(env.physics.height())
+    own, shaped, heights = map(np.array, (own, shaped, heights))
+    low = heights < 0.6
+    assert low.any() and (own[low] == 0).all() and (shaped[low] > 0).all()   # lying: only the margin pays
+    assert np.allclose(shaped[~low], own[~low]) and (shaped >= own).all()
+
+
+def test_a_stand_margin_trains_on_its_reward_and_reports_the_tasks(tmp_path):
+    """The replay buffer holds the shaped reward; the record is the task's return."""
+    cfg = _cfg(total_steps=1200, learning_starts=1000, checkpoint_every=400, stand_margin=0.3)
+    meta = train_lean_sac(_hopper, cfg, tmp_path)
+    buf = torch.load(tmp_path / STATE, weights_only=False)["buf"]["rew"][:1200]
+    assert float(buf.min()) > 0                                     # the margin pays every stored step
+    task = [episode_return(load_lean_sac(tmp_path), _hopper(None), 10_000 + i) for i in range(cfg.eval_episodes)]
+    assert meta["expert_returns"] == task
+
+
+def test_a_stand_margin_off_hopper_stand_is_refused():
+    from sqil_exp.config import ConfigError, to_typed
+
+    with pytest.raises(ConfigError, match="expert.stand_margin: a margin of hopper-stand's stand term; env=cheetah_run"):
+        to_typed(compose(["+experiment=dmc_w4a4", "env=dmc/cheetah_run", "expert.stand_margin=0.3"]))
+    cfg = to_typed(compose(["+experiment=dmc_w4a4", "env=dmc/hopper_stand", "expert.stand_margin=0.3"]))
+    assert cfg.expert.stand_margin == 0.3

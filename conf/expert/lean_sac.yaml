@@ -16,4 +16,5 @@ eval_episodes: 5
 target_return: ${oc.select:env.expert_target,null}   # stop once the greedy return reaches the task's need (null: the whole budget)
 target_entropy: ${oc.select:env.expert_target_entropy,null}   # the temperature's entropy goal (null: -|A|)
 n_step: ${oc.select:env.expert_n_step,1}   # rewards summed in the critics' target before it bootstraps (1: SB3's)
+stand_margin: 0.0   # hopper-stand: the stand term's margin below 0.6 m in the critics' reward (0: the task's)
 seed: 0

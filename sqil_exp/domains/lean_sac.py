@@ -8,9 +8,11 @@ and the Polyak target (tau 0.005); a tanh-squashed Gaussian actor, log std clipp
 3e-4 everywhere, ``net_arch`` hidden layers for the actor and for each critic. What differs is the
 loop, not the learning: the two critics are one batched network (``baddbmm``), Adam is fused, the
 replay buffer is preallocated tensors and there is no callback, logger or wrapper per step.
-Two options leave SB3's algorithm, each off by default: ``target_entropy`` (the temperature's goal) and
+Three options leave SB3's algorithm, each off by default: ``target_entropy`` (the temperature's goal),
 ``n_step`` (the critics' target sums n rewards of the episode before it bootstraps, as DrQ-v2 does; the
-sum stops at the episode's end, and a terminal transition bootstraps nothing).
+sum stops at the episode's end, and a terminal transition bootstraps nothing) and ``stand_margin``
+(hopper-stand: the critics learn from the stand term with a margin below 0.6 m; the greedy curve and the
+record keep the task's reward).
 
 Resumable and exactly so: the state (networks, optimizers, replay buffer, generators, step) is saved
 under ``ckpt/`` at the end of the first episode after every ``checkpoint_every`` steps, and episode i
@@ -284,12 +286,15 @@ def train_lean_sac(env_factory, cfg: Any, out: Path, threads: int = 1) -> dict:
     next_save = (sac.steps // cfg.checkpoint_every + 1) * cfg.checkpoint_every
     target = getattr(cfg, "target_return", None)
     reached = target is not None and any(r["return_mean"] >= target for r in curve)
+    margin = float(getattr(cfg, "stand_margin", 0.0) or 0.0)
     while sac.steps < cfg.total_steps and not reached:
         obs, _ = env.reset(seed=episode_seed(cfg.seed, sac.episodes))
         done = False
         while not done and sac.steps < cfg.total_steps:
             a = sac.action(obs)
             nxt, r, term, trunc, _ = env.step(scale(a))
+            if margin:      # the reward the critics learn from (the curve's envs keep the task's)
+                r = hopper_stand_reward(env.physics, margin)
             sac.store(obs, a, r, nxt, term, last=term or trunc or sac.steps + 1 >= cfg.total_steps)
             sac.steps += 1
             if sac.steps >= cfg.learning_starts and sac.steps % cfg.train_freq == 0:
@@ -326,6 +331,7 @@ def load_lean_sac(path: Path):
 
 
 from .base import Expert, register_expert  # noqa: E402
+from .dmc import hopper_stand_reward  # noqa: E402
 from .sac_expert import episode_return  # noqa: E402
 
 
