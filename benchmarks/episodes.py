@@ -41,7 +41,7 @@ REPO = Path(__file__).resolve().parents[1]
 CASES = {
     "dmc cartpole_balance (MLP)": ["+experiment=dmc_w4a4", "env=dmc/cartpole_balance"],
     "dmc walker_stand (MLP)": ["+experiment=dmc_w4a4", "env=dmc/walker_stand"],
-    "highway nocrash_dense (CILRS w8)": ["+experiment=highway_w4a4"],
+    "highway nocrash_dense (CILRS w8)": ["+experiment=highway_w4a4", "env=highway/nocrash_dense"],   # one layout
 }
 
 

@@ -58,7 +58,8 @@ def main() -> None:
           f"{'|dsteer|':>9}   ({args.episodes} episodes each)")
     for pair in args.gains.split(","):
         th, tl, cap = ([float(x) for x in pair.split(":")] + [np.pi / 4])[:3]
-        cfg = to_typed(compose(["+experiment=highway_w4a4", f"env.navigator.tau_heading={th}",
+        # the town the gains were chosen on (the README's table): the one-layout train town
+        cfg = to_typed(compose(["+experiment=highway_w4a4", "env=highway/nocrash_dense", f"env.navigator.tau_heading={th}",
                                f"env.navigator.tau_lateral={tl}", f"env.navigator.max_heading={cap}"]))
         for noise in args.noise.split(","):
             sigma = [float(x) for x in noise.split(":")]
