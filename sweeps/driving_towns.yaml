@@ -7,7 +7,7 @@
 name: driving_towns
 title: "Driving, the FP policy of a four-layout train town (env=highway/nocrash_varied)"
 experiment: highway_w4a4
-overrides: [env=highway/nocrash_varied, "expert.conditions=[tn,nt,nn]", demos.episodes=160]
+overrides: [env=highway/nocrash_varied, "expert.conditions=[tn,nt,nn]", demos.episodes=160, trainer.fp.steps=3000]
 params:
   method: fp
   seed: 0,1
