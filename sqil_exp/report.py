@@ -274,9 +274,9 @@ def render_conditions(spec: TableSpec, runs: pd.DataFrame, failed: list[Path],
             a = aggregate(runs, m.name, f"evaluate.{cond}.", m.scale, extra=extra)
             parts.append(a.assign(condition=cond, label=f"{cond} {m.label or m.name}"))
     agg = _ordered(pd.concat(parts, ignore_index=True), table.order, ["task", "method", *pivots])
-    paper = [table.paper.get(m, {}).get(c) for m, c in zip(agg["method"], agg["label"])]
-    agg["cell"] = [f"{m:.1f} ± {s:.1f}" + (f" ({p:g})" if p is not None else "")
-                   for m, s, p in zip(agg["mean"], agg["std"], paper)]
+    agg["paper"] = [table.paper.get(m, {}).get(c) for m, c in zip(agg["method"], agg["label"])]
+    agg["cell"] = [f"{m:.1f} ± {s:.1f}" + (f" ({p:g})" if pd.notna(p) else "")
+                   for m, s, p in zip(agg["mean"], agg["std"], agg["paper"])]
     labels = list(dict.fromkeys(agg["label"]))
     index = ["method", *pivots]
     wide = agg.pivot_table(index=index, columns="label", values="cell", aggfunc="first", sort=False)[labels]
@@ -303,7 +303,7 @@ def render_conditions(spec: TableSpec, runs: pd.DataFrame, failed: list[Path],
     lines += ["", paired_section(spec, pairs, notes)]
     lines += _footer(spec, failed, runs)
     cols = ["task", "method", "quantizer", "bits", *pivots, "condition", "metric", "mean", "std", "n_episodes",
-            "n_seeds"]
+            "n_seeds"] + (["paper"] if table.paper else [])
     return agg[[c for c in dict.fromkeys(cols) if c in agg]], "\n".join(lines) + "\n", pairs
 
 
