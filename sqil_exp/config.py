@@ -178,12 +178,20 @@ class LeanSacExpertConfig:
     # tolerance with this margin (m), as walker-stand's own reward does; 0: the task's reward (0 until the
     # torso is above 0.6 m). The curve, the record and every evaluation keep the task's reward.
     stand_margin: float = field(default=0.0, metadata=KEYED_IF_SET)
+    # [start, end] env steps: the margin falls linearly from stand_margin at start to 0 (the task's reward) at
+    # end, in blocks of 1000 steps, and every stored transition's reward is recomputed at each block's margin
+    # (a curriculum: rising pays first, then only standing does); null: the margin stays
+    stand_margin_decay: Optional[List[int]] = field(default=None, metadata=KEYED_IF_SET)
 
     def check(self, key: str) -> None:
         _require(self.total_steps >= 1, f"{key}.total_steps", "must be >= 1")
         _require(self.n_step >= 1, f"{key}.n_step", "must be >= 1 (1: the one-step target)")
         _require(0 <= self.stand_margin <= 0.6, f"{key}.stand_margin",
                  f"got {self.stand_margin}; metres below the 0.6 m stand height, 0-0.6 (0: the task's reward)")
+        decay = self.stand_margin_decay
+        _require(decay is None or (len(decay) == 2 and 0 <= decay[0] < decay[1] and self.stand_margin > 0),
+                 f"{key}.stand_margin_decay", f"got {decay}; [start, end] env steps with 0 <= start < end, "
+                 f"and a stand_margin > 0 to decay (got {self.stand_margin}), e.g. [150000,350000]")
         _require(self.checkpoint_every >= 1, f"{key}.checkpoint_every", "must be >= 1")
         _require(self.batch_size >= 1, f"{key}.batch_size", "must be >= 1")
         _require(self.train_freq >= 1 and self.gradient_steps >= 0, f"{key}.train_freq",

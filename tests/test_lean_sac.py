@@ -290,3 +290,58 @@ def test_a_stand_margin_off_hopper_stand_is_refused():
         to_typed(compose(["+experiment=dmc_w4a4", "env=dmc/cheetah_run", "expert.stand_margin=0.3"]))
     cfg = to_typed(compose(["+experiment=dmc_w4a4", "env=dmc/hopper_stand", "expert.stand_margin=0.3"]))
     assert cfg.expert.stand_margin == 0.3
+
+
+def test_hopper_stands_reward_from_stored_terms_is_the_reward_of_the_physics():
+    from sqil_exp.domains.dmc import hopper_stand_reward, hopper_stand_rewards, hopper_stand_terms
+
+    env, rng = _hopper(0), np.random.default_rng(1)
+    env.reset(seed=1)
+    for _ in range(100):
+        env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+        height, control = hopper_stand_terms(env.physics)
+        for margin in (0.0, 0.3, 0.6):
+            assert hopper_stand_rewards(height, control, margin) == pytest.approx(hopper_stand_reward(env.physics, margin))
+
+
+def test_a_decaying_stand_margin_holds_then_falls_linearly_to_the_tasks_reward_in_blocks():
+    from sqil_exp.domains.lean_sac import MARGIN_BLOCK, stand_margin_at
+
+    cfg = _cfg(stand_margin=0.6, stand_margin_decay=[10 * MARGIN_BLOCK, 20 * MARGIN_BLOCK])
+    assert [stand_margin_at(cfg, MARGIN_BLOCK * k) for k in (0, 10, 15, 20, 30)] == pytest.approx([0.6, 0.6, 0.3, 0, 0])
+    assert stand_margin_at(cfg, 15 * MARGIN_BLOCK + MARGIN_BLOCK - 1) == stand_margin_at(cfg, 15 * MARGIN_BLOCK)
+    assert stand_margin_at(_cfg(stand_margin=0.6), 10**6) == 0.6             # no decay: the margin stays
+
+
+def test_a_decaying_stand_margin_relabels_the_buffer_and_resumes_into_the_run_made_in_one_go(tmp_path, monkeypatch):
+    """Past the decay's end every stored reward is the task's; a run continued from a saved state inside
+    the decay is the run made in one go, buffer and all."""
+    from sqil_exp.domains import lean_sac
+    from sqil_exp.domains.dmc import hopper_stand_rewards
+
+    monkeypatch.setattr(lean_sac, "MARGIN_BLOCK", 100)
+    cfg = dict(learning_starts=1000, checkpoint_every=200, stand_margin=0.3, stand_margin_decay=[200, 800])
+    whole, parts = tmp_path / "whole", tmp_path / "parts"
+    meta = train_lean_sac(_hopper, _cfg(total_steps=1200, **cfg), whole)
+    train_lean_sac(_hopper, _cfg(total_steps=600, **cfg), parts)
+    shorter = torch.load(parts / STATE, weights_only=False)["buf"]
+    at_600 = hopper_stand_rewards(shorter["height"].numpy(), shorter["control"].numpy(), 0.15)   # step 500's margin
+    assert torch.equal(shorter["rew"], torch.from_numpy(at_600).float())
+    assert (at_600 > hopper_stand_rewards(shorter["height"].numpy(), shorter["control"].numpy(), 0.0)).any()
+    assert train_lean_sac(_hopper, _cfg(total_steps=1200, **cfg), parts)["expert_returns"] == meta["expert_returns"]
+    a, b = (torch.load(d / STATE, weights_only=False)["buf"] for d in (whole, parts))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    task = hopper_stand_rewards(a["height"].numpy(), a["control"].numpy(), 0.0)
+    assert torch.equal(a["rew"], torch.from_numpy(task).float()) and (task == 0).any()
+
+
+def test_a_stand_margin_decay_is_checked_at_load():
+    from sqil_exp.config import ConfigError, to_typed
+
+    hopper = ["+experiment=dmc_w4a4", "env=dmc/hopper_stand"]
+    with pytest.raises(ConfigError, match=r"expert.stand_margin_decay: got \[300, 100\]"):
+        to_typed(compose(hopper + ["expert.stand_margin=0.6", "expert.stand_margin_decay=[300,100]"]))
+    with pytest.raises(ConfigError, match="a stand_margin > 0 to decay"):
+        to_typed(compose(hopper + ["expert.stand_margin_decay=[100,300]"]))
+    cfg = to_typed(compose(hopper + ["expert.stand_margin=0.6", "expert.stand_margin_decay=[100,300]"]))
+    assert cfg.expert.stand_margin_decay == [100, 300]

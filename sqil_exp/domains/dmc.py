@@ -79,6 +79,23 @@ def hopper_stand_reward(physics, margin: float = 0.0) -> float:
     return float(standing * (small_control + 4) / 5)
 
 
+def hopper_stand_terms(physics) -> tuple[float, float]:
+    """What hopper-stand's reward is made of at this state: the torso's height above the foot and the
+    control factor (1 at zero control, 0.8 at full); :func:`hopper_stand_rewards` makes rewards of them."""
+    from dm_control.utils import rewards
+
+    small_control = rewards.tolerance(physics.control(), margin=1, value_at_margin=0, sigmoid="quadratic").mean()
+    return float(physics.height()), float((small_control + 4) / 5)
+
+
+def hopper_stand_rewards(height: np.ndarray, control: np.ndarray, margin: float) -> np.ndarray:
+    """:func:`hopper_stand_reward` of many stored states at once, from their :func:`hopper_stand_terms`."""
+    from dm_control.suite.hopper import _STAND_HEIGHT
+    from dm_control.utils import rewards
+
+    return rewards.tolerance(np.asarray(height, dtype=np.float64), (_STAND_HEIGHT, 2), margin=margin) * control
+
+
 from .base import Domain, register_domain  # noqa: E402
 
 

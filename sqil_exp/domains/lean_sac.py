@@ -12,7 +12,8 @@ Three options leave SB3's algorithm, each off by default: ``target_entropy`` (th
 ``n_step`` (the critics' target sums n rewards of the episode before it bootstraps, as DrQ-v2 does; the
 sum stops at the episode's end, and a terminal transition bootstraps nothing) and ``stand_margin``
 (hopper-stand: the critics learn from the stand term with a margin below 0.6 m; the greedy curve and the
-record keep the task's reward).
+record keep the task's reward), which ``stand_margin_decay`` lowers to the task's own over a span of steps,
+recomputing every stored reward from the states' heights (:func:`stand_margin_at`).
 
 Resumable and exactly so: the state (networks, optimizers, replay buffer, generators, step) is saved
 under ``ckpt/`` at the end of the first episode after every ``checkpoint_every`` steps, and episode i
@@ -33,6 +34,18 @@ from torch import nn
 
 LOG_STD = (-20.0, 2.0)
 GAMMA, TAU = 0.99, 0.005
+MARGIN_BLOCK = 1000     # env steps a decaying stand margin holds before the buffer's rewards are recomputed
+
+
+def stand_margin_at(cfg: Any, step: int) -> float:
+    """The stand margin in effect at env step ``step``: ``stand_margin``, falling linearly from
+    ``stand_margin_decay``'s start to 0 at its end, evaluated at the start of each MARGIN_BLOCK steps."""
+    margin, decay = float(getattr(cfg, "stand_margin", 0.0) or 0.0), getattr(cfg, "stand_margin_decay", None)
+    if not decay:
+        return margin
+    start, end = decay
+    block = step // MARGIN_BLOCK * MARGIN_BLOCK
+    return margin * min(1.0, max(0.0, (end - block) / (end - start)))
 
 
 class Actor(nn.Module):
@@ -108,6 +121,9 @@ class LeanSac:
         self.buf = {k: torch.zeros((capacity, d)) for k, d in
                     (("obs", obs_dim), ("act", act_dim), ("next", obs_dim))}
         self.buf |= {"rew": torch.zeros(capacity), "term": torch.zeros(capacity), "last": torch.zeros(capacity)}
+        if getattr(cfg, "stand_margin_decay", None):    # the reward's terms, to recompute it at a new margin
+            self.buf |= {"height": torch.zeros(capacity), "control": torch.zeros(capacity)}
+        self.margin = None                               # the margin the stored rewards were computed at
         self.n_step = int(getattr(cfg, "n_step", None) or 1)
         self.size, self.steps, self.episodes = 0, 0, 0
 
@@ -119,15 +135,25 @@ class LeanSac:
         with torch.no_grad():
             return self.actor.sample(torch.as_tensor(obs, dtype=torch.float32)[None], self.gen)[0][0].numpy()
 
-    def store(self, obs, act, rew: float, nxt, terminated: bool, last: bool = False) -> None:
-        """One transition; ``last``: the episode's final one (terminated or truncated), where n-step sums stop."""
+    def store(self, obs, act, rew: float, nxt, terminated: bool, last: bool = False, **terms: float) -> None:
+        """One transition; ``last``: the episode's final one (terminated or truncated), where n-step sums stop;
+        ``terms``: further per-transition values the buffer holds (a decaying margin's height and control)."""
         if self.size == len(self.buf["rew"]):
             self.grow(2 * self.size)
         i = self.size
         self.buf["obs"][i], self.buf["act"][i], self.buf["next"][i] = (torch.as_tensor(obs), torch.as_tensor(act),
                                                                         torch.as_tensor(nxt))
         self.buf["rew"][i], self.buf["term"][i], self.buf["last"][i] = float(rew), float(terminated), float(last)
+        for k, v in terms.items():
+            self.buf[k][i] = float(v)
         self.size += 1
+
+    def relabel(self, margin: float) -> None:
+        """Every stored reward recomputed at stand margin ``margin`` from its state's height and control."""
+        n = self.size
+        rew = hopper_stand_rewards(self.buf["height"][:n].numpy(), self.buf["control"][:n].numpy(), margin)
+        self.buf["rew"][:n] = torch.from_numpy(rew)
+        self.margin = margin
 
     def grow(self, capacity: int) -> None:
         for k, v in self.buf.items():
@@ -286,16 +312,23 @@ def train_lean_sac(env_factory, cfg: Any, out: Path, threads: int = 1) -> dict:
     next_save = (sac.steps // cfg.checkpoint_every + 1) * cfg.checkpoint_every
     target = getattr(cfg, "target_return", None)
     reached = target is not None and any(r["return_mean"] >= target for r in curve)
-    margin = float(getattr(cfg, "stand_margin", 0.0) or 0.0)
+    margin, decays = float(getattr(cfg, "stand_margin", 0.0) or 0.0), bool(getattr(cfg, "stand_margin_decay", None))
     while sac.steps < cfg.total_steps and not reached:
         obs, _ = env.reset(seed=episode_seed(cfg.seed, sac.episodes))
         done = False
         while not done and sac.steps < cfg.total_steps:
             a = sac.action(obs)
             nxt, r, term, trunc, _ = env.step(scale(a))
-            if margin:      # the reward the critics learn from (the curve's envs keep the task's)
+            terms = {}
+            if decays:      # the stored rewards follow the margin of the step's block
+                if sac.margin != (m := stand_margin_at(cfg, sac.steps)):
+                    sac.relabel(m)
+                # as the buffer holds them (float32), so a recomputed reward is the stored one, bit for bit
+                terms = dict(zip(("height", "control"), map(np.float32, hopper_stand_terms(env.physics))))
+                r = float(hopper_stand_rewards(terms["height"], terms["control"], m))
+            elif margin:    # the reward the critics learn from (the curve's envs keep the task's)
                 r = hopper_stand_reward(env.physics, margin)
-            sac.store(obs, a, r, nxt, term, last=term or trunc or sac.steps + 1 >= cfg.total_steps)
+            sac.store(obs, a, r, nxt, term, last=term or trunc or sac.steps + 1 >= cfg.total_steps, **terms)
             sac.steps += 1
             if sac.steps >= cfg.learning_starts and sac.steps % cfg.train_freq == 0:
                 for _ in range(cfg.gradient_steps):
@@ -331,7 +364,7 @@ def load_lean_sac(path: Path):
 
 
 from .base import Expert, register_expert  # noqa: E402
-from .dmc import hopper_stand_reward  # noqa: E402
+from .dmc import hopper_stand_reward, hopper_stand_rewards, hopper_stand_terms  # noqa: E402
 from .sac_expert import episode_return  # noqa: E402
 
 
