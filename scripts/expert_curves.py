@@ -35,8 +35,17 @@ def experts(cache: Path) -> list[dict]:
         done = json.loads((folder / "_done.json").read_text()) if (folder / "_done.json").exists() else None
         out.append({"task": cfg["env"]["name"], "key": folder.name, "budget": cfg["expert"]["total_steps"],
                     "target": cfg["expert"].get("target_return"), "curve": read_curve(folder), "done": done,
-                    "entropy": cfg["expert"].get("target_entropy"), "n_step": cfg["expert"].get("n_step", 1)})
+                    "entropy": cfg["expert"].get("target_entropy"), "n_step": cfg["expert"].get("n_step", 1),
+                    "reward": reward_label(cfg["expert"])})
     return out
+
+
+def reward_label(expert: dict) -> str:
+    """The reward the critics learned from: the task's, or hopper-stand's with a stand margin (and its decay)."""
+    margin, decay = expert.get("stand_margin") or 0, expert.get("stand_margin_decay")
+    if not margin:
+        return "task"
+    return f"margin {margin:g}" + (f", to 0 over {decay[0] // 1000}k-{decay[1] // 1000}k" if decay else "")
 
 
 def summary(rows: list[dict]) -> pd.DataFrame:
@@ -54,10 +63,12 @@ def summary(rows: list[dict]) -> pd.DataFrame:
                       "best curve return": max(r["return_mean"] for r in c) if c else None,
                       "record (5 ep)": d.get("expert_return_mean"), "target": e["target"],
                       "reached": d.get("reached_target") if d else "training", "entropy target": entropy,
-                      "n-step": e["n_step"], "reported at": here})
+                      "n-step": e["n_step"], "critics' reward": e["reward"], "reported at": here})
     table = pd.DataFrame(table)
     if "n-step" in table:                # rows carried from a report from before the column: SB3's one step
         table["n-step"] = table["n-step"].fillna(1).astype(int)
+    if "critics' reward" in table:       # ... and the task's reward
+        table["critics' reward"] = table["critics' reward"].fillna("task")
     if "entropy target" in table:        # ... and SB3's entropy goal
         table["entropy target"] = table["entropy target"].fillna("-dim(A)")
         table = table[[c for c in table if c != "reported at"] + ["reported at"]]
