@@ -100,13 +100,20 @@ def plot(rows: list[dict], path: Path) -> None:
     rows = [e for e in rows if e["curve"]]
     if not rows:
         return
-    fig, axes = plt.subplots(1, len(rows), figsize=(0.6 + 3.2 * len(rows), 3.0), squeeze=False)
-    for ax, e in zip(axes[0], rows):
-        c = pd.DataFrame(e["curve"])
-        ax.errorbar(c["steps"], c["return_mean"], yerr=c["return_std"], marker="o", ms=2, lw=1, capsize=1.5)
-        if e["target"] is not None:
-            ax.axhline(e["target"], ls="--", lw=0.8, color="k", label="target")
-        ax.set_title(e["task"], fontsize=9)
+    tasks = list(dict.fromkeys(e["task"] for e in rows))          # one panel a task, one line a stage
+    fig, axes = plt.subplots(1, len(tasks), figsize=(0.6 + 3.6 * len(tasks), 3.4), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        mine = [e for e in rows if e["task"] == task]
+        for e in mine:
+            c = pd.DataFrame(e["curve"])
+            label = f"{e['key'][:6]}: {e.get('reward', 'task')}, n={e.get('n_step', 1)}"
+            ax.errorbar(c["steps"], c["return_mean"], yerr=c["return_std"], marker="o", ms=2, lw=1, capsize=1.5,
+                        label=label)
+        if mine[0]["target"] is not None:
+            ax.axhline(mine[0]["target"], ls="--", lw=0.8, color="k")
+        if len(mine) > 1:
+            ax.legend(fontsize=5, loc="upper left")
+        ax.set_title(task, fontsize=9)
         ax.set_xlabel("env steps")
         ax.set_ylim(0, 1000)
     axes[0][0].set_ylabel("greedy return (5 episodes)")
