@@ -178,6 +178,7 @@ def test_the_expert_curves_script_reports_each_lean_sac_stage_of_a_cache(tmp_pat
     assert cells[:4] == ["cartpole_balance", "abc", "2000", "2000"] and cells[9] == "False"
     assert cells[10] == "-dim(A)"         # the temperature's entropy goal: SB3's unless the stage set one
     assert cells[11] == "1"               # the critics' n-step target: SB3's one step unless the stage set more
+    assert cells[12] == "task"            # the critics' reward: the task's unless a stand margin shaped it
     assert float(cells[7]) == pytest.approx(meta["expert_return_mean"], abs=1e-3)
     assert len((tmp_path / "e.csv").read_text().splitlines()) == 3          # a header and two saved states
     assert (tmp_path / "e.png").stat().st_size > 1000
