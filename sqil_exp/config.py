@@ -36,6 +36,10 @@ class DmcEnvConfig:
     # the SAC expert's n-step target this task uses (read by expert/lean_sac.yaml). Not keyed here:
     # expert.n_step carries it into the expert's key, so a task's default keeps the key of the override
     expert_n_step: int = field(default=1, metadata=NOT_KEYED)
+    # the SAC expert's stand margin and its decay this task uses (hopper-stand; read by expert/lean_sac.yaml),
+    # not keyed here for the same reason: expert.stand_margin and expert.stand_margin_decay key them
+    expert_stand_margin: float = field(default=0.0, metadata=NOT_KEYED)
+    expert_stand_margin_decay: Optional[List[int]] = field(default=None, metadata=NOT_KEYED)
 
     def check(self, key: str) -> None:
         _require(self.episode_length >= 1, f"{key}.episode_length", "must be >= 1")

@@ -343,6 +343,6 @@ def test_a_stand_margin_decay_is_checked_at_load():
     with pytest.raises(ConfigError, match=r"expert.stand_margin_decay: got \[300, 100\]"):
         to_typed(compose(hopper + ["expert.stand_margin=0.6", "expert.stand_margin_decay=[300,100]"]))
     with pytest.raises(ConfigError, match="a stand_margin > 0 to decay"):
-        to_typed(compose(hopper + ["expert.stand_margin_decay=[100,300]"]))
+        to_typed(compose(hopper + ["expert.stand_margin=0", "expert.stand_margin_decay=[100,300]"]))
     cfg = to_typed(compose(hopper + ["expert.stand_margin=0.6", "expert.stand_margin_decay=[100,300]"]))
     assert cfg.expert.stand_margin_decay == [100, 300]

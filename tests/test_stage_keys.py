@@ -68,14 +68,28 @@ def test_beta_and_p_enter_the_fine_tune_key_only_where_the_sis_weighting_reads_t
 def test_a_tasks_n_step_default_is_the_expert_override_under_the_same_key():
     """Hopper-stand's ``env.expert_n_step`` reaches ``expert.n_step``, and its expert keeps the key the
     ``expert.n_step=3`` override gave it (the task field itself is not keyed); a task without it is 1-step."""
-    hopper = to_typed(compose_cfg(["+experiment=dmc_w4a4", "env=dmc/hopper_stand"]))
-    override = to_typed(compose_cfg(["+experiment=dmc_w4a4", "env=dmc/hopper_stand", "env.expert_n_step=1",
+    unshaped = ["env.expert_steps=500000", "env.expert_stand_margin=0", "env.expert_stand_margin_decay=null"]
+    hopper = to_typed(compose_cfg(["+experiment=dmc_w4a4", "env=dmc/hopper_stand", *unshaped]))
+    override = to_typed(compose_cfg(["+experiment=dmc_w4a4", "env=dmc/hopper_stand", *unshaped, "env.expert_n_step=1",
                                      "expert.n_step=3"]))
-    one_step = to_typed(compose_cfg(["+experiment=dmc_w4a4", "env=dmc/hopper_stand", "env.expert_n_step=1"]))
+    one_step = to_typed(compose_cfg(["+experiment=dmc_w4a4", "env=dmc/hopper_stand", *unshaped, "env.expert_n_step=1"]))
     assert hopper.expert.n_step == 3 and one_step.expert.n_step == 1
     assert plan(hopper)["expert"] == plan(override)["expert"] == "9896d356d1a9763e"
     assert plan(one_step)["expert"] != plan(hopper)["expert"]
     assert to_typed(compose_cfg(["+experiment=dmc_w4a4", "env=dmc/walker_stand"])).expert.n_step == 1
+
+
+def test_hopper_stands_default_expert_is_the_decaying_margin_run_under_the_key_its_overrides_gave_it():
+    """The task's stand margin and its decay reach the expert's keyed fields; the default is the expert the
+    overrides trained (stopped at its target at 550k of its 1M steps), and walker-stand has no margin."""
+    hopper = to_typed(compose_cfg(["+experiment=dmc_w4a4", "env=dmc/hopper_stand"]))
+    override = to_typed(compose_cfg(["+experiment=dmc_w4a4", "env=dmc/hopper_stand", "env.expert_stand_margin=0",
+                                     "env.expert_stand_margin_decay=null", "expert.stand_margin=0.6",
+                                     "expert.stand_margin_decay=[150000,350000]"]))
+    assert hopper.expert.stand_margin == 0.6 and hopper.expert.stand_margin_decay == [150000, 350000]
+    assert plan(hopper)["expert"] == plan(override)["expert"] == "2a14227555555a6f"
+    walker = to_typed(compose_cfg(["+experiment=dmc_w4a4", "env=dmc/walker_stand"]))
+    assert walker.expert.stand_margin == 0 and walker.expert.stand_margin_decay is None
 
 
 def test_a_visiting_fine_tune_keeps_the_key_its_report_was_made_under():

@@ -16,6 +16,6 @@ eval_episodes: 5
 target_return: ${oc.select:env.expert_target,null}   # stop once the greedy return reaches the task's need (null: the whole budget)
 target_entropy: ${oc.select:env.expert_target_entropy,null}   # the temperature's entropy goal (null: -|A|)
 n_step: ${oc.select:env.expert_n_step,1}   # rewards summed in the critics' target before it bootstraps (1: SB3's)
-stand_margin: 0.0   # hopper-stand: the stand term's margin below 0.6 m in the critics' reward (0: the task's)
-stand_margin_decay: null   # [start, end] env steps: the margin falls linearly to 0 (the task's reward) between them
+stand_margin: ${oc.select:env.expert_stand_margin,0.0}   # hopper-stand: the stand term's margin below 0.6 m in the critics' reward (0: the task's)
+stand_margin_decay: ${oc.select:env.expert_stand_margin_decay,null}   # [start, end] env steps: the margin falls linearly to 0 (the task's reward) between them
 seed: 0
