@@ -71,12 +71,7 @@ def hopper_stand_reward(physics, margin: float = 0.0) -> float:
     on its stand term: the task's own is 0 below 0.6 m (margin 0), so a hopper lying or flipped at its
     start learns from no reward until it stands; with a margin the term decays as a Gaussian below 0.6 m
     (0.1 at ``margin`` below), as walker-stand's stand term does."""
-    from dm_control.suite.hopper import _STAND_HEIGHT
-    from dm_control.utils import rewards
-
-    standing = rewards.tolerance(physics.height(), (_STAND_HEIGHT, 2), margin=margin)
-    small_control = rewards.tolerance(physics.control(), margin=1, value_at_margin=0, sigmoid="quadratic").mean()
-    return float(standing * (small_control + 4) / 5)
+    return float(hopper_stand_rewards(*hopper_stand_terms(physics), margin))
 
 
 def hopper_stand_terms(physics) -> tuple[float, float]:
