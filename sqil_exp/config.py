@@ -387,11 +387,14 @@ class QuaRotConfig(_WeightOnlyConfig):
 
 
 # ---------------------------------------------------------------- method (objective)
+METHODS = ("fp", "ptq", "qat", "qrd", "sqil", "lppd", "sqil_visits")   # the files of conf/method/
+
+
 @dataclass
 class MethodConfig:
     """The fine-tune's objective; its key is this config (``objective``): every field but the label and the
     stage switches, beta and p only under the ``sis`` weighting that reads them. A new field enters the key."""
-    name: str = field(default=MISSING, metadata=NOT_KEYED)   # fp | ptq | qat | qrd | sqil | lppd
+    name: str = field(default=MISSING, metadata=NOT_KEYED)   # fp | ptq | qat | qrd | sqil | lppd | sqil_visits
     quantized: bool = field(default=True, metadata=NOT_KEYED)   # evaluate a quantized policy
     finetune: bool = field(default=True, metadata=NOT_KEYED)    # fine-tune the quantized policy (else: PTQ as is)
     bc_weight: float = 1.0         # weight of the BC / QAT term (Eq. 1 / Eq. 3)
@@ -413,8 +416,8 @@ class MethodConfig:
             _require(self.finetune and self.distill_weight > 0, f"{key}.visit_rounds",
                      "visited states carry the distillation term only (no expert action there): it needs a "
                      "fine-tune with distill_weight > 0 (method=sqil, qrd or lppd)")
-        _require(self.name in ("fp", "ptq", "qat", "qrd", "sqil", "lppd"), f"{key}.name",
-                 f"unknown method {self.name!r}; choose fp, ptq, qat, qrd, sqil or lppd")
+        _require(self.name in METHODS, f"{key}.name",
+                 f"unknown method {self.name!r}; choose one of {', '.join(METHODS)} (conf/method/)")
         _require(self.beta >= 1.0, f"{key}.beta",
                  f"got {self.beta}; beta must be >= 1 (it up-weights the salient states)")
         _require(0.0 < self.p < 1.0, f"{key}.p", f"got {self.p}; p is the salient fraction, in (0, 1)")

@@ -50,12 +50,12 @@ def test_libero_cannot_evaluate_more_episodes_than_fixed_initial_states():
         to_typed(compose_cfg(["+experiment=libero_awq", "eval.episodes=51"]))
 
 
-@pytest.mark.parametrize("name", ["fp", "ptq", "qat", "qrd", "sqil", "lppd"])
+@pytest.mark.parametrize("name", ["fp", "ptq", "qat", "qrd", "sqil", "lppd", "sqil_visits"])
 def test_every_method_builds_its_objective(name, tiny):
     """The objective each method names is the paper's: which terms are on, and how states are weighed."""
     m = tiny(f"method={name}").method
     expected = {"fp": (1, 0, False), "ptq": (1, 0, False), "qat": (1, 0, True), "qrd": (0, 1, True),
-                "sqil": (1, 1, True), "lppd": (0, 1, True)}[name]
+                "sqil": (1, 1, True), "lppd": (0, 1, True), "sqil_visits": (1, 1, True)}[name]
     assert (m.bc_weight, m.distill_weight, m.finetune) == expected
     if m.distill_weight:
         assert m.weighting == ("uniform" if name == "lppd" else "sis")

@@ -128,7 +128,7 @@ def test_sweep_prepares_shared_stages_then_runs_the_table():
     assert len(cmds) == 3 and all(c[3:5] == ["-m", "+experiment=dmc_w4a4"] for c in cmds)
     assert "stop_after=expert" in cmds[0] and "stop_after=fp" in cmds[1]
     assert not any(a.startswith("stop_after") for a in cmds[2])
-    assert "method=fp,ptq,qat,lppd,qrd,sqil" in cmds[2] and "hydra.sweep.dir=multirun/mujoco" in cmds[2]
+    assert "method=fp,ptq,qat,lppd,qrd,sqil,sqil_visits" in cmds[2] and "hydra.sweep.dir=multirun/mujoco" in cmds[2]
     assert all("hydra.sweep.dir=multirun/mujoco_prefetch" in c for c in cmds[:2])
     apart = commands(load_spec(ROOT / "sweeps" / "mujoco.yaml"), extra=["seed=3", "hydra.sweep.dir=multirun/m2"])
     assert [c[-1] for c in apart] == ["hydra.sweep.dir=multirun/m2_prefetch"] * 2 + ["hydra.sweep.dir=multirun/m2"]

@@ -98,3 +98,11 @@ def test_a_visiting_fine_tune_keeps_the_key_its_report_was_made_under():
     cfg = to_typed(compose_cfg(["+experiment=dmc_w4a4", "env=dmc/cheetah_run", "method=sqil", "seed=5",
                                 "method.visit_rounds=3"]))
     assert plan(cfg)["finetune"] == "934d93d2fd611935"
+
+
+def test_the_visits_row_is_sqil_with_three_visit_rounds_under_a_label():
+    """``method=sqil_visits`` (the DMC tables' row beside SQIL) names the stages of
+    ``method=sqil method.visit_rounds=3``: its name is a label, so those runs' cache serves the row."""
+    row = to_typed(compose_cfg(["+experiment=dmc_w4a4", "env=dmc/cheetah_run", "method=sqil_visits", "seed=5"]))
+    assert row.method.name == "sqil_visits" and row.method.visit_rounds == 3
+    assert plan(row)["finetune"] == "934d93d2fd611935"
