@@ -560,7 +560,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("roots", nargs="*", help="the folder(s) of runs to read (default: the table's multirun/NAME); "
                                              "several, e.g. one per task swept apart, make one report")
     ap.add_argument("--out", default="reports")
-    a = ap.parse_args(argv)
+    a = ap.parse_intermixed_args(argv)
     try:
         spec = load_table(a.sweep)
     except SpecError as e:

@@ -261,7 +261,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--report-only", action="store_true", help="rebuild the report from existing runs")
     ap.add_argument("--out", default="reports", help="the report's folder (a sweep with extra overrides, e.g. "
                                                      "one task, can keep the table's own report as it is)")
-    a = ap.parse_args(argv)
+    a = ap.parse_intermixed_args(argv)   # options before or after the overrides
     try:
         spec = load_table(a.sweep)
         shards(a.overrides)

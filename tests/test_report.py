@@ -294,3 +294,17 @@ def test_the_fit_section_shows_the_gradient_ratio_where_a_fine_tune_logged_it():
     text = policy_fit(runs, ["qat", "sqil"])
     assert "grad distill / BC" in text and "0.004" in text and "their loss weights applied" in text
     assert "grad distill" not in policy_fit(runs.drop(columns="finetune.final_grad_ratio"), None)
+
+
+def test_a_sweeps_options_go_before_or_after_its_overrides(monkeypatch):
+    """``sweep.py TABLE --out DIR k=v`` and ``sweep.py TABLE k=v --out DIR`` are the same run."""
+    from sqil_exp import sweep
+
+    calls = []
+    monkeypatch.setattr(sweep, "run", lambda spec, **kw: calls.append(kw) or 0)
+    for argv in (["mujoco", "--out", "reports/x", "env=dmc/hopper_stand", "seed=1"],
+                 ["mujoco", "env=dmc/hopper_stand", "seed=1", "--out", "reports/x"]):
+        with pytest.raises(SystemExit) as e:
+            sweep.main(argv)
+        assert e.value.code == 0
+    assert calls[0] == calls[1] and calls[0]["extra"] == ["env=dmc/hopper_stand", "seed=1"]
