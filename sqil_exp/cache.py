@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from .errors import UserError
-from .provenance import loaded_commit
+from .provenance import cpu_model, loaded_commit
 
 DONE = "_done.json"
 CHECKPOINT = "ckpt/last.ckpt"     # a training stage's resumable state (Lightning's last checkpoint)
@@ -242,7 +242,7 @@ class Cache:
             t0 = time.time()
             meta = compute(out) or {}
             meta = {"stage": stage, "key": key, "seconds": round(time.time() - t0, 2), "commit": loaded_commit(),
-                    **continued, **meta, "files": outputs(out)}
+                    "cpu": cpu_model(), **continued, **meta, "files": outputs(out)}
             _CHECKSUMMED.add(str(out))
             tmp = out / (DONE + ".tmp")
             tmp.write_text(json.dumps(meta, indent=2))

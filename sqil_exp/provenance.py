@@ -1,4 +1,5 @@
-"""Which code made a result: the repository's short HEAD, "+dirty" when its tracked files differ from it.
+"""Which code made a result: the repository's short HEAD, "+dirty" when its tracked files differ from it;
+and on which CPU (:func:`cpu_model`, beside each cached stage's wall time).
 
 Every run's ``metrics.json`` and every cached stage's ``_done.json`` carry it (``commit``), so a report
 names the code its runs used, not only the code that laid the report out. A process runs the code it
@@ -31,3 +32,19 @@ def commit(paths: tuple[str, ...] = CODE, root: Path = ROOT) -> str:
 def loaded_commit() -> str:
     """:func:`commit` as it was when this process first asked (the pipeline asks as it is imported)."""
     return commit()
+
+
+@functools.cache
+def cpu_model() -> str:
+    """The CPU's model name as ``/proc/cpuinfo`` gives it (``platform.processor()`` elsewhere), with the
+    logical cores this process may use: what a stage's wall time was measured on."""
+    import os
+    import platform
+
+    try:
+        name = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                     if line.startswith("model name")), "")
+    except OSError:
+        name = ""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return f"{name or platform.processor() or 'unknown CPU'}, {cores} cores"

@@ -473,12 +473,16 @@ def stage_times(runs: pd.DataFrame) -> str:
             seen.add(st["path"])
             label = {"evaluate": f"evaluate {r.method}", "evaluate_fp": "evaluate fp",
                      "evaluate_quantize": "evaluate ptq", "finetune": f"finetune {r.method}"}.get(name, name)
-            rows.append((label, _stage_seconds(Path(st["path"])) / 60))
+            cpu = json.loads(meta.read_text()).get("cpu", "not recorded")
+            rows.append((label, _stage_seconds(Path(st["path"])) / 60, cpu))
     if not rows:
         return ""
-    t = pd.DataFrame(rows, columns=["stage", "minutes"]).round(1)
-    return (f"Wall time of each stage on this machine (computed once, then cached; {t['minutes'].sum():.0f} "
-            "minutes in all):\n\n" + t.to_markdown(index=False))
+    t = pd.DataFrame(rows, columns=["stage", "minutes", "CPU"]).round(1)
+    cpus = t["CPU"].unique()
+    where = ("(CPU not recorded; " if list(cpus) == ["not recorded"] else f"on {cpus[0]} (" if len(cpus) == 1
+             else "on the CPU each names (")
+    return (f"Wall time of each stage {where}computed once, then cached; {t['minutes'].sum():.0f} minutes in "
+            "all):\n\n" + (t if len(cpus) > 1 else t.drop(columns="CPU")).to_markdown(index=False))
 
 
 def per_condition(runs: pd.DataFrame, metric: str, scale: float, order: list | None, label: str) -> str:

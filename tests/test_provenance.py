@@ -38,3 +38,19 @@ def test_a_process_keeps_the_commit_of_the_code_it_imported(monkeypatch):
     monkeypatch.setattr(provenance, "commit", lambda *a, **k: "bbb2222")
     assert provenance.loaded_commit() == "aaa1111"
     provenance.loaded_commit.cache_clear()
+
+
+def test_a_computed_stage_records_the_cpu_its_wall_time_was_measured_on(tmp_path):
+    """``_done.json`` names the CPU beside ``seconds``, so a report's stage times say where they ran."""
+    import json
+    from dataclasses import dataclass
+
+    from sqil_exp.cache import DONE, Cache
+
+    @dataclass
+    class Cfg:
+        n: int = 1
+
+    stage = Cache(tmp_path).run("demo", Cfg(), (), lambda out: {})
+    meta = json.loads((stage.path / DONE).read_text())
+    assert meta["cpu"] == provenance.cpu_model() and "cores" in meta["cpu"] and meta["seconds"] >= 0
