@@ -50,6 +50,12 @@ def test_libero_cannot_evaluate_more_episodes_than_fixed_initial_states():
         to_typed(compose_cfg(["+experiment=libero_awq", "eval.episodes=51"]))
 
 
+def test_the_method_names_a_config_accepts_are_the_files_of_conf_method():
+    from sqil_exp.config import METHODS
+
+    assert sorted(METHODS) == sorted(p.stem for p in (CONF / "method").glob("*.yaml"))
+
+
 @pytest.mark.parametrize("name", ["fp", "ptq", "qat", "qrd", "sqil", "lppd", "sqil_visits"])
 def test_every_method_builds_its_objective(name, tiny):
     """The objective each method names is the paper's: which terms are on, and how states are weighed."""
