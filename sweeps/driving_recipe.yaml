@@ -9,7 +9,8 @@
 name: driving_recipe
 title: "Driving, the FP recipe on a four-layout train town (validation episodes)"
 experiment: highway_w4a4
-overrides: [env=highway/nocrash_varied, "expert.conditions=[tn,nt,nn]", eval.first_episode=1000, eval.episodes=25]
+overrides: [env=highway/nocrash_varied, "expert.conditions=[tn,nt,nn]", eval.first_episode=1000, eval.episodes=25,
+            trainer.fp.augment_photometric=0]   # unaugmented, as the default of the time
 params:
   method: fp
   demos.episodes: 160,320

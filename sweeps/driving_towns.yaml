@@ -7,7 +7,8 @@
 name: driving_towns
 title: "Driving, the FP policy of a four-layout train town (env=highway/nocrash_varied)"
 experiment: highway_w4a4
-overrides: [env=highway/nocrash_varied, "expert.conditions=[tn,nt,nn]", demos.episodes=160, trainer.fp.steps=3000]
+overrides: [env=highway/nocrash_varied, "expert.conditions=[tn,nt,nn]", demos.episodes=160, trainer.fp.steps=3000,
+            trainer.fp.augment_photometric=0]   # unaugmented, as the default of the time
 params:
   method: fp
   seed: 0,1

@@ -25,9 +25,11 @@ PINNED = {
         "expert": "6e0fe077ad7a2e20", "demos": "333a3f8d6f2b52bf", "fp": "739275793c746df0",
         "quantize": "0860339bc0b3a06f", "finetune": "05f0408e478ebb85", "evaluate": "12c2384996c343a6",
         "evaluate_fp": "b63a4e122529a487", "evaluate_quantize": "25c1d3139e36a589"}),
-    # the pinned protocol: one train layout, 80 demos, 3000 FP steps (the defaults are the four-layout recipe since)
+    # the pinned protocol: one train layout, 80 demos, 3000 FP steps, no augmentation (the defaults are the
+    # four-layout recipe with the photometric jitter since)
     "driving, qat": (["+experiment=highway_w4a4", "method=qat", "eval.episodes=10", "env=highway/nocrash_dense",
-                      "demos.episodes=80", "trainer.fp.steps=3000", "expert.conditions=[]"], {
+                      "demos.episodes=80", "trainer.fp.steps=3000", "expert.conditions=[]",
+                      "trainer.fp.augment_photometric=0", "trainer.finetune.augment_photometric=0"], {
         "expert": "d337a2ecf363e6a3", "demos": "ea2bfb5f2d7e475b", "fp": "cabd2071571d1f21",
         "quantize": "ea786eebd4de45b5", "finetune": "f250f2655836e028", "evaluate": "99583c8a76c59047",
         "evaluate_fp": "6cb3abbd080fedd2", "evaluate_quantize": "578dc6cc61944f48"}),
@@ -106,3 +108,13 @@ def test_the_visits_row_is_sqil_with_three_visit_rounds_under_a_label():
     row = to_typed(compose_cfg(["+experiment=dmc_w4a4", "env=dmc/cheetah_run", "method=sqil_visits", "seed=5"]))
     assert row.method.name == "sqil_visits" and row.method.visit_rounds == 3
     assert plan(row)["finetune"] == "934d93d2fd611935"
+
+
+def test_the_driving_fp_default_is_the_jittered_policy_its_rule_adopted():
+    """``reports/driving_photometric.md``'s seed-3 jittered FP policy is the default's, under the key the
+    override gave it; a fine-tune trains on the same jittered images."""
+    default = to_typed(compose_cfg(["+experiment=highway_w4a4", "method=qat", "seed=3"]))
+    override = to_typed(compose_cfg(["+experiment=highway_w4a4", "method=qat", "seed=3", "trainer.fp.augment_photometric=1",
+                                     "eval.first_episode=1000", "eval.episodes=25"]))
+    assert default.trainer.fp.augment_photometric == default.trainer.finetune.augment_photometric == 1
+    assert plan(default)["fp"] == plan(override)["fp"] == "88785d99069e7163"

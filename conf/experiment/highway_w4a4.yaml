@@ -3,7 +3,8 @@
 # four layouts, a CILRS-style ResNet policy, RTN W4A4 tensor-wise PTQ, LSQ fine-tuning (lr 1e-4, beta=2,
 # p=20 %), SIS on an 8 x 8 patch grid (Gaussian blur), evaluation in the four NoCrash-style conditions.
 # The demos and the FP budget are reports/driving_recipe.md's choice on validation episodes (320 demos,
-# 6000 FP steps); no image augmentation met reports/driving_augment.md's rule.
+# 6000 FP steps); the photometric jitter on the training images is reports/driving_photometric.md's
+# (conf/trainer/highway.yaml).
 defaults:
   - override /env: highway/nocrash_varied
   - override /expert: idm
