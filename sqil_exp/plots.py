@@ -33,7 +33,8 @@ def plot(agg: pd.DataFrame, path: Path, title: str) -> None:
     tasks = list(dict.fromkeys(agg["task"]))
     methods = list(dict.fromkeys(agg["method"]))
     fp = agg[agg["method"] == "fp"].set_index("task")["mean"]
-    fig, ax = plt.subplots(figsize=(1.6 + 1.4 * len(tasks), 3.6))
+    w = max(4.0, 1.6 + 1.4 * len(tasks))                 # room for the legend under a one-task table
+    fig, ax = plt.subplots(figsize=(w, 3.6))
     width = 0.8 / len(methods)
     for i, m in enumerate(methods):
         sub = agg[agg["method"] == m].set_index("task").reindex(tasks)
@@ -43,8 +44,9 @@ def plot(agg: pd.DataFrame, path: Path, title: str) -> None:
     ax.axhline(1.0, color="k", lw=0.6, ls="--")
     ax.set_xticks(range(len(tasks)), tasks)
     ax.set_ylabel("return / FP return")
-    ax.set_title(textwrap.fill(title, 12 + 14 * len(tasks)), fontsize=9)   # a narrow figure (few tasks) wraps it
-    ax.legend(ncol=len(methods), fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.1), frameon=False)
+    ax.set_title(textwrap.fill(title, int(10 * w)), fontsize=9)   # a narrow figure (few tasks) wraps it
+    ax.legend(ncol=min(len(methods), int(w / 0.95)), fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.1),
+              frameon=False)
     _save(fig, path)
 
 
