@@ -117,7 +117,9 @@ def main() -> None:
         for name, (fn, b) in cases.items():
             times[name].append(ms_per_env(fn, obs[b], args.calls))
 
-    model = next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")), "?")
+    from sqil_exp.provenance import cpu_name
+
+    model = cpu_name()
     print(f"CPU: {model}; 1 torch thread; load average {os.getloadavg()[0]:.2f}; median of {args.rounds} rounds "
           f"x {args.calls} calls")
     print(f"  {'policy call':84s} {'ms per env':>10s}")

@@ -105,7 +105,9 @@ def main() -> None:
         for name, v in VARIANTS.items():
             res[name].append(run(args.task, v, args.steps))
         res[LEAN].append(run_lean(args.task, args.steps))
-    model = next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")), "?")
+    from sqil_exp.provenance import cpu_name
+
+    model = cpu_name()
     print(f"CPU: {model}; 1 torch thread; load average {os.getloadavg()[0]:.2f}; {args.task}, {args.steps} steps "
           f"past a 500-step warm-up, median of {args.rounds} rounds")
     print(f"  {'variant':44s} {'UTD':>5s} {'env steps/CPU-s':>15s} {'updates/CPU-s':>13s}")

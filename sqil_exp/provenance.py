@@ -34,11 +34,8 @@ def loaded_commit() -> str:
     return commit()
 
 
-@functools.cache
-def cpu_model() -> str:
-    """The CPU's model name as ``/proc/cpuinfo`` gives it (``platform.processor()`` elsewhere), with the
-    logical cores this process may use: what a stage's wall time was measured on."""
-    import os
+def cpu_name() -> str:
+    """The CPU's model name as ``/proc/cpuinfo`` gives it (``platform.processor()`` elsewhere)."""
     import platform
 
     try:
@@ -46,5 +43,13 @@ def cpu_model() -> str:
                      if line.startswith("model name")), "")
     except OSError:
         name = ""
+    return name or platform.processor() or "unknown CPU"
+
+
+@functools.cache
+def cpu_model() -> str:
+    """:func:`cpu_name` with the logical cores this process may use: what a stage's wall time was measured on."""
+    import os
+
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return f"{name or platform.processor() or 'unknown CPU'}, {cores} cores"
+    return f"{cpu_name()}, {cores} cores"
