@@ -27,7 +27,7 @@ hydra:
     chdir: false
     config:
       override_dirname:
-        exclude_keys: [env, experiment, stop_after, hydra/launcher, hydra.launcher.n_jobs]
+        exclude_keys: [env, experiment, stop_after, hydra/launcher, hydra.launcher.n_jobs, trainer.threads]   # env: the folder above; the rest change no result
   job_logging:
     handlers:
       file:

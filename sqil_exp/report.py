@@ -447,16 +447,16 @@ def policy_fit(runs: pd.DataFrame, order: list | None, variants: list[str] = ())
             f"tenth{ratio}):\n\n" + t.to_markdown(index=False, floatfmt=".4g", missingval="-"))
 
 
-def _stage_seconds(folder: Path) -> float:
+def _stage_meta(folder: Path) -> tuple[float, str]:
     """A finished stage's wall time, with the shorter-budget runs it continued from (their steps are part of
-    it; see cache.py). A stage resumed after a kill counts its last process only."""
+    it; see cache.py), and the CPU it ran on. A stage resumed after a kill counts its last process only."""
     from .cache import DONE
 
     meta = json.loads((folder / DONE).read_text())
     seconds, shorter = meta.get("seconds", float("nan")), meta.get("continued_from")
     if shorter and (folder.parent / shorter / DONE).exists():
-        seconds += _stage_seconds(folder.parent / shorter)
-    return seconds
+        seconds += _stage_meta(folder.parent / shorter)[0]
+    return seconds, meta.get("cpu", "not recorded")
 
 
 def stage_times(runs: pd.DataFrame) -> str:
@@ -467,14 +467,13 @@ def stage_times(runs: pd.DataFrame) -> str:
     for r in runs.itertuples():
         f = Path(r.run_dir) / "stages.json"
         for name, st in (json.loads(f.read_text()).items() if f.exists() else ()):
-            meta = Path(st["path"]) / DONE
-            if st["path"] in seen or not meta.exists():
+            if st["path"] in seen or not (Path(st["path"]) / DONE).exists():
                 continue
             seen.add(st["path"])
             label = {"evaluate": f"evaluate {r.method}", "evaluate_fp": "evaluate fp",
                      "evaluate_quantize": "evaluate ptq", "finetune": f"finetune {r.method}"}.get(name, name)
-            cpu = json.loads(meta.read_text()).get("cpu", "not recorded")
-            rows.append((label, _stage_seconds(Path(st["path"])) / 60, cpu))
+            seconds, cpu = _stage_meta(Path(st["path"]))
+            rows.append((label, seconds / 60, cpu))
     if not rows:
         return ""
     t = pd.DataFrame(rows, columns=["stage", "minutes", "CPU"]).round(1)

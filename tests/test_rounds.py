@@ -108,7 +108,7 @@ def test_a_rows_folder_is_the_same_every_round(tmp_path):
     key, _, names = override.partition("=")
     assert key == "hydra.job.config.override_dirname.exclude_keys"
     assert names.strip("[]").split(",") == ["env", "experiment", "stop_after", "hydra/launcher", "hydra.launcher.n_jobs",
-                                            *sweep.ROUND_KEYS]
+                                            "trainer.threads", *sweep.ROUND_KEYS]
 
 
 def test_the_libero_tables_play_in_rounds_and_at_the_papers_scale_a_fixed_count():

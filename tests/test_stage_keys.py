@@ -118,3 +118,14 @@ def test_the_driving_fp_default_is_the_jittered_policy_its_rule_adopted():
                                      "eval.first_episode=1000", "eval.episodes=25"]))
     assert default.trainer.fp.augment_photometric == default.trainer.finetune.augment_photometric == 1
     assert plan(default)["fp"] == plan(override)["fp"] == "88785d99069e7163"
+
+
+def test_the_thread_count_names_no_stage_and_no_run_folder():
+    """``trainer.threads`` sets how fast a run goes, not what it computes: two runs at different counts
+    share every cached stage, and a sweep given ``trainer.threads=1`` keeps its run folders' names."""
+    from sqil_exp.config import compose
+
+    base = ["+experiment=libero_awq", "method=sqil", "demos.episodes=10"]      # the LIBERO default is 2 threads
+    assert plan(to_typed(compose_cfg(base))) == plan(to_typed(compose_cfg([*base, "trainer.threads=1"])))
+    hydra = compose(["experiment=libero_awq"], hydra_node=True)
+    assert "trainer.threads" in hydra.hydra.job.config.override_dirname.exclude_keys
