@@ -1,6 +1,6 @@
 """SAC expert training speed (env steps per second) for loop settings, side by side in one process.
 
-    python benchmarks/sac_speed.py [--task walker_stand] [--steps 1500] [--rounds 2]
+    python benchmarks/sac_speed.py [--task walker_stand] [--steps 1500] [--rounds 2] [--compile]
 
 Each variant trains stable-baselines3's SAC as ``sqil_exp.domains.sac_expert.train_sac`` does (MlpPolicy
 [256, 256], lr 3e-4, batch 128, one torch thread) for ``--steps`` env steps past a 500-step warm-up,
@@ -28,6 +28,7 @@ VARIANTS = {   # name: (n_envs, train_freq, gradient_steps, batch_size)
 }
 
 LEAN = "expert=lean_sac: 1 env, 1 update a step"   # the same update in plain torch (sqil_exp/domains/lean_sac.py)
+COMPILED = "expert=lean_sac, torch.compile'd losses"  # --compile: its critic and actor losses compiled (inductor)
 
 
 def make_vec(task: str, n: int):
@@ -56,19 +57,23 @@ def run(task: str, variant: tuple, steps: int) -> tuple[float, float]:
     return steps / dt, updates / dt
 
 
-def run_lean(task: str, steps: int) -> tuple[float, float]:
+def run_lean(task: str, steps: int, losses: tuple | None = None) -> tuple[float, float]:
     """(env steps / s, updates / s) of ``expert=lean_sac`` (batch 128, 1 update a step) past the same warm-up:
-    the CPU time of its training to 500 + ``steps`` minus that to 500 (fresh folders, one eval episode each)."""
+    the CPU time of its training to 500 + ``steps`` minus that to 500 (fresh folders, one eval episode each);
+    ``losses``: the (critic, actor) loss functions its learner uses in place of lean_sac's."""
     import tempfile
     from pathlib import Path
 
     from omegaconf import OmegaConf
 
+    import sqil_exp.domains.lean_sac as lean
     from sqil_exp.domains.dmc import DmcEnv
     from sqil_exp.domains.lean_sac import train_lean_sac
 
     dom, _, name = task.partition("_")
-    times = []
+    times, own = [], (lean.critic_loss, lean.actor_loss)
+    if losses:
+        lean.critic_loss, lean.actor_loss = losses
     for total in (500, 500 + steps):
         cfg = OmegaConf.create(dict(total_steps=total, learning_starts=500, batch_size=128, learning_rate=3e-4,
                                     train_freq=1, gradient_steps=1, net_arch=[256, 256], checkpoint_every=10 ** 9,
@@ -77,6 +82,7 @@ def run_lean(task: str, steps: int) -> tuple[float, float]:
             t0 = time.process_time()
             train_lean_sac(lambda seed: DmcEnv(dom, name, seed=seed), cfg, Path(tmp))
             times.append(time.process_time() - t0)
+    lean.critic_loss, lean.actor_loss = own
     dt = times[1] - times[0]
     return steps / dt, steps / dt
 
@@ -97,21 +103,32 @@ def main() -> None:
     ap.add_argument("--task", default="walker_stand")
     ap.add_argument("--steps", type=int, default=1500)
     ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--compile", action="store_true", help="also time lean_sac with torch.compile'd losses")
     args = ap.parse_args()
     torch.set_num_threads(1)
     res: dict[str, list[tuple[float, float]]] = {k: [] for k in VARIANTS}
     res[LEAN] = []
+    compiled, lean_rows = None, {LEAN: (1, 1, 1, 128)}
+    if args.compile:      # compiled once, before the rounds: a 20-update run triggers it, and its time is printed
+        from sqil_exp.domains.lean_sac import actor_loss, critic_loss
+
+        compiled, t0 = (torch.compile(critic_loss), torch.compile(actor_loss)), time.perf_counter()
+        run_lean(args.task, 20, compiled)
+        print(f"torch.compile of the two losses: {time.perf_counter() - t0:.0f} s (once per process and shape)")
+        res[COMPILED], lean_rows[COMPILED] = [], (1, 1, 1, 128)
     for _ in range(args.rounds):
         for name, v in VARIANTS.items():
             res[name].append(run(args.task, v, args.steps))
         res[LEAN].append(run_lean(args.task, args.steps))
+        if compiled:
+            res[COMPILED].append(run_lean(args.task, args.steps, compiled))
     from sqil_exp.provenance import cpu_name
 
     model = cpu_name()
     print(f"CPU: {model}; 1 torch thread; load average {os.getloadavg()[0]:.2f}; {args.task}, {args.steps} steps "
           f"past a 500-step warm-up, median of {args.rounds} rounds")
     print(f"  {'variant':44s} {'UTD':>5s} {'env steps/CPU-s':>15s} {'updates/CPU-s':>13s}")
-    for name, v in {**VARIANTS, LEAN: (1, 1, 1, 128)}.items():
+    for name, v in {**VARIANTS, **lean_rows}.items():
         n_envs, freq, grad, _ = v
         sps = statistics.median(r[0] for r in res[name])
         ups = statistics.median(r[1] for r in res[name])

@@ -13,7 +13,7 @@ from torch import nn
 
 from sqil_exp.domains.dmc import DmcEnv
 from sqil_exp.config import compose
-from sqil_exp.domains.lean_sac import STATE, Actor, TwinCritic, load_lean_sac, train_lean_sac
+from sqil_exp.domains.lean_sac import STATE, Actor, TwinCritic, actor_loss, load_lean_sac, train_lean_sac
 from sqil_exp.domains.sac_expert import episode_return
 
 
@@ -51,6 +51,16 @@ def test_actor_log_probability_is_the_tanh_squashed_gaussians():
         torch.distributions.Normal(mu, log_std.exp()), [torch.distributions.TanhTransform()])
     torch.testing.assert_close(logp, dist.log_prob(a.clamp(-1 + 1e-6, 1 - 1e-6)).sum(-1), rtol=1e-4, atol=1e-3)
     assert a.abs().max() <= 1
+
+
+def test_the_actors_loss_moves_the_actor_only_through_the_critics_value():
+    """SAC's actor step: the gradient reaches the actor through min Q's action input, never the critics."""
+    torch.manual_seed(0)
+    actor, critic = Actor(4, 2, [8]), TwinCritic(6, [8])
+    loss, logp = actor_loss(actor, critic, torch.randn(5, 4), torch.tensor(0.1), torch.randn(5, 2))
+    loss.backward()
+    assert all(p.grad is None for p in critic.parameters()) and not logp.requires_grad
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in actor.body.parameters())
 
 
 def test_a_raised_budget_continues_into_the_run_made_in_one_go(tmp_path):

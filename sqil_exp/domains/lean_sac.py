@@ -66,8 +66,12 @@ class Actor(nn.Module):
 
     def sample(self, obs: torch.Tensor, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
         """A squashed sample and its log-probability (the tanh change of variables included)."""
+        return self.squash(obs, torch.randn((len(obs), self.mu.out_features), generator=gen))
+
+    def squash(self, obs: torch.Tensor, eps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`sample` with its standard normal draws ``eps`` (B, A) given."""
         mu, log_std = self(obs)
-        u = mu + log_std.exp() * torch.randn(mu.shape, generator=gen)
+        u = mu + log_std.exp() * eps
         logp = (-0.5 * ((u - mu) / log_std.exp()).pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
         logp = logp - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)   # log(1 - tanh(u)^2), stably
         return torch.tanh(u), logp
@@ -89,13 +93,32 @@ class TwinCritic(nn.Module):
             self.weights.append(nn.Parameter(torch.stack([m.weight.detach().T for m in nets])))
             self.biases.append(nn.Parameter(torch.stack([m.bias.detach()[None] for m in nets])))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, frozen: bool = False) -> torch.Tensor:
+        """``frozen``: through detached weights (a loss that moves only what feeds ``x``)."""
         h = x.expand(self.weights[0].shape[0], *x.shape)
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            h = torch.baddbmm(b, h, w)
+            h = torch.baddbmm(b.detach(), h, w.detach()) if frozen else torch.baddbmm(b, h, w)
             if i < len(self.weights) - 1:
                 h = F.relu(h)
         return h.squeeze(-1)
+
+
+def critic_loss(actor: Actor, critic: TwinCritic, target: TwinCritic, obs, act, rew, nxt, term, discount, alpha,
+                eps_next) -> torch.Tensor:
+    """The twin critics' loss: 0.5 x the sum of their MSEs to the soft target, the next action drawn with
+    ``eps_next``."""
+    with torch.no_grad():
+        a_next, logp_next = actor.squash(nxt, eps_next)
+        q_next = target(torch.cat([nxt, a_next], -1)).min(0).values - alpha * logp_next
+        y = rew + (1 - term) * discount * q_next
+    q = critic(torch.cat([obs, act], -1))
+    return 0.5 * (q - y).pow(2).mean(-1).sum()
+
+
+def actor_loss(actor: Actor, critic: TwinCritic, obs, alpha, eps) -> tuple[torch.Tensor, torch.Tensor]:
+    """The actor's loss (alpha log pi - min Q, the critics frozen) and its samples' log-probabilities."""
+    a_pi, logp = actor.squash(obs, eps)
+    return (alpha * logp - critic(torch.cat([obs, a_pi], -1), frozen=True).min(0).values).mean(), logp.detach()
 
 
 class LeanSac:
@@ -126,6 +149,7 @@ class LeanSac:
         self.margin = None                               # the margin the stored rewards were computed at
         self.n_step = int(getattr(cfg, "n_step", None) or 1)
         self.size, self.steps, self.episodes = 0, 0, 0
+        self.critic_loss, self.actor_loss = critic_loss, actor_loss   # replaceable, e.g. by torch.compile'd ones
 
     # -- acting and storing
     def action(self, obs: np.ndarray) -> np.ndarray:
@@ -176,33 +200,29 @@ class LeanSac:
         return rew, self.buf["next"][end], self.buf["term"][end], GAMMA ** m.to(rew.dtype)
 
     def update(self) -> None:
+        """One update: the critics, then the actor against the updated critics, then the temperature (whose
+        loss reads only the actor's log-probabilities, so its step may follow the others'), then the target."""
         idx = torch.randint(self.size, (self.cfg.batch_size,), generator=self.gen)
         obs, act = self.buf["obs"][idx], self.buf["act"][idx]
         if self.n_step == 1:
             nxt, rew, term, discount = self.buf["next"][idx], self.buf["rew"][idx], self.buf["term"][idx], GAMMA
         else:
             rew, nxt, term, discount = self.n_step_targets(idx)
-        a_pi, logp = self.actor.sample(obs, self.gen)
+        eps, eps_next = (torch.randn((len(idx), self.act_dim), generator=self.gen) for _ in range(2))
         alpha = self.log_alpha.detach().exp()          # this update's temperature: the one before its own step
-        alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
+        loss = self.critic_loss(self.actor, self.critic, self.target, obs, act, rew, nxt, term, discount, alpha,
+                                eps_next)
+        self.opt_critic.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt_critic.step()
+        loss, logp = self.actor_loss(self.actor, self.critic, obs, alpha, eps)
+        self.opt_actor.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt_actor.step()
+        alpha_loss = -(self.log_alpha * (logp + self.target_entropy)).mean()
         self.opt_alpha.zero_grad(set_to_none=True)
         alpha_loss.backward()
         self.opt_alpha.step()
-        with torch.no_grad():
-            a_next, logp_next = self.actor.sample(nxt, self.gen)
-            q_next = self.target(torch.cat([nxt, a_next], -1)).min(0).values - alpha * logp_next
-            y = rew + (1 - term) * discount * q_next
-        q = self.critic(torch.cat([obs, act], -1))
-        critic_loss = 0.5 * (q - y).pow(2).mean(-1).sum()
-        self.opt_critic.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.opt_critic.step()
-        self.critic.requires_grad_(False)      # the actor's loss moves the actor only
-        actor_loss = (alpha * logp - self.critic(torch.cat([obs, a_pi], -1)).min(0).values).mean()
-        self.opt_actor.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        self.opt_actor.step()
-        self.critic.requires_grad_(True)
         with torch.no_grad():
             torch._foreach_lerp_(list(self.target.parameters()), list(self.critic.parameters()), TAU)
 
