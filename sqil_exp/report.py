@@ -180,10 +180,12 @@ def _counts(agg: pd.DataFrame) -> str:
     """How many episodes and seeds stand behind the cells, and which cells have fewer."""
     full = agg["n_episodes"].max(), agg["n_seeds"].max()
     short = agg[(agg["n_episodes"] < full[0]) | (agg["n_seeds"] < full[1])]
-    text = f"Each cell: {int(full[0])} evaluation episodes over {int(full[1])} seed{'s' if full[1] > 1 else ''}"
+    short = short.drop_duplicates(["task", "method", "n_episodes", "n_seeds"])   # once, not once a condition
+    seeds = lambda n: f"{int(n)} seed{'s' if n > 1 else ''}"   # noqa: E731
+    text = f"Each cell: {int(full[0])} evaluation episodes over {seeds(full[1])}"
     if short.empty:
         return text + "."
-    return text + ", except " + ", ".join(f"{r.task}/{r.method} ({int(r.n_episodes)} ep, {int(r.n_seeds)} seeds)"
+    return text + ", except " + ", ".join(f"{r.task}/{r.method} ({int(r.n_episodes)} ep, {seeds(r.n_seeds)})"
                                           for r in short.itertuples()) + "."
 
 

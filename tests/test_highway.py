@@ -238,7 +238,8 @@ def test_the_cilrs_report_has_success_and_driving_score_per_condition(tmp_path):
     csv, md = write_report(load_spec(ROOT / "sweeps" / "cilrs_main.yaml"), tmp_path, tmp_path / "r", command="x")
     text = md.read_text()
     assert "tt SR" in text and "nn DS" in text and "80.0 ± 14.1" in text     # fp tt: mean and std over seeds
-    assert "Expert (IDM)" in text and "sqil (10 ep, 1 seeds)" in text
+    assert "Expert (IDM)" in text
+    assert text.count("highway/sqil (10 ep, 1 seed)") == 1          # the short cell named once, not once a condition
     assert (tmp_path / "r" / "cilrs_main.png").stat().st_size > 1000
 
 
