@@ -60,7 +60,7 @@ def run(task: str, variant: tuple, steps: int) -> tuple[float, float]:
 def run_lean(task: str, steps: int, losses: tuple | None = None) -> tuple[float, float]:
     """(env steps / s, updates / s) of ``expert=lean_sac`` (batch 128, 1 update a step) past the same warm-up:
     the CPU time of its training to 500 + ``steps`` minus that to 500 (fresh folders, one eval episode each);
-    ``losses``: the (critic, actor) loss functions its learner uses in place of lean_sac's."""
+    ``losses``: the (critic, actor) loss functions its updates call in place of lean_sac's (module globals)."""
     import tempfile
     from pathlib import Path
 

@@ -149,7 +149,6 @@ class LeanSac:
         self.margin = None                               # the margin the stored rewards were computed at
         self.n_step = int(getattr(cfg, "n_step", None) or 1)
         self.size, self.steps, self.episodes = 0, 0, 0
-        self.critic_loss, self.actor_loss = critic_loss, actor_loss   # replaceable, e.g. by torch.compile'd ones
 
     # -- acting and storing
     def action(self, obs: np.ndarray) -> np.ndarray:
@@ -210,12 +209,11 @@ class LeanSac:
             rew, nxt, term, discount = self.n_step_targets(idx)
         eps, eps_next = (torch.randn((len(idx), self.act_dim), generator=self.gen) for _ in range(2))
         alpha = self.log_alpha.detach().exp()          # this update's temperature: the one before its own step
-        loss = self.critic_loss(self.actor, self.critic, self.target, obs, act, rew, nxt, term, discount, alpha,
-                                eps_next)
+        loss = critic_loss(self.actor, self.critic, self.target, obs, act, rew, nxt, term, discount, alpha, eps_next)
         self.opt_critic.zero_grad(set_to_none=True)
         loss.backward()
         self.opt_critic.step()
-        loss, logp = self.actor_loss(self.actor, self.critic, obs, alpha, eps)
+        loss, logp = actor_loss(self.actor, self.critic, obs, alpha, eps)
         self.opt_actor.zero_grad(set_to_none=True)
         loss.backward()
         self.opt_actor.step()
