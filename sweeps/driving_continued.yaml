@@ -16,13 +16,11 @@ params:
 launcher: {name: basic}
 table:
   rows: method
-  columns: quantizer
-  labels: {w4a4: "W4A4", none: "no quantizer"}
+  columns: quantizer             # the quantizer's name: rtn_lsq (W4A4), identity (quantizer=none)
   conditions: [tt, tn, nt, nn]
   metrics:
     - {name: success_rate, label: SR, scale: 100, doc: "routes completed with no collision or road departure (%)"}
     - {name: driving_score, label: DS, doc: "route completion x infraction penalty (0-100)"}
-  contrast: true
-  reference: {quantizer: w4a4}
+  contrast: true                 # each fine-tune against the other: rtn_lsq (W4A4) - identity (no quantizer)
   effect: 18
   order: [fp, qat]
