@@ -37,6 +37,11 @@ def _same_fp(x, y) -> bool:
     return x == y or (pd.isna(x) and pd.isna(y))
 
 
+def _unquantized(run: pd.Series) -> bool:
+    """A run whose quantizer quantizes nothing (``quantizer=none``: 32-bit weights and activations)."""
+    return all(run.get(k) == 32 for k in ("weight_bits", "act_bits"))
+
+
 def variant_keys(layout) -> list[str]:
     """A table's pivots other than task and method: each value of them is its own variant of a method."""
     return [k for k in (layout.rows, layout.columns) if k not in ("task", "method")]
@@ -135,6 +140,8 @@ def comparisons(spec: TableSpec, runs: pd.DataFrame) -> tuple[pd.DataFrame, list
                 rb = ra if vb == REFERENCE else gs[(gs["method"] == b) & (gs["_variant"] == vb)]
                 if ra.empty or rb.empty or not (own or _same_fp(ra["fp_key"].iloc[0], rb["fp_key"].iloc[0])):
                     continue
+                if vb == REFERENCE and b == "ptq" and _unquantized(ra.iloc[0]):
+                    continue       # its PTQ policy is its FP policy passed through (quantizer=none): no pair
                 la = logs[ra["run_dir"].iloc[0]]
                 lb = stats.read_episodes(ra["run_dir"].iloc[0], REFERENCES[b]) if vb == REFERENCE \
                     else logs[rb["run_dir"].iloc[0]]

@@ -119,13 +119,34 @@ def _config_value(run_dir: str, key: str):
     return v
 
 
-def with_pivots(layout, runs: pd.DataFrame) -> pd.DataFrame:
+def _choice(run_dir: str, group: str) -> str | None:
+    """The option of config group ``group`` a run composed (``quantizer=none`` -> none), from its
+    ``.hydra/hydra.yaml``; None when the run has no such file."""
+    from omegaconf import OmegaConf
+
+    f = Path(run_dir) / ".hydra" / "hydra.yaml"
+    return OmegaConf.select(OmegaConf.load(f), f"hydra.runtime.choices.{group}", default=None) if f.exists() else None
+
+
+def swept_groups(spec: TableSpec) -> list[str]:
+    """The table's rows / columns (other than task and method) that the spec sweeps as a config group
+    (``quantizer: w4a4,none``): the report shows each run's option there, the value ``table.reference`` and
+    ``table.labels`` name, not the part's own name (its ``name`` field: rtn_lsq, identity)."""
+    return [k for k in variant_keys(spec.table) if k in spec.params and (CONF / k).is_dir()]
+
+
+def with_pivots(spec: TableSpec, runs: pd.DataFrame) -> pd.DataFrame:
     """``runs`` with a column for each of the table's pivots that metrics.json does not hold: the budgets
-    (``steps``, ``fp_steps``) and any config key the table pivots on, read from the runs' configs."""
+    (``steps``, ``fp_steps``), any config key the table pivots on, read from the runs' configs, and the
+    option of a swept config group (:func:`swept_groups`)."""
+    layout = spec.table
     if {"steps", "fp_steps"} & {layout.rows, layout.columns}:
         runs = _with_steps(runs)
     for k in config_pivots(layout):
         runs = runs.assign(**{k: [_config_value(d, k) for d in runs["run_dir"]]})
+    for k in swept_groups(spec):
+        own = runs[k] if k in runs else pd.Series(None, index=runs.index)
+        runs = runs.assign(**{k: [_choice(d, k) or v for d, v in zip(runs["run_dir"], own)]})
     return runs
 
 
@@ -268,7 +289,7 @@ def render_conditions(spec: TableSpec, runs: pd.DataFrame, failed: list[Path],
     """Methods as rows, (condition, metric) pairs as columns: the layout of NoCrash-style tables."""
     table = spec.table
     pivots = variant_keys(table)      # e.g. a recipe table's demos.episodes: a row per method and value
-    runs = with_pivots(table, runs)
+    runs = with_pivots(spec, runs)
     extra = [k for k in pivots if k not in KEYS]
     parts = []
     for cond in table.conditions:
@@ -285,6 +306,8 @@ def render_conditions(spec: TableSpec, runs: pd.DataFrame, failed: list[Path],
     wide.insert(0, "episodes per condition", agg.groupby(index, sort=False)["n_episodes"].min())
     if pivots:
         wide = wide.reset_index()
+        if table.labels:
+            wide = wide.assign(**{k: [_label(table, v) for v in wide[k]] for k in pivots})
     if "expert.expert_success_rate" in runs:
         e = runs["expert.expert_success_rate"].dropna()
         expert = f"Expert (IDM) on the demonstration condition: success {100 * e.iloc[0]:.0f} % " \
@@ -358,7 +381,7 @@ def render(spec: TableSpec, runs: pd.DataFrame, failed: list[Path],
         return render_conditions(spec, runs, failed, source)
     metric, scale = table.metric, table.scale
     extra = [k for k in (table.rows, table.columns) if k in NUMBERED or k in config_pivots(table)]
-    runs = with_pivots(table, runs)
+    runs = with_pivots(spec, runs)
     if not any(c in runs for c in (f"evaluate.{metric}", f"evaluate.{metric}_mean")) and table.fit:
         return render_scan(spec, runs, failed, source)
     agg = aggregate(runs, metric, scale=scale, extra=extra)

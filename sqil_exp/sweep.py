@@ -24,7 +24,7 @@ from pathlib import Path
 
 # the report's code is imported with the sweep's, not at its end: a sweep writes its report with the code
 # it started with, whatever changes in the tree while its runs go on
-from .report import collect, comparisons, record_command, sweep_commands, task_name, write_report
+from .report import collect, comparisons, record_command, sweep_commands, task_name, with_pivots, write_report
 from .table import CONF, SpecError, TableSpec, exit_with, load_table
 
 CONF_ENV = "SQIL_CONF_DIR"      # the conf/ a run composes from (a sweep sets its snapshot for its jobs)
@@ -141,7 +141,7 @@ def halfwidths(spec: TableSpec, root: Path) -> dict[str, float]:
     runs, _ = collect(root)
     if runs.empty:
         return {}
-    pairs, _ = comparisons(spec, runs)
+    pairs, _ = comparisons(spec, with_pivots(spec, runs))
     targets = {frozenset(p) for p in spec.table.target_pairs}
     if targets:
         pairs = pairs[[frozenset((a, b)) in targets for a, b in zip(pairs["first"], pairs["second"])]]

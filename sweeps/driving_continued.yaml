@@ -16,11 +16,13 @@ params:
 launcher: {name: basic}
 table:
   rows: method
-  columns: quantizer             # the quantizer's name: rtn_lsq (W4A4), identity (quantizer=none)
+  columns: quantizer             # the option each run composed: w4a4, none
   conditions: [tt, tn, nt, nn]
   metrics:
     - {name: success_rate, label: SR, scale: 100, doc: "routes completed with no collision or road departure (%)"}
     - {name: driving_score, label: DS, doc: "route completion x infraction penalty (0-100)"}
-  contrast: true                 # each fine-tune against the other: rtn_lsq (W4A4) - identity (no quantizer)
+  contrast: true                 # each fine-tune against the other: W4A4 - no quantizer
+  reference: {quantizer: none}
+  labels: {w4a4: W4A4 (RTN + LSQ), none: no quantizer}
   effect: 18
   order: [fp, qat]

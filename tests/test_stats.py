@@ -378,6 +378,38 @@ def test_a_contrast_reference_the_table_does_not_have_is_refused(reference, matc
                          "reference": yaml.safe_load(reference)}}, "x.yaml")
 
 
+def test_a_table_sweeping_a_config_group_names_its_options_in_the_reference_and_labels(tmp_path):
+    """``quantizer: w4a4,none`` under params and ``columns: quantizer``: each run's column is the option it
+    composed (.hydra/hydra.yaml's choices), not its quantizer's own name (rtn_lsq, identity), so
+    ``table.reference: {quantizer: none}`` is the contrast's reference and ``table.labels`` names both. The run
+    that quantizes nothing has no pair with its PTQ evaluation, which is its FP policy's."""
+    spec = tmp_path / "continued.yaml"
+    spec.write_text("name: continued\nexperiment: dmc_w4a4\nparams: {method: qat, quantizer: 'w4a4,none', seed: '0,1'}\n"
+                    "table: {rows: method, columns: quantizer, metric: return, contrast: true, "
+                    "reference: {quantizer: none}, labels: {w4a4: W4A4, none: no quantizer}}\n")
+    rng = np.random.default_rng(5)
+    for seed in (0, 1):
+        fp = 900 + 10 * rng.standard_normal(10)
+        for option, name, loss in (("w4a4", "rtn_lsq", -30.0), ("none", "identity", -5.0)):
+            _dmc_run(tmp_path / "runs", "walker_stand", f"qat_{option}", seed, list(fp + loss))
+            d = tmp_path / "runs" / "walker_stand" / f"method=qat_{option},seed={seed}"
+            m = json.loads((d / "metrics.json").read_text())
+            bits = {"weight_bits": 32, "act_bits": 32} if option == "none" else {}
+            (d / "metrics.json").write_text(json.dumps(m | {"method": "qat", "quantizer": name} | bits))
+            (d / "stages" / "evaluate_quantize").mkdir()      # its PTQ policy's evaluation (none: the FP policy's)
+            (d / "stages" / "evaluate_quantize" / "episodes.jsonl").write_text(
+                (d / "stages" / "evaluate" / "episodes.jsonl").read_text())
+            (d / ".hydra").mkdir()
+            (d / ".hydra" / "hydra.yaml").write_text(f"hydra:\n  runtime:\n    choices:\n      quantizer: {option}\n")
+    _, md = write_report(load_spec(spec), tmp_path / "runs", tmp_path / "reports", command="x")
+    header = next(line for line in md.read_text().splitlines() if line.startswith("| method"))
+    assert [c.strip() for c in header.strip("|").split("|")] == ["method", "episodes", "no quantizer", "W4A4"]
+    df = pd.read_csv(tmp_path / "reports" / "continued_pairs.csv").set_index("pair")
+    assert set(df.index) == {"qat (w4a4) vs qat (none)", "qat (w4a4) vs ptq"}   # no PTQ pair where nothing is quantized
+    assert df.loc["qat (w4a4) vs qat (none)", "difference"] == pytest.approx(-25)
+    assert set(pd.read_csv(tmp_path / "reports" / "continued.csv")["quantizer"]) == {"w4a4", "none"}
+
+
 def test_a_table_pivoting_on_a_key_it_does_not_sweep_is_refused_with_the_keys_it_could_use():
     with pytest.raises(SpecError, match=r"table.columns: got 'method.p'.*a config key the spec sweeps \(method.beta\)"):
         parse({"name": "x", "experiment": "dmc_w4a4", "params": {"method": "sqil", "method.beta": "1,2"},
