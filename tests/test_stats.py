@@ -495,3 +495,12 @@ def test_a_table_of_sqils_settings_pairs_each_with_its_runs_fp_and_ptq_evaluatio
     assert df.loc["sqil (kl 100.0) vs ptq", "difference"] == pytest.approx(100 * (np.mean(fp) - np.mean(ptq)))
     header = next(line for line in md.read_text().splitlines() if line.startswith("| distance"))
     assert [c.strip() for c in header.strip("|").split("|")] == ["distance", "1.0", "100.0"]
+
+
+def test_the_adaptive_rounds_read_the_width_of_a_table_pivoting_on_a_config_key(tmp_path):
+    """``eval.target_halfwidth`` on an ablation (``columns: method.beta``): the stopping rule's half-widths
+    come from the same pairs as the report's, each beta paired with its runs' FP evaluation."""
+    from sqil_exp.sweep import halfwidths
+    spec = _ablation(tmp_path, "{rows: method, columns: method.beta, metric: return}")
+    widths = halfwidths(load_spec(spec), tmp_path / "runs")
+    assert list(widths) == ["walker_stand"] and widths["walker_stand"] == pytest.approx(0.0, abs=1e-9)
