@@ -137,6 +137,8 @@ def _needs_saliency(cfg: Config) -> bool:
 
 def chain(cache: Cache, cfg: Config) -> dict[str, Stage]:
     """Every stage ``cfg`` asks for, in the data path's order, each computed unless cached."""
+    from .quant.registry import passes_through
+
     stages: dict[str, Stage | None] = {}
     last = STAGES.index(cfg.stop_after) if cfg.stop_after else len(STAGES) - 1
 
@@ -161,7 +163,8 @@ def chain(cache: Cache, cfg: Config) -> dict[str, Stage]:
         # the same episodes for the policies this one started from, so every row is paired with them
         for ref in ("fp", "quantize"):
             if ref in stages and stages[ref] is not policy and cfg.eval.references:
-                stages[f"evaluate_{ref}"] = evaluate(cache, cfg, stages[ref])
+                same = ref == "quantize" and "evaluate_fp" in stages and passes_through(cfg.quantizer.name)
+                stages[f"evaluate_{ref}"] = stages["evaluate_fp"] if same else evaluate(cache, cfg, stages[ref])
     return {k: v for k, v in stages.items() if v is not None}
 
 

@@ -129,3 +129,13 @@ def test_the_thread_count_names_no_stage_and_no_run_folder():
     assert plan(to_typed(compose_cfg(base))) == plan(to_typed(compose_cfg([*base, "trainer.threads=1"])))
     hydra = compose(["experiment=libero_awq"], hydra_node=True)
     assert "trainer.threads" in hydra.hydra.job.config.override_dirname.exclude_keys
+
+
+def test_a_run_that_quantizes_nothing_evaluates_its_ptq_policy_as_its_fp_policy():
+    """``quantizer=none`` passes the FP policy through PTQ: the run's PTQ evaluation is its FP evaluation,
+    one stage, not the same episodes played twice; a quantizing run's stay apart, under their keys."""
+    base = ["+experiment=highway_w4a4", "method=qat", "seed=0"]
+    none = plan(to_typed(compose_cfg([*base, "quantizer=none"])))
+    w4a4 = plan(to_typed(compose_cfg(base)))
+    assert none["evaluate_quantize"] == none["evaluate_fp"] == w4a4["evaluate_fp"]
+    assert w4a4["evaluate_quantize"] not in (w4a4["evaluate_fp"], none["evaluate_quantize"])

@@ -14,6 +14,8 @@ from .registry import register_quantizer
 
 @register_quantizer("identity")
 class Identity:
+    passes_through = True      # the PTQ policy is the FP policy: a run evaluates it once, as its FP policy
+
     @staticmethod
     def ptq(policy: nn.Module, cfg: Any, calib: Any, report: dict) -> nn.Module:
         return policy

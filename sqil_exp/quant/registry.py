@@ -7,7 +7,9 @@ A handler has two methods:
 - ``prepare_finetune(student, cfg) -> student``: make the PTQ policy trainable for the fine-tune stage;
 - ``layout_(policy, cfg) -> policy`` and ``finetune_layout_(student, cfg) -> student`` (default:
   ``prepare_finetune``): the module structure ``ptq`` / ``prepare_finetune`` produce, without calibration,
-  so a checkpoint (``sqil_exp.checkpoint``) rebuilds the layout its ``state_dict`` fills.
+  so a checkpoint (``sqil_exp.checkpoint``) rebuilds the layout its ``state_dict`` fills;
+- ``passes_through = True`` (optional): ``ptq`` returns the FP policy as it is, so a run does not evaluate
+  its PTQ policy apart from its FP one (:func:`passes_through`).
 
 ``@register_quantizer("name")`` registers a handler class; the handler of ``name`` lives in
 ``sqil_exp/quant/<name>.py``, imported the first time the name is asked for.
@@ -43,6 +45,11 @@ def handler(name: str) -> Any:
         raise KeyError(f"no quantizer registered as {name!r} (sqil_exp/quant/{name}.py with "
                        f"@register_quantizer({name!r})); registered: {', '.join(sorted(_HANDLERS)) or 'none'}")
     return _HANDLERS[name]
+
+
+def passes_through(name: str) -> bool:
+    """Whether quantizer ``name``'s PTQ policy is its FP policy (``quantizer=none``)."""
+    return bool(getattr(handler(name), "passes_through", False))
 
 
 @dataclass
