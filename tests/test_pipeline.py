@@ -261,7 +261,7 @@ def test_the_summary_table_reads_success_rates_and_large_returns_alike():
 
 def test_quantizer_none_fine_tunes_the_fp_policy_itself(tiny, tmp_path):
     """The control of a fine-tune: quantizer=none's PTQ stage is the FP policy, bit for bit, and QAT on it
-    continues FP training for the fine-tune's steps."""
+    continues FP training for the fine-tune's steps; the run's PTQ evaluation is its FP one."""
     from sqil_exp.checkpoint import load_policy
 
     m = pipeline.run(tiny("method=qat", "quantizer=none", "seed=1"), tmp_path / "run")
@@ -270,5 +270,6 @@ def test_quantizer_none_fine_tunes_the_fp_policy_itself(tiny, tmp_path):
     assert all(torch.equal(a, b) for a, b in zip(fp.state_dict().values(), ptq.state_dict().values()))
     assert m["quantize.action_mse_to_fp"] == 0.0 and m["finetune.steps"] == 60
     assert m["quantizer"] == "identity" and m["weight_bits"] == 32
+    assert (stages / "evaluate_quantize").resolve() == (stages / "evaluate_fp").resolve()   # played once
     tuned = load_policy(stages / "finetune" / "policy.pt")
     assert not all(torch.equal(a, b) for a, b in zip(fp.state_dict().values(), tuned.state_dict().values()))
