@@ -41,6 +41,9 @@ CHECKPOINT = "ckpt/last.ckpt"     # a training stage's resumable state (Lightnin
 KEYED_IF_SET = {"keyed_if_set": True}
 # Field metadata for settings that cannot change a stage's result (e.g. how many videos to save).
 NOT_KEYED = {"keyed": False}
+# Field metadata for such a setting that entered keys before it was known not to matter: the key holds its
+# default whatever it is set to, so every cached key stays valid and every value of it shares them.
+KEYED_AS_DEFAULT = {"keyed_as_default": True}
 
 
 def keyed_if(predicate: Callable[[Any], bool]) -> dict:
@@ -60,9 +63,13 @@ def _keyed(f: dataclasses.Field, value: Any, owner: Any = None) -> bool:
     return True
 
 
+def _value(f: dataclasses.Field, owner: Any) -> Any:
+    return f.default if f.metadata.get("keyed_as_default") else getattr(owner, f.name)
+
+
 def _plain(x: Any) -> Any:
     if dataclasses.is_dataclass(x):
-        return {f.name: _plain(getattr(x, f.name)) for f in dataclasses.fields(x) if _keyed(f, getattr(x, f.name), x)}
+        return {f.name: _plain(_value(f, x)) for f in dataclasses.fields(x) if _keyed(f, getattr(x, f.name), x)}
     if isinstance(x, dict):
         return {str(k): _plain(v) for k, v in sorted(x.items())}
     if isinstance(x, (list, tuple)):

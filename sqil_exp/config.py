@@ -14,7 +14,7 @@ from typing import Any, List, Optional
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-from .cache import KEYED_IF_SET, NOT_KEYED, keyed_if
+from .cache import KEYED_AS_DEFAULT, KEYED_IF_SET, NOT_KEYED, keyed_if
 from .errors import ConfigError, require as _require
 
 __all__ = ["ConfigError", "Config", "compose", "to_typed"]
@@ -514,7 +514,9 @@ class EvalConfig:
     episodes: int = 10              # E episodes per evaluation seed
     seeds: int = 1                  # S evaluation seeds
     seed: int = 100_000             # first env seed; FP and quantized policies see the same ones
-    workers: int = 2
+    # parallel evaluation processes: the same episodes for any count (each keeps its env seed, and a batched
+    # call is each row's batch-1 call), so the key holds the default, 2, whatever it is
+    workers: int = field(default=2, metadata=KEYED_AS_DEFAULT)
     episode_timeout: float = 600.0  # seconds; a hung episode counts as failed
     references: bool = True         # also evaluate the FP (and PTQ) policy this run starts from
     brightness: float = field(default=1.0, metadata=KEYED_IF_SET)   # images at 100 / 80 / 60 % (LIBERO)

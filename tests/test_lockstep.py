@@ -148,6 +148,27 @@ def test_lockstep_driving_episodes_are_the_one_at_a_time_episodes(tmp_path):
     assert {r["condition"] for r in one} == {"tt", "nn"} and all("driving_score" in r for r in one)
 
 
+def test_the_worker_count_changes_no_episode_and_no_key(tmp_path):
+    """``eval.workers`` splits the episodes over processes: one worker or two play the same episodes, so an
+    evaluation at either count is one stage (the key holds the default count)."""
+    from sqil_exp.pipeline import plan
+
+    (tmp_path / "policy").mkdir()
+    torch.save(_mlp(5, 1, seed=2), tmp_path / "policy" / "policy.pt")
+    got = {}
+    try:
+        for w in (1, 2):
+            cfg = to_typed(compose_cfg([*TINY, "eval.episodes=3", "eval.seeds=2", f"eval.workers={w}"]))
+            (tmp_path / f"w{w}").mkdir()
+            evaluate.evaluate_policy(cfg, tmp_path / "policy", tmp_path / f"w{w}")
+            got[w] = _records(tmp_path / f"w{w}" / "episodes.jsonl")
+            evaluate.close_pool()
+    finally:
+        evaluate.close_pool()
+    assert len(got[1]) == 6 and sorted(got[1], key=str) == sorted(got[2], key=str)
+    assert plan(to_typed(compose_cfg([*TINY, "eval.workers=1"]))) == plan(to_typed(compose_cfg([*TINY, "eval.workers=3"])))
+
+
 def test_a_resumed_lockstep_evaluation_plays_only_the_unfinished_episodes(tmp_path, monkeypatch):
     one, _ = _evaluate_both_ways([*TINY, "eval.episodes=4"], _mlp(5, 1, seed=1), tmp_path)
     log = tmp_path / "b4" / "episodes.jsonl"
