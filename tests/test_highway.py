@@ -267,22 +267,40 @@ def test_camera_images_stored_channels_last_are_perturbed_patch_by_patch_too():
     assert changed[0, :3, :3].any() and not changed[0, 3:, :].any() and not changed[0, :, 3:].any()
 
 
-@pytest.mark.parametrize("condition", ["tt", "nn"])
-def test_lanes_that_remember_projections_play_the_same_episode(condition):
-    """Remembered lane coordinates (a third of a step's time) change no bit of what the env returns."""
-    cfg = to_typed(compose_cfg(["+experiment=highway_w4a4", "env.max_steps=25"]))
-    plays = []
-    for remember in (True, False):
-        env = make_env(cfg.env, condition=condition)
-        env._env.config["remember_lanes"] = remember      # read when reset builds the road
-        obs, _ = env.reset(seed=11)
-        rng, trace, done = np.random.default_rng(0), [obs["image"].copy()], False
-        while not done:
-            obs, r, term, trunc, info = env.step(rng.uniform(-1, 1, 2).astype(np.float32))
-            trace += [obs["image"].copy(), obs["speed"].copy(), r, obs["command"]]
-            done = term or trunc
-        plays.append((trace, info["episode_metrics"]))
-        assert type(env._env.road.network.lanes_list()[0]).__name__.startswith("Fast") == remember
-    (a, ma), (b, mb) = plays
-    assert len(a) == len(b) and ma == mb
-    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+def _play(cfg, condition: str, seed: int, settings: dict) -> tuple[list, dict, object]:
+    """One episode of a reckless ego with the road's speed-ups set as ``settings`` (read when reset builds
+    the road): what the env returned each step, the episode's metrics, and the road."""
+    env = make_env(cfg.env, condition=condition)
+    env._env.config.update(settings)
+    obs, _ = env.reset(seed=seed)
+    rng, trace, done = np.random.default_rng(seed), [obs["image"].copy()], False
+    while not done:
+        # full throttle, steering a little either way: the ego runs into the traffic ahead
+        obs, r, term, trunc, info = env.step(np.array([1.0, rng.uniform(-0.05, 0.05)], np.float32))
+        road = env._env.road
+        trace += [obs["image"].copy(), obs["speed"].copy(), r, obs["command"],
+                  np.array([v.position for v in road.vehicles]), [v.crashed for v in road.vehicles]]
+        done = term or trunc
+    return trace, info["episode_metrics"], env._env.road
+
+
+@pytest.mark.parametrize("setting", ["remember_lanes", "precheck_collisions", "share_projections"])
+def test_the_roads_speed_ups_play_the_same_episodes(setting):
+    """Remembered lane coordinates, the collision checks' pairs pre-checked at once and the lane
+    projections shared by a step's neighbour searches change no bit of what the env returns, nor any
+    vehicle's position or crash, in either town; among the episodes some vehicles do crash, so the checks
+    that decide ran."""
+    cfg = to_typed(compose_cfg(["+experiment=highway_w4a4", "env.max_steps=40"]))
+    crashes = 0
+    for condition, seed in (("tt", 11), ("nn", 11), ("tt", 3), ("nn", 5)):
+        (a, ma, fast), (b, mb, plain) = (_play(cfg, condition, seed, {setting: on}) for on in (True, False))
+        assert ma == mb and len(a) == len(b)
+        assert all(np.array_equal(x, y) for x, y in zip(a, b))
+        crashes += sum(v.crashed for v in fast.vehicles)
+        if setting == "remember_lanes":
+            assert type(fast.network.lanes_list()[0]).__name__.startswith("Fast")
+            assert not type(plain.network.lanes_list()[0]).__name__.startswith("Fast")
+        else:
+            attribute = {"precheck_collisions": "precheck", "share_projections": "share_projections"}[setting]
+            assert getattr(fast, attribute) and not getattr(plain, attribute)
+    assert crashes > 0

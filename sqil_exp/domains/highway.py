@@ -60,6 +60,89 @@ def _road_env_class():
     class FastStraightLane(Remembered, StraightLane):
         pass
 
+    class TownRoad(Road):
+        """highway-env's road with two of a simulation step's repeated computations done once; every
+        decision is the one ``Road`` makes (``tests/test_highway.py`` plays both ways, bit for bit).
+
+        - ``precheck``: ``Road.step`` checks every pair of vehicles for a collision (~30 vehicles: ~450
+          pairs a simulation step), and each check begins with a spherical pre-check: no collision can
+          happen when the centres are further apart than the half diagonals plus the first one's travel
+          in ``dt``, and such a pair's check returns with no effect. Here that distance is computed for
+          every pair in one array, and the checks of the other pairs run in ``Road.step``'s order, each
+          with its own pre-check. A pair is skipped only beyond a margin of 1 um, far above the rounding
+          by which the array's distance can differ from the check's.
+        - ``share_projections``: ``Road.neighbour_vehicles`` projects every vehicle onto the lane asked
+          about and keeps those on it (within 1 m), once for each of the ~70 calls of a step (each
+          vehicle's IDM and MOBIL, the navigator's twin). Here that list is made once per lane and set
+          of vehicles between two moves, with the same functions, and each call picks its front and
+          rear vehicle from it with ``Road``'s comparisons, in its order.
+        """
+
+        MARGIN = 1e-6   # metres
+
+        def __init__(self, *args, precheck: bool = True, share_projections: bool = True, **kwargs):
+            super().__init__(*args, **kwargs)
+            self.precheck, self.share_projections = precheck, share_projections
+            self._on_lanes: dict = {}
+
+        def step(self, dt: float) -> None:
+            self._on_lanes = {}
+            if not self.precheck:
+                super().step(dt)
+                self._on_lanes = {}
+                return
+            for vehicle in self.vehicles:
+                vehicle.step(dt)
+            self._on_lanes = {}
+            movers, things = self.vehicles, self.vehicles + self.objects   # each vehicle's others: things[i + 1:]
+            if len(things) < 2:
+                return
+            pos = np.array([t.position for t in things], dtype=float)
+            half = np.array([t.diagonal for t in things], dtype=float) / 2
+            reach = half[:len(movers), None] + half[None, :] + np.array([v.speed for v in movers])[:, None] * dt
+            gap = np.sqrt(((pos[None, :, :] - pos[:len(movers), None, :]) ** 2).sum(-1))
+            near = gap <= reach + self.MARGIN
+            for i, vehicle in enumerate(movers):
+                for j in np.flatnonzero(near[i, i + 1:]):
+                    vehicle.handle_collisions(things[i + 1 + j], dt)
+
+        def neighbour_vehicles(self, vehicle, lane_index=None):
+            if not self.share_projections or self.neighbour_vehicles_connected_lanes:
+                return super().neighbour_vehicles(vehicle, lane_index)
+            lane_index = lane_index or vehicle.lane_index
+            if not lane_index:
+                return None, None
+            lane = self.network.get_lane(lane_index)
+            s = lane.local_coordinates(vehicle.position)[0]
+            s_front = s_rear = v_front = v_rear = None
+            for v, s_v in self._on_lane(lane):
+                if v is vehicle:
+                    continue
+                if s <= s_v and (s_front is None or s_v <= s_front):
+                    s_front, v_front = s_v, v
+                if s_v < s and (s_rear is None or s_v > s_rear):
+                    s_rear, v_rear = s_v, v
+            return v_front, v_rear
+
+        def _on_lane(self, lane) -> list:
+            """(vehicle or object, its longitudinal coordinate) of each one on ``lane`` (1 m margin), in
+            the road's order; made once per lane and set of vehicles (the navigator swaps its twin in)."""
+            from highway_env.vehicle.objects import Landmark
+
+            things = self.vehicles + self.objects
+            key = (id(lane), *map(id, things))
+            hit = self._on_lanes.get(key)
+            if hit is None:
+                hit = []
+                for v in things:
+                    if isinstance(v, Landmark):
+                        continue
+                    s_v, lat_v = lane.local_coordinates(v.position)
+                    if lane.on_lane(v.position, s_v, lat_v, margin=1):
+                        hit.append((v, s_v))
+                self._on_lanes[key] = hit
+            return hit
+
     class TownHighwayEnv(HighwayEnv):
         def _create_road(self) -> None:
             town = self.config["town"]
@@ -77,7 +160,9 @@ def _road_env_class():
                 else:
                     lane = straight(start, end, line_types=lines, speed_limit=30)
                 net.add_lane("0", "1", lane)
-            self.road = Road(network=net, np_random=self.np_random, record_history=False)
+            self.road = TownRoad(network=net, np_random=self.np_random, record_history=False,
+                                 precheck=self.config.get("precheck_collisions", True),
+                                 share_projections=self.config.get("share_projections", True))
 
     return TownHighwayEnv
 
