@@ -1,7 +1,7 @@
 """Evaluation episodes per CPU-hour: a baseline commit's code and this tree's, side by side in one run.
 
     python benchmarks/episodes.py [--baseline 0c6337c] [--dmc-episodes 50] [--highway-episodes 10]
-                                  [--skip-breakdown]
+                                  [--skip-breakdown] [--cases highway]
 
 A "run" here is what one pipeline run evaluates: three policies (FP, PTQ, the method's) on the same
 episodes, each through ``evaluate.evaluate_policy`` as the pipeline calls it, at the table's protocol
@@ -204,6 +204,8 @@ def main() -> None:
     ap.add_argument("--dmc-episodes", type=int, default=50, help="episodes per DMC evaluation (the table's 50)")
     ap.add_argument("--highway-episodes", type=int, default=10, help="episodes per NoCrash condition")
     ap.add_argument("--skip-breakdown", action="store_true")
+    ap.add_argument("--cases", default="", help="only the cases whose name contains one of these (comma-separated), "
+                                                 "e.g. highway")
     ap.add_argument("--side", nargs=2, metavar=("OVERRIDES", "DIR"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.side:
@@ -213,7 +215,11 @@ def main() -> None:
     rows, notes = [], []
     with tempfile.TemporaryDirectory() as tmp:
         old_code = baseline_tree(args.baseline, Path(tmp) / "baseline")
-        for i, (name, overrides) in enumerate(CASES.items()):
+        wanted = [w for w in args.cases.split(",") if w]
+        cases = {k: v for k, v in CASES.items() if not wanted or any(w in k for w in wanted)}
+        if not cases:
+            sys.exit(f"--cases {args.cases}: no case matches; the cases: {', '.join(CASES)}")
+        for i, (name, overrides) in enumerate(cases.items()):
             n = args.highway_episodes if name.startswith("highway") else args.dmc_episodes
             overrides = overrides + [f"eval.episodes={n}"]
             sides = {}
