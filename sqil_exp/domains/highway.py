@@ -86,14 +86,18 @@ def _road_env_class():
             self._on_lanes: dict = {}
 
         def step(self, dt: float) -> None:
-            self._on_lanes = {}
-            if not self.precheck:
-                super().step(dt)
+            self._on_lanes = {}          # the vehicles move: the lanes' lists are made anew
+            try:
+                if self.precheck:
+                    self._prechecked_step(dt)
+                else:
+                    super().step(dt)
+            finally:
                 self._on_lanes = {}
-                return
+
+        def _prechecked_step(self, dt: float) -> None:
             for vehicle in self.vehicles:
                 vehicle.step(dt)
-            self._on_lanes = {}
             movers, things = self.vehicles, self.vehicles + self.objects   # each vehicle's others: things[i + 1:]
             if len(things) < 2:
                 return
