@@ -503,4 +503,8 @@ def test_the_adaptive_rounds_read_the_width_of_a_table_pivoting_on_a_config_key(
     from sqil_exp.sweep import halfwidths
     spec = _ablation(tmp_path, "{rows: method, columns: method.beta, metric: return}")
     widths = halfwidths(load_spec(spec), tmp_path / "runs")
-    assert list(widths) == ["walker_stand"] and widths["walker_stand"] == pytest.approx(0.0, abs=1e-9)
+    write_report(load_spec(spec), tmp_path / "runs", tmp_path / "reports", command="x")
+    pairs = pd.read_csv(tmp_path / "reports" / "ablation_pairs.csv")
+    assert len(pairs) == 3                        # each of the three betas against its runs' FP evaluation
+    assert list(widths) == ["walker_stand"]
+    assert widths["walker_stand"] == pytest.approx(((pairs["ci_high"] - pairs["ci_low"]) / 2).max())
