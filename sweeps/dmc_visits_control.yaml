@@ -5,13 +5,13 @@
 # with visits stays above LPPD with visits, SIS's weights matter once the student's own states are in the
 # distillation term. The main table's seeds and episodes, so every cell but LPPD + visits is its cached
 # run and every pair is paired by episode. An analysis of that table: no setting is chosen from it.
-# Run:     python -m sqil_exp.sweep sweeps/dmc_visits_control.yaml     (10-15 new runs, ~3.5 min each on one core)
+# Run:     python -m sqil_exp.sweep sweeps/dmc_visits_control.yaml     (25 new runs, LPPD + visits: 1.5-3.5 min each on one core)
 # Report:  python -m sqil_exp.report sweeps/dmc_visits_control.yaml
 name: dmc_visits_control
 title: "DeepMind Control, W4A4: the visited states with SIS's weights (SQIL) and without them (LPPD)"
 experiment: dmc_w4a4
 params:
-  env: dmc/cheetah_run,dmc/hopper_stand,dmc/finger_spin
+  env: dmc/cartpole_balance,dmc/walker_stand,dmc/hopper_stand,dmc/cheetah_run,dmc/finger_spin
   method: lppd,sqil
   method.visit_rounds: 0,3
   seed: 0,1,2,3,4
