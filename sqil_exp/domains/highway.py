@@ -86,14 +86,13 @@ def _road_env_class():
             self._on_lanes: dict = {}
 
         def step(self, dt: float) -> None:
-            self._on_lanes = {}          # the vehicles move: the lanes' lists are made anew
             try:
                 if self.precheck:
                     self._prechecked_step(dt)
                 else:
                     super().step(dt)
             finally:
-                self._on_lanes = {}
+                self._on_lanes = {}      # the vehicles moved: the lanes' lists are made anew
 
         def _prechecked_step(self, dt: float) -> None:
             for vehicle in self.vehicles:
