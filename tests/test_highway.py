@@ -3,6 +3,7 @@ image saliency, and the whole chain at tiny budgets."""
 from __future__ import annotations
 
 import json
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,7 @@ import torch
 from sqil_exp import pipeline
 from sqil_exp.config import ConfigError, to_typed
 from sqil_exp.domains import make_env
-from sqil_exp.domains.highway import COLLISION_PENALTY, IdmExpert
+from sqil_exp.domains.highway import COLLISION_PENALTY, IdmExpert, scalar_clip
 from sqil_exp.policies.cilrs import CilrsPolicy
 from sqil_exp.quant import fold_batchnorm_
 from sqil_exp.report import load_spec, write_report
@@ -284,20 +285,37 @@ def _play(cfg, condition: str, seed: int, settings: dict) -> tuple[list, dict, o
     return trace, info["episode_metrics"], env._env.road
 
 
-@pytest.mark.parametrize("setting", ["remember_lanes", "precheck_collisions", "share_projections"])
+def test_the_scalar_clip_is_numpys_to_the_bit():
+    """highway-env's vehicles clip through :func:`scalar_clip`; on every pair of edge values (signed zeros,
+    infinities, NaN, bounds the wrong way round, integer bounds) it returns what ``np.clip`` returns, type
+    and bits."""
+    values = [np.nan, -np.inf, -5.0, -1.0, -0.0, 0.0, 1e-300, 0.5, 1.0, 5.0, np.inf]
+    for a, lo, hi in itertools.product(values + [np.float64(0.25), 2, np.array([0.5, -3.0])],
+                                       values + [0, -1, 1], values + [0, 1, -1]):
+        want, got = np.clip(a, lo, hi), scalar_clip(a, lo, hi)
+        assert type(got) is type(want) and np.asarray(got).tobytes() == np.asarray(want).tobytes(), (a, lo, hi)
+
+
+@pytest.mark.parametrize("setting", ["remember_lanes", "precheck_collisions", "share_projections", "scalar_clip"])
 def test_the_roads_speed_ups_play_the_same_episodes(setting):
-    """Remembered lane coordinates, the collision checks' pairs pre-checked at once and the lane
-    projections shared by a step's neighbour searches change no bit of what the env returns, nor any
-    vehicle's position or crash, in either town; among the episodes some vehicles do crash, so the checks
-    that decide ran."""
+    """Remembered lane coordinates and positions, the collision checks' pairs pre-checked at once, the lane
+    projections shared by a step's neighbour searches and the vehicles' scalar clip change no bit of what
+    the env returns, nor any vehicle's position or crash, in either town; among the episodes some vehicles
+    do crash, so the checks that decide ran."""
+    from highway_env.vehicle import behavior
+
     cfg = to_typed(compose_cfg(["+experiment=highway_w4a4", "env.max_steps=40"]))
     crashes = 0
     for condition, seed in (("tt", 11), ("nn", 11), ("tt", 3), ("nn", 5)):
-        (a, ma, fast), (b, mb, plain) = (_play(cfg, condition, seed, {setting: on}) for on in (True, False))
+        a, ma, fast = _play(cfg, condition, seed, {setting: True})
+        clipped_fast = behavior.np.clip is scalar_clip
+        b, mb, plain = _play(cfg, condition, seed, {setting: False})
         assert ma == mb and len(a) == len(b)
         assert all(np.array_equal(x, y) for x, y in zip(a, b))
         crashes += sum(v.crashed for v in fast.vehicles)
-        if setting == "remember_lanes":
+        if setting == "scalar_clip":
+            assert clipped_fast and behavior.np is np
+        elif setting == "remember_lanes":
             assert type(fast.network.lanes_list()[0]).__name__.startswith("Fast")
             assert not type(plain.network.lanes_list()[0]).__name__.startswith("Fast")
         else:

@@ -19,6 +19,7 @@ collisions with vehicles and with static objects).
 """
 from __future__ import annotations
 
+import struct
 from typing import Any
 
 import gymnasium as gym
@@ -30,6 +31,41 @@ COLLISION_PENALTY, OFFROAD_PENALTY = 0.60, 0.65
 ACC_RANGE, STEER_RANGE = 5.0, np.pi / 4   # highway-env ContinuousAction's defaults: [-1, 1] maps onto these
 
 
+_FLOATS, _BOUNDS = (float, np.float64), (int, float, np.float64)
+_PAIR = struct.Struct("dd")
+
+
+def scalar_clip(a, a_min, a_max):
+    """``np.clip`` for one float between two numbers, by numpy's own rule for floats (``a_min`` where ``a``
+    is below it, then ``a_max`` where that is above it: a NaN and a zero's sign kept), as an ``np.float64``;
+    anything else (arrays, integers, a NaN bound) goes to ``np.clip``. highway-env's vehicles clip Python
+    floats ~460 times an env step, and numpy's dispatch makes each call ~8 us, a seventh of the step."""
+    if type(a) in _FLOATS and type(a_min) in _BOUNDS and type(a_max) in _BOUNDS and a_min == a_min and a_max == a_max:
+        m = a_min if a < a_min else a
+        return np.float64(a_max if m > a_max else m)
+    return np.clip(a, a_min, a_max)
+
+
+def use_scalar_clip(on: bool = True) -> None:
+    """Make highway-env's vehicle modules (IDM / MOBIL behaviour, the lane controller) call
+    :func:`scalar_clip` for ``np.clip``, or numpy's again: their ``np`` becomes a copy of numpy's
+    namespace with that one function replaced. Process-wide; the env sets it at each reset from its
+    config's ``scalar_clip`` (default on), and ``tests/test_highway.py`` plays both ways."""
+    import types
+
+    from highway_env.vehicle import behavior, controller
+
+    fast = getattr(use_scalar_clip, "namespace", None)
+    if fast is None:
+        fast = types.ModuleType(np.__name__, np.__doc__)
+        fast.__dict__.update(vars(np))
+        fast.__getattr__ = lambda name: getattr(np, name)       # numpy's lazily loaded names
+        fast.clip = scalar_clip
+        use_scalar_clip.namespace = fast
+    for module in (behavior, controller):
+        module.np = fast if on else np
+
+
 def _road_env_class():
     """highway-v0 whose road is built from ``config['town']`` (straight or winding lanes)."""
     from highway_env.envs.highway_env import HighwayEnv
@@ -37,7 +73,8 @@ def _road_env_class():
     from highway_env.road.road import Road, RoadNetwork
 
     class Remembered:
-        """A lane that remembers the local coordinates of the positions it was asked about.
+        """A lane that remembers the local coordinates of the positions it was asked about, and the world
+        positions of the lane coordinates it was asked about.
 
         highway-env finds each vehicle's neighbours by projecting every other vehicle onto the lane
         (``Road.neighbour_vehicles``), so one simulation step asks a lane the same ~30 positions some
@@ -53,6 +90,19 @@ def _road_env_class():
                     memo.clear()
                 hit = memo[key] = super().local_coordinates(position)
             return hit
+
+        def position(self, longitudinal, lateral):
+            """The world position at lane coordinates, remembered too: the camera draws each lane's
+            stripes at the same coordinates frame after frame (~240 a frame). A copy, as callers may
+            move the array they get (a vehicle placed on the lane keeps it as its position)."""
+            memo = self.__dict__.setdefault("_positions", {})
+            key = _PAIR.pack(longitudinal, lateral)           # the bits: -0.0 is not 0.0 here
+            hit = memo.get(key)
+            if hit is None:
+                if len(memo) >= 4096:
+                    memo.clear()
+                hit = memo[key] = super().position(longitudinal, lateral)
+            return hit.copy()
 
     class FastSineLane(Remembered, SineLane):
         pass
@@ -148,6 +198,7 @@ def _road_env_class():
 
     class TownHighwayEnv(HighwayEnv):
         def _create_road(self) -> None:
+            use_scalar_clip(self.config.get("scalar_clip", True))
             town = self.config["town"]
             n, width, length = town["lanes"], StraightLane.DEFAULT_WIDTH, 10_000.0
             net = RoadNetwork()
