@@ -95,8 +95,11 @@ def _road_env_class():
             """The world position at lane coordinates, remembered too: the camera draws each lane's
             stripes at the same coordinates frame after frame (~240 a frame). A copy, as callers may
             move the array they get (a vehicle placed on the lane keeps it as its position)."""
+            try:
+                key = _PAIR.pack(longitudinal, lateral)       # the bits: -0.0 is not 0.0 here
+            except (struct.error, TypeError):                 # not two numbers: computed as asked
+                return super().position(longitudinal, lateral)
             memo = self.__dict__.setdefault("_positions", {})
-            key = _PAIR.pack(longitudinal, lateral)           # the bits: -0.0 is not 0.0 here
             hit = memo.get(key)
             if hit is None:
                 if len(memo) >= 4096:
