@@ -1,6 +1,6 @@
 # Table "mujoco"'s two humanoid rows, at the expert budget one session of one core affords here. SAC
 # (expert=lean_sac) is at ~100-130 env steps per CPU-second on the humanoids here, so env.expert_steps=250000 is
-# ~40 minutes of one core; the tasks' own budget (2M, conf/env/dmc/humanoid_*.yaml) is ~5 hours each,
+# ~50 minutes of one core; the tasks' own budget (2M, conf/env/dmc/humanoid_*.yaml) is ~5 hours each,
 # and public state-based SAC needs ~10M steps for a humanoid expert (README, DeepMind Control). The
 # experts fall far short of the paper's FP returns (565 / 550): the rows show what the methods do with the
 # policy such an expert teaches, each with its n and interval, and the expert's own return is reported
