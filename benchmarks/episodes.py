@@ -1,7 +1,7 @@
 """Evaluation episodes per CPU-hour: a baseline commit's code and this tree's, side by side in one run.
 
     python benchmarks/episodes.py [--baseline 0c6337c] [--dmc-episodes 50] [--highway-episodes 10]
-                                  [--skip-breakdown] [--cases highway]
+                                  [--skip-breakdown] [--cases highway] [--highway-fp .cache/fp/<key>/policy.pt]
 
 A "run" here is what one pipeline run evaluates: three policies (FP, PTQ, the method's) on the same
 episodes, each through ``evaluate.evaluate_policy`` as the pipeline calls it, at the table's protocol
@@ -17,7 +17,10 @@ both sides). Each side runs in its own process with its own code on ``sys.path``
 
 Both sides build the same untrained policies (the same seeds; the PTQ and method policies carry RTN
 W4A4 fake-quant layers as the real ones do; the cost of a step does not depend on the weights) and
-play full episodes until the env ends them. The table says whether both played the same episodes
+play full episodes until the env ends them. Untrained driving policies crash within ~12 steps, so that
+row weighs the workers' start-up more than an evaluation does: ``--highway-fp`` gives both sides' driving
+policies a trained FP policy's weights (its ``state_dict``; the PTQ and method policies are then
+RTN-quantized from them), so the episodes are as long as a trained policy's. The table says whether both played the same episodes
 bit for bit (every return equal). CPU time is user + system of the side's process and its reaped
 workers (``getrusage``), so another load on the machine costs wall time, not CPU time. Then, unless
 ``--skip-breakdown``, where a step of this tree's goes, in this process on one thread.
@@ -71,8 +74,9 @@ def cpu_info() -> str:
 
 # --- one side: runs with either tree's sqil_exp first on sys.path, so it uses API common to both ---
 
-def _policies(cfg, root: Path) -> list[Path]:
-    """Three untrained policy folders: FP, and two with RTN W4A4 fake-quant layers (PTQ, method)."""
+def _policies(cfg, root: Path, weights: str | None = None) -> list[Path]:
+    """Three policy folders: FP, and two with RTN W4A4 fake-quant layers (PTQ, method); untrained, or all
+    three from the ``weights`` state_dict file."""
     import torch
 
     from sqil_exp import config, evaluate
@@ -92,6 +96,8 @@ def _policies(cfg, root: Path) -> list[Path]:
     for i, name in enumerate(("fp", "ptq", "method")):
         torch.manual_seed(i)
         p = make_policy(cfg.policy, shape, act_dim).eval()
+        if weights:
+            p.load_state_dict(torch.load(weights, weights_only=True))
         if name != "fp":
             quantize_(p, quant_cfg(), calib)
         (root / name).mkdir(parents=True)
@@ -108,7 +114,7 @@ def _stack_old(obs, n: int):
     return to_tensor(np.stack([np.asarray(obs)] * n))
 
 
-def side(overrides: list[str], root: Path) -> dict:
+def side(overrides: list[str], root: Path, weights: str | None = None) -> dict:
     """Three evaluations as one pipeline run makes them; CPU-s, wall-s and each episode's return."""
     import torch
 
@@ -117,7 +123,7 @@ def side(overrides: list[str], root: Path) -> dict:
 
     torch.set_num_threads(1)
     cfg = to_typed(compose(overrides + [f"cache_dir={root}/cache"]))
-    dirs = _policies(cfg, root)
+    dirs = _policies(cfg, root, weights)
     c0, t0 = cpu_seconds(), time.perf_counter()
     episodes = []
     try:
@@ -135,9 +141,9 @@ def side(overrides: list[str], root: Path) -> dict:
 
 # --- the driver ---
 
-def run_side(code: Path, overrides: list[str], tmp: Path) -> dict:
+def run_side(code: Path, overrides: list[str], tmp: Path, weights: str | None) -> dict:
     env = {**os.environ, "PYTHONPATH": str(code), "OMP_NUM_THREADS": "1"}
-    out = subprocess.run([sys.executable, __file__, "--side", json.dumps(overrides), str(tmp)], cwd=code,
+    out = subprocess.run([sys.executable, __file__, "--side", json.dumps(overrides), str(tmp), weights or ""], cwd=code,
                          env=env, capture_output=True, text=True)
     if out.returncode:
         sys.exit(f"a side failed in {code}:\n{out.stderr[-3000:]}")
@@ -155,7 +161,7 @@ def baseline_tree(commit: str, into: Path) -> Path:
     return into
 
 
-def breakdown(overrides: list[str], root: Path, b: int, steps: int = 200) -> str:
+def breakdown(overrides: list[str], root: Path, b: int, weights: str | None, steps: int = 200) -> str:
     """This tree: ms of one env reset, one env step, a batch-1 policy call and a batch-``b`` call per env."""
     import torch
 
@@ -166,7 +172,7 @@ def breakdown(overrides: list[str], root: Path, b: int, steps: int = 200) -> str
 
     torch.set_num_threads(1)
     cfg = to_typed(compose(overrides + [f"cache_dir={root}/cache"]))
-    d = _policies(cfg, root)[1]
+    d = _policies(cfg, root, weights)[1]
     env = make_env(cfg.env, condition=conditions(cfg.env)[0], eval_cfg=cfg.eval)
     policy = torch.load(d / "policy.pt", weights_only=False).eval()
     t0 = time.perf_counter()
@@ -206,14 +212,25 @@ def main() -> None:
     ap.add_argument("--skip-breakdown", action="store_true")
     ap.add_argument("--cases", default="", help="only the cases whose name contains one of these (comma-separated), "
                                                  "e.g. highway")
-    ap.add_argument("--side", nargs=2, metavar=("OVERRIDES", "DIR"), help=argparse.SUPPRESS)
+    ap.add_argument("--highway-fp", help="a trained driving FP policy.pt whose weights both sides' policies take")
+    ap.add_argument("--side", nargs=3, metavar=("OVERRIDES", "DIR", "WEIGHTS"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.side:
-        print(json.dumps(side(json.loads(args.side[0]), Path(args.side[1]))))
+        print(json.dumps(side(json.loads(args.side[0]), Path(args.side[1]), args.side[2] or None)))
         return
     print(cpu_info())
     rows, notes = [], []
     with tempfile.TemporaryDirectory() as tmp:
+        highway_weights = None
+        if args.highway_fp:       # the weights as a plain state_dict, which either side's policy class loads
+            import torch
+
+            from sqil_exp.checkpoint import load_policy
+
+            if not Path(args.highway_fp).is_file():
+                sys.exit(f"--highway-fp {args.highway_fp}: no such file (a driving FP stage's policy.pt)")
+            highway_weights = str(Path(tmp) / "highway_fp_state.pt")
+            torch.save(load_policy(args.highway_fp).state_dict(), highway_weights)
         old_code = baseline_tree(args.baseline, Path(tmp) / "baseline")
         wanted = [w for w in args.cases.split(",") if w]
         cases = {k: v for k, v in CASES.items() if not wanted or any(w in k for w in wanted)}
@@ -221,19 +238,21 @@ def main() -> None:
             sys.exit(f"--cases {args.cases}: no case matches; the cases: {', '.join(CASES)}")
         for i, (name, overrides) in enumerate(cases.items()):
             n = args.highway_episodes if name.startswith("highway") else args.dmc_episodes
+            weights = highway_weights if name.startswith("highway") else None
             overrides = overrides + [f"eval.episodes={n}"]
             sides = {}
             for label, code in (("old", old_code), ("new", REPO)):
                 (Path(tmp) / f"{label}{i}").mkdir()
-                sides[label] = run_side(code, overrides, Path(tmp) / f"{label}{i}")
+                sides[label] = run_side(code, overrides, Path(tmp) / f"{label}{i}", weights)
             rows.append((name, sides))
             if not args.skip_breakdown:
                 from sqil_exp import evaluate
                 from sqil_exp.config import compose, to_typed
 
                 b = max(evaluate.lockstep(to_typed(compose(overrides + [f"cache_dir={tmp}/c"]))), 2)
-                notes.append(f"  {name}: {breakdown(overrides, Path(tmp) / f'parts{i}', b)}")
-    print(f"\nthree evaluations (FP, PTQ, method) of a run, 2 workers; old = {args.baseline}, new = this tree:")
+                notes.append(f"  {name}: {breakdown(overrides, Path(tmp) / f'parts{i}', b, weights)}")
+    trained = f"; driving policies from {args.highway_fp}" if args.highway_fp else "; untrained policies"
+    print(f"\nthree evaluations (FP, PTQ, method) of a run, 2 workers; old = {args.baseline}, new = this tree{trained}:")
     print(f"  {'domain':34s} {'episodes':>8s} {'old CPU-s':>9s} {'new CPU-s':>9s} {'old ep/CPU-h':>12s} "
           f"{'new ep/CPU-h':>12s} {'ratio':>6s} {'old wall-s':>10s} {'new wall-s':>10s} {'steps/ep':>8s}  same returns")
     for name, s in rows:

@@ -3,11 +3,14 @@
     python benchmarks/libero_step.py [--suite libero_object --task 0 --steps 30 --rounds 3 --threads 1]
     python benchmarks/libero_step.py --render-variants    # what cheaper render settings would buy
     python benchmarks/libero_step.py --geometry           # what the scene's geometry costs a render
+    python benchmarks/libero_step.py --render-threads 0,2 [--workers 2]   # Mesa's rasterizer threads
 
 Prints the milliseconds of one env step without cameras, with the agent-view camera only, and with
 both cameras (the default protocol's), and of one greedy action of the default compact VLA (7 action
 tokens, KV cache; random weights, the cost does not depend on them) reading both cameras or the agent
-view only, on ``--threads`` torch threads as one evaluation worker has. The variants alternate in rounds so drift of the machine hits them alike.
+view only, on ``--threads`` torch threads as one evaluation worker has: at batch 1, and per env at the
+batch B one worker steps in lockstep at the default protocol's first evaluation (``act_batch`` on B
+states of random arm motion). The variants alternate in rounds so drift of the machine hits them alike.
 Its last line is the floor this puts under an evaluation: step cost x steps of a 30-episode run whose
 episodes all use their full budget.
 
@@ -19,11 +22,21 @@ frustum (pixels compared with the full render's), and the costliest geoms of the
 through robosuite's offscreen context) as the env does them, with MSAA off, and with a 128x128
 offscreen buffer instead of robosuite's 640x480, and prints how far each variant's pixels move from
 the default's and how many triangles the scene's visual meshes hold.
+
+``--render-threads`` compares the values of ``LP_NUM_THREADS`` given (Mesa llvmpipe's rasterizer
+threads; 0 draws in the calling thread, sqil_exp's default; Mesa's own default is one per core) on env steps with both cameras: each value in ``--workers`` child processes at
+once (as an evaluation's workers), the values alternating in rounds; CPU ms a step (the children's
+user + system, all their threads), wall ms a step, and whether every image of every value is the same.
 """
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
+import os
 import statistics
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -185,6 +198,66 @@ def render_variants(env: LiberoEnv, size: int, steps: int, rounds: int) -> None:
         print(f"  {name:34s} {statistics.median(times[name]):7.1f}   {diff:.2f}")
 
 
+def render_threads_child(suite: str, task: int, size: int, steps: int) -> None:
+    """One ``--render-threads`` child: both cameras, ``steps`` steps of random arm motion; prints a JSON line."""
+    import resource
+
+    env = LiberoEnv(suite, task, size)
+    obs, _ = env.reset(seed=0)
+    rng, digest = np.random.default_rng(0), hashlib.sha256()
+    env.step(np.zeros(7, np.float32))                      # the first step's lazy set-up stays out
+    r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+    for _ in range(steps):
+        obs, *_ = env.step(rng.uniform(-1, 1, 7))
+        for key in ("agentview_rgb", "eye_in_hand_rgb"):
+            digest.update(np.ascontiguousarray(obs[key]).tobytes())
+    r1, wall = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter() - t0
+    env.close()
+    cpu = (r1.ru_utime + r1.ru_stime) - (r0.ru_utime + r0.ru_stime)
+    print(json.dumps({"cpu_ms": 1000 * cpu / steps, "wall_ms": 1000 * wall / steps, "images": digest.hexdigest()}))
+
+
+def render_threads(values: list[str], args) -> None:
+    """Each ``LP_NUM_THREADS`` value in ``args.workers`` children at once, alternating in rounds."""
+    cmd = [sys.executable, __file__, "--child", "--suite", args.suite, "--task", str(args.task),
+           "--image-size", str(args.image_size), "--steps", str(args.steps)]
+    runs: dict[str, list[dict]] = {v: [] for v in values}
+    for _ in range(args.rounds):
+        for v in values:
+            env = {**os.environ, "LP_NUM_THREADS": v}
+            procs = [subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+                     for _ in range(args.workers)]
+            for p in procs:
+                out, _ = p.communicate()
+                if p.returncode:
+                    raise SystemExit(f"--render-threads: the child with LP_NUM_THREADS={v} failed ({p.returncode})")
+                runs[v].append(json.loads(out.strip().splitlines()[-1]))
+    from sqil_exp.provenance import cpu_name
+
+    print(f"{args.suite} task {args.task}, both {args.image_size}x{args.image_size} cameras, {args.steps} steps of "
+          f"random arm motion, {args.workers} worker(s) at once, median of {args.rounds} rounds; CPU: {cpu_name()}, "
+          f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}")
+    ref = statistics.median(r["cpu_ms"] for r in runs[values[0]])
+    for v, rs in runs.items():
+        cpu = statistics.median(r["cpu_ms"] for r in rs)
+        print(f"  LP_NUM_THREADS={v:5s} CPU {cpu:6.1f} ms a step ({cpu / ref:.2f}x), wall "
+              f"{statistics.median(r['wall_ms'] for r in rs):6.1f} ms a step per worker")
+    same = len({r["images"] for rs in runs.values() for r in rs}) == 1
+    print(f"  every image the same across the values and rounds: {'yes' if same else 'NO'}")
+
+
+def protocol_batch() -> tuple[int, int]:
+    """The default LIBERO protocol's (``+experiment=libero_awq``) first evaluation: its episodes, and how
+    many envs the first worker's lockstep chunk steps together (``evaluate.chunks``)."""
+    from sqil_exp import evaluate
+    from sqil_exp.config import compose, to_typed
+    from sqil_exp.domains import conditions
+
+    cfg = to_typed(compose(["+experiment=libero_awq"]))
+    jobs = evaluate.episode_jobs(cfg.eval, conditions(cfg.env))
+    return len(jobs), len(evaluate.chunks(jobs, evaluate.lockstep(cfg), cfg.eval.workers)[0])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suite", default="libero_object")
@@ -195,8 +268,17 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--render-variants", action="store_true")
     ap.add_argument("--geometry", action="store_true")
+    ap.add_argument("--render-threads", help="comma-separated LP_NUM_THREADS values to compare")
+    ap.add_argument("--workers", type=int, default=2, help="--render-threads: children at once per value")
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.child:
+        render_threads_child(args.suite, args.task, args.image_size, args.steps)
+        return
+    if args.render_threads:
+        render_threads([v.strip() for v in args.render_threads.split(",")], args)
+        return
     if args.geometry:
         env = LiberoEnv(args.suite, args.task, args.image_size)
         geometry(env, args.image_size, args.steps)
@@ -228,25 +310,36 @@ def main() -> None:
 
     policies = {"policy, both cameras": vla(["agentview_rgb", "eye_in_hand_rgb"]),
                 "policy, agent view": vla(["agentview_rgb"])}
+    n_jobs, b = protocol_batch()
+    rng, seen = np.random.default_rng(1), []
+    for _ in range(b):                                  # b different states: random arm motion
+        seen.append(envs["both cameras"].step(rng.uniform(-1, 1, 7))[0])
+    for cams, name in ((["agentview_rgb", "eye_in_hand_rgb"], "both cameras"), (["agentview_rgb"], "agent view")):
+        policy = policies[f"policy, {name}"][0]
+        batch = {k: torch.as_tensor(np.stack([np.asarray(o[k]) for o in seen])) for k in cams + proprio}
+        batch["instruction"] = [instruction] * b
+        policies[f"policy, {name}, B={b}"] = (policy, batch)
     times: dict[str, list[float]] = {k: [] for k in [*envs, *policies]}
     for _ in range(args.rounds):
         for name, env in envs.items():
             times[name].append(env_ms(env, args.steps))
         for name, (policy, batch) in policies.items():
             with torch.no_grad():
-                policy.act(batch)
+                policy.act_batch(batch)
                 t0 = time.perf_counter()
                 for _ in range(args.steps):
-                    policy.act(batch)
-            times[name].append(1000 * (time.perf_counter() - t0) / args.steps)
+                    policy.act_batch(batch)
+            times[name].append(1000 * (time.perf_counter() - t0) / args.steps / len(batch["instruction"]))
     for env in envs.values():
         env.close()
 
     med = {k: statistics.median(v) for k, v in times.items()}
     print(f"{args.suite} task {args.task}, {args.image_size}x{args.image_size} cameras, {args.threads} torch "
-          f"thread(s), median of {args.rounds} rounds x {args.steps} steps (ms per step):")
+          f"thread(s), LP_NUM_THREADS={os.environ.get('LP_NUM_THREADS')}, median of {args.rounds} rounds x "
+          f"{args.steps} steps (ms per step; a policy's per env; B={b}: a worker's lockstep chunk of the default "
+          f"protocol's first {n_jobs} episodes):")
     for k, v in med.items():
-        print(f"  {k:20s} {v:7.1f}")
+        print(f"  {k:28s} {v:7.1f}")
     step = med["both cameras"] + med["policy, both cameras"]
     one = med["agent view only"] + med["policy, agent view"]
     print(f"  render share of a camera step: {1 - med['no cameras'] / med['both cameras']:.0%}; "
@@ -256,6 +349,10 @@ def main() -> None:
           f"-step budget: {budget * step / 60e3:.0f} worker-minutes")
     print(f"a policy reading the agent view only (policy.cameras=[agentview_rgb]; evaluation renders only it): "
           f"{one:.0f} ms a step, {step / one:.2f}x the episodes per worker-hour")
+    lock = med["both cameras"] + med[f"policy, both cameras, B={b}"]
+    lock_one = med["agent view only"] + med[f"policy, agent view, B={b}"]
+    print(f"in lockstep ({b} envs a worker): {lock:.0f} ms a step with both cameras, {lock_one:.0f} with the agent "
+          f"view only")
 
 if __name__ == "__main__":
     main()

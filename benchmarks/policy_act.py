@@ -68,6 +68,13 @@ def main() -> None:
 
     cases = {f"token VLA {name}, act_batch B={b}": (p.act_batch, b) for name, p in (("FP", fp), ("INT4", w4))
              for b in batches}
+    again = {}    # act_batch decodes a row again alone when a token of it was within TIE_MARGIN of a tie
+    for name, p in (("FP", fp), ("INT4", w4)):
+        for b in (b for b in batches if b > 1):
+            margins: list = []
+            with torch.no_grad():
+                p.act_tokens(observations(b, 2), margins=margins)
+            again[f"token VLA {name}, act_batch B={b}"] = int((torch.stack(margins, 1).amin(1) < p.TIE_MARGIN).sum())
     flow_w4 = rtn_quantize_(copy.deepcopy(flow), 4, 128, "decoder")      # the prefix decoder and the action expert
     from sqil_exp.deploy.flow_export import OrtFlow, export_flow
 
@@ -122,9 +129,10 @@ def main() -> None:
     model = cpu_name()
     print(f"CPU: {model}; 1 torch thread; load average {os.getloadavg()[0]:.2f}; median of {args.rounds} rounds "
           f"x {args.calls} calls")
-    print(f"  {'policy call':84s} {'ms per env':>10s}")
+    print(f"  {'policy call':84s} {'ms per env':>10s}  rows decoded again alone")
     for name, ts in times.items():
-        print(f"  {name:84s} {statistics.median(ts):10.1f}")
+        print(f"  {name:84s} {statistics.median(ts):10.1f}  {again.get(name, '')}")
+    print("(how often a row is near a tie depends on the weights; these are random)")
     counts = {k: round(v / 1e6, 2) for k, v in flow.param_counts().items()}
     print(f"flow policy parameters (M): {counts}")
 

@@ -145,32 +145,42 @@ def rollout_lockstep(policy, envs: list, episodes: list[tuple]) -> list[dict]:
 
 
 class EnvCache:
-    """The env for the condition asked, one at a time: a LIBERO scene holds ~0.3 GB and jobs come
-    condition after condition, so the previous condition's env is closed first."""
+    """Envs by condition for the jobs at hand: ``for_conditions`` gives one env per job and keeps the
+    envs of the conditions it names; the other conditions' envs are closed first (a LIBERO scene holds
+    ~0.3 GB, so a worker holds at most one chunk's envs)."""
 
     def __init__(self, env_cfg: Any, eval_cfg: Any):
-        self.env_cfg, self.eval_cfg, self.condition, self.env = env_cfg, eval_cfg, None, None
+        self.env_cfg, self.eval_cfg = env_cfg, eval_cfg
+        self.envs: dict[Any, list] = {}
 
     def __call__(self, condition):
-        return self.many(condition, 1)[0]
+        return self.for_conditions([condition])[0]
 
-    def many(self, condition, n: int) -> list:
-        """``n`` envs of ``condition`` (a lockstep worker's; the first is the one ``__call__`` gives)."""
+    def for_conditions(self, wanted: list) -> list:
+        """One env per entry of ``wanted`` (a lockstep chunk's jobs' conditions), each env once."""
         from .domains import make_env
 
-        if self.env is None or condition != self.condition:
-            self.close()
-            self.envs, self.condition = [], condition
-        while len(self.envs) < n:
-            self.envs.append(make_env(self.env_cfg, condition=condition, eval_cfg=self.eval_cfg))
-        self.env = self.envs[0]
-        return self.envs[:n]
+        for c in [c for c in self.envs if c not in wanted]:
+            self._close(self.envs.pop(c))
+        out, used = [], {}
+        for c in wanted:
+            have = self.envs.setdefault(c, [])
+            used[c] = used.get(c, 0) + 1
+            if len(have) < used[c]:
+                have.append(make_env(self.env_cfg, condition=c, eval_cfg=self.eval_cfg))
+            out.append(have[used[c] - 1])
+        return out
 
-    def close(self) -> None:
-        for env in getattr(self, "envs", []):
+    @staticmethod
+    def _close(envs: list) -> None:
+        for env in envs:
             if hasattr(env, "close"):
                 env.close()
-        self.env, self.envs = None, []
+
+    def close(self) -> None:
+        for envs in self.envs.values():
+            self._close(envs)
+        self.envs = {}
 
 
 def _init_worker(policy_file: str, env_cfg: Any, eval_cfg: Any) -> None:
@@ -208,13 +218,13 @@ def _save_video(frames: list, path: str, fps: int = 10) -> None:
 
 
 def _run_chunk(policy_file: str, jobs: list[dict]) -> list[dict]:
-    """``jobs`` (one condition) in lockstep on this worker's envs; one result per job, in order."""
+    """``jobs`` in lockstep on this worker's envs, each on an env of its condition; one result per job, in order."""
     from .domains import reset_options
 
     if _WORKER.get("policy_file") != _stamp(policy_file):
         _init_worker(policy_file, _WORKER["base_env_cfg"], _WORKER["envs"].eval_cfg)
     try:
-        envs = _WORKER["envs"].many(jobs[0].get("condition"), len(jobs))
+        envs = _WORKER["envs"].for_conditions([j.get("condition") for j in jobs])
     except Exception:   # the env cannot even be made: every episode of the chunk fails with it
         err = traceback.format_exc(limit=3)
         return [{**j, "ok": False, "return": 0.0, "length": 0, "error": err, "seconds": 0.0} for j in jobs]
@@ -397,18 +407,15 @@ def lockstep(cfg: Any) -> int:
 
 
 def chunks(jobs: list[dict], size: int, workers: int, solo: set = frozenset()) -> list[list[dict]]:
-    """Consecutive jobs of one condition, at most ``size`` together and few enough a chunk that every
-    worker gets one; a job in ``solo`` (its chunk broke the pool) goes alone."""
-    groups: dict = {}
-    for j in jobs:
-        groups.setdefault(j.get("condition"), []).append(j)
-    out = []
-    for group in groups.values():
-        alone = [j for j in group if _job_id(j) in solo]
-        rest = [j for j in group if _job_id(j) not in solo]
-        per = max(1, min(size, -(-len(rest) // workers)))
-        out += [[j] for j in alone] + [rest[k:k + per] for k in range(0, len(rest), per)]
-    order = {_job_id(j): n for n, j in enumerate(jobs)}
+    """Consecutive jobs in chunks of at most ``size``, of one length (the last may be shorter), aimed at a
+    multiple of the workers so that each gets its share. A chunk may span conditions: each job plays on
+    an env of its own condition. A job in ``solo`` (its chunk broke the pool) goes alone."""
+    alone = [j for j in jobs if _job_id(j) in solo]
+    rest = [j for j in jobs if _job_id(j) not in solo]
+    n = workers * -(-len(rest) // (workers * size))
+    per = -(-len(rest) // n) if n else 1
+    out = [[j] for j in alone] + [rest[k:k + per] for k in range(0, len(rest), per)]
+    order = {_job_id(j): i for i, j in enumerate(jobs)}
     return sorted(out, key=lambda c: order[_job_id(c[0])])
 
 

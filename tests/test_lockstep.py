@@ -106,14 +106,17 @@ def test_a_crashed_env_fails_its_own_episode_only_and_the_others_play_on():
             assert {k: r[k] for k in alone} == alone
 
 
-def test_chunks_keep_one_condition_feed_every_worker_and_play_blamed_jobs_alone():
-    jobs = [{"condition": c, "eval_seed": 0, "episode": e, "env_seed": e} for c in ("tt", "nn") for e in range(5)]
+def test_chunks_span_conditions_feed_every_worker_and_play_blamed_jobs_alone():
+    """LIBERO's round: 3 episodes of each task (a condition each); a worker steps its share together."""
+    jobs = [{"condition": c, "eval_seed": 0, "episode": e, "env_seed": e} for c in ("t0", "t1", "t2") for e in range(3)]
     got = chunks(jobs, size=16, workers=2)
-    assert [[j["episode"] for j in c] for c in got] == [[0, 1, 2], [3, 4], [0, 1, 2], [3, 4]]
-    assert all(len({j["condition"] for j in c}) == 1 for c in got)
-    got = chunks(jobs, size=2, workers=1, solo={("tt", 0, 1)})
-    assert [[(j["condition"], j["episode"]) for j in c] for c in got][:3] == [[("tt", 0), ("tt", 2)], [("tt", 1)],
-                                                                               [("tt", 3), ("tt", 4)]]
+    assert [[(j["condition"], j["episode"]) for j in c] for c in got] == [
+        [("t0", 0), ("t0", 1), ("t0", 2), ("t1", 0), ("t1", 1)], [("t1", 2), ("t2", 0), ("t2", 1), ("t2", 2)]]
+    assert [len(c) for c in chunks(jobs, size=4, workers=2)] == [3, 3, 3]       # at most 4; 2 workers, 3 chunks
+    assert [len(c) for c in chunks(jobs * 4, size=16, workers=2)] == [9, 9, 9, 9]   # 36 jobs: two chunks a worker
+    got = chunks(jobs, size=2, workers=1, solo={("t0", 0, 1)})
+    assert [[(j["condition"], j["episode"]) for j in c] for c in got][:3] == [[("t0", 0), ("t0", 2)], [("t0", 1)],
+                                                                               [("t1", 0), ("t1", 1)]]
     assert sorted(evaluate._job_id(j) for c in got for j in c) == sorted(evaluate._job_id(j) for j in jobs)
 
 
@@ -121,19 +124,20 @@ def _records(path: Path) -> list[dict]:
     return [{k: v for k, v in json.loads(line).items() if k != "seconds"} for line in path.read_text().splitlines()]
 
 
-def _evaluate_both_ways(cfg_args: list[str], policy, tmp_path: Path) -> tuple[list, list]:
+def _evaluate_both_ways(cfg_args: list[str], policy, tmp_path: Path, b_many: int = 4) -> tuple[list, list]:
+    """The episodes one at a time, and ``b_many`` at a time a worker."""
     (tmp_path / "policy").mkdir()
     torch.save(policy, tmp_path / "policy" / "policy.pt")
     out = {}
     try:
-        for b in (1, 4):
+        for b in (1, b_many):
             cfg = to_typed(compose_cfg([*cfg_args, f"eval.lockstep={b}", f"cache_dir={tmp_path / 'cache'}"]))
             (tmp_path / f"b{b}").mkdir()
             evaluate.evaluate_policy(cfg, tmp_path / "policy", tmp_path / f"b{b}")
             out[b] = _records(tmp_path / f"b{b}" / "episodes.jsonl")
     finally:
         evaluate.close_pool()
-    return out[1], out[4]
+    return out[1], out[b_many]
 
 
 def test_lockstep_dmc_episodes_are_the_one_at_a_time_episodes(tmp_path):
@@ -143,8 +147,9 @@ def test_lockstep_dmc_episodes_are_the_one_at_a_time_episodes(tmp_path):
 
 
 def test_lockstep_driving_episodes_are_the_one_at_a_time_episodes(tmp_path):
-    one, four = _evaluate_both_ways(HIGHWAY, _cilrs(width=4, blocks=(1, 1, 1, 1), hidden=16), tmp_path)
-    assert len(one) == 6 and one == four and all(r["ok"] for r in one)
+    """All six in one chunk: the worker steps both conditions' envs together."""
+    one, six = _evaluate_both_ways(HIGHWAY, _cilrs(width=4, blocks=(1, 1, 1, 1), hidden=16), tmp_path, b_many=6)
+    assert len(one) == 6 and one == six and all(r["ok"] for r in one)
     assert {r["condition"] for r in one} == {"tt", "nn"} and all("driving_score" in r for r in one)
 
 

@@ -175,9 +175,9 @@ def test_the_smoke_experiment_prints_its_results_table(tmp_path):
     assert all(row in table for row in ("FP", "PTQ", "SQIL"))
 
 
-def test_an_evaluation_worker_holds_one_env_at_a_time(monkeypatch):
-    """Jobs come condition after condition; a worker closes the last condition's env before it makes
-    the next one (ten LIBERO scenes at ~0.3 GB each would otherwise stay alive in every worker)."""
+def test_an_evaluation_worker_holds_only_its_chunks_envs(monkeypatch):
+    """A worker keeps the envs of the conditions its chunk names and closes the others before it makes
+    new ones (ten LIBERO scenes at ~0.3 GB each would otherwise stay alive in every worker)."""
     from sqil_exp import domains, evaluate
 
     made, closed = [], []
@@ -194,9 +194,13 @@ def test_an_evaluation_worker_holds_one_env_at_a_time(monkeypatch):
     envs = evaluate.EnvCache(None, None)
     for c in ["0", "0", "1", "1", "2"]:
         assert envs(c).condition == c
-    assert made == ["0", "1", "2"] and closed == ["0", "1"] and envs.condition == "2"
+    assert made == ["0", "1", "2"] and closed == ["0", "1"]
+    chunk = envs.for_conditions(["2", "3", "3"])                  # a chunk across conditions: an env a job
+    assert [e.condition for e in chunk] == ["2", "3", "3"] and len({id(e) for e in chunk}) == 3
+    assert made == ["0", "1", "2", "3", "3"] and closed == ["0", "1"]
+    assert envs.for_conditions(["3"])[0] is chunk[1] and closed == ["0", "1", "2"]
     envs.close()
-    assert closed == ["0", "1", "2"]
+    assert sorted(closed) == ["0", "1", "2", "3", "3"]
 
 
 def test_raising_a_step_budget_continues_the_shorter_run(tiny, tmp_path):
