@@ -127,11 +127,15 @@ class LiberoEnvConfig:
     max_steps: Optional[int] = None  # null: OpenVLA's budget (spatial 220, object 280, goal 300, long 520)
     wait_steps: int = 10             # no-op steps after a reset, as OpenVLA's LIBERO evaluation
     init_states: int = field(default=50, metadata=NOT_KEYED)   # the suite's fixed evaluation states per task
+    # at most this many envs a worker steps together (caps eval.lockstep): an env with its render context
+    # holds ~0.75 GB (4 are 3 GB a worker)
+    lockstep_envs: int = field(default=4, metadata=NOT_KEYED)
 
     def check(self, key: str) -> None:
         _require(self.suite in LIBERO_SUITES, f"{key}.suite", f"got {self.suite!r}; one of {', '.join(LIBERO_SUITES)}")
         _require(len(self.tasks) >= 1 and min(self.tasks) >= 0, f"{key}.tasks", "needs task ids >= 0")
         _require(len(self.cameras) >= 1, f"{key}.cameras", "needs at least one camera")
+        _require(self.lockstep_envs >= 1, f"{key}.lockstep_envs", f"got {self.lockstep_envs}; envs a worker holds, >= 1")
 
 
 # ---------------------------------------------------------------- experts

@@ -147,7 +147,7 @@ def rollout_lockstep(policy, envs: list, episodes: list[tuple]) -> list[dict]:
 class EnvCache:
     """Envs by condition for the jobs at hand: ``for_conditions`` gives one env per job and keeps the
     envs of the conditions it names; the other conditions' envs are closed first (a LIBERO scene holds
-    ~0.3 GB, so a worker holds at most one chunk's envs)."""
+    ~0.75 GB with its renderer, so a worker holds one chunk's envs at most)."""
 
     def __init__(self, env_cfg: Any, eval_cfg: Any):
         self.env_cfg, self.eval_cfg = env_cfg, eval_cfg
@@ -398,12 +398,14 @@ def read_episodes(log: Path) -> list[dict]:
 
 def lockstep(cfg: Any) -> int:
     """How many envs a worker steps together: ``eval.lockstep`` if the policy's settings say its
-    ``act_batch`` gives every row a batch-1 action (``lockstep = True``), else 1."""
+    ``act_batch`` gives every row a batch-1 action (``lockstep = True``), else 1; at most the env
+    config's ``lockstep_envs`` where it has one (LIBERO: a scene with its renderer is ~0.75 GB)."""
     from .config import policy_settings
 
     kind = getattr(cfg.policy, "kind", None)
     exact = kind is not None and getattr(policy_settings(kind), "lockstep", False)
-    return max(1, int(getattr(cfg.eval, "lockstep", 1))) if exact else 1
+    n = max(1, int(getattr(cfg.eval, "lockstep", 1))) if exact else 1
+    return min(n, int(getattr(cfg.env, "lockstep_envs", None) or n))
 
 
 def chunks(jobs: list[dict], size: int, workers: int, solo: set = frozenset()) -> list[list[dict]]:

@@ -120,6 +120,18 @@ def test_chunks_span_conditions_feed_every_worker_and_play_blamed_jobs_alone():
     assert sorted(evaluate._job_id(j) for c in got for j in c) == sorted(evaluate._job_id(j) for j in jobs)
 
 
+def test_a_libero_worker_steps_at_most_four_envs_together():
+    """A LIBERO scene with its renderer holds ~0.75 GB: ``env.lockstep_envs`` caps ``eval.lockstep`` (16)."""
+    pytest.importorskip("libero")
+    from sqil_exp.domains import conditions
+
+    cfg = to_typed(compose_cfg(["+experiment=libero_awq"]))
+    assert cfg.eval.lockstep == 16 and evaluate.lockstep(cfg) == 4
+    jobs = evaluate.episode_jobs(cfg.eval, conditions(cfg.env))         # 3 initial states x 10 tasks
+    assert [len(c) for c in chunks(jobs, evaluate.lockstep(cfg), cfg.eval.workers)] == [4] * 7 + [2]
+    assert evaluate.lockstep(to_typed(compose_cfg(["+experiment=libero_awq", "env.lockstep_envs=8"]))) == 8
+
+
 def _records(path: Path) -> list[dict]:
     return [{k: v for k, v in json.loads(line).items() if k != "seconds"} for line in path.read_text().splitlines()]
 
