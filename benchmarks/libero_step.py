@@ -4,6 +4,7 @@
     python benchmarks/libero_step.py --render-variants    # what cheaper render settings would buy
     python benchmarks/libero_step.py --geometry           # what the scene's geometry costs a render
     python benchmarks/libero_step.py --render-threads 0,2 [--workers 2]   # Mesa's rasterizer threads
+    python benchmarks/libero_step.py --memory 6          # what each env a worker holds costs in memory
 
 Prints the milliseconds of one env step without cameras, with the agent-view camera only, and with
 both cameras (the default protocol's), and of one greedy action of the default compact VLA (7 action
@@ -246,6 +247,26 @@ def render_threads(values: list[str], args) -> None:
     print(f"  every image the same across the values and rounds: {'yes' if same else 'NO'}")
 
 
+def memory(suite: str, n: int, size: int) -> None:
+    """Resident memory as a worker's envs pile up: ``n`` camera envs over the suite's tasks, reset each."""
+    def rss_gb() -> float:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 30
+
+    envs, sizes = [], []
+    print(f"{suite}, {size}x{size} cameras; resident memory of this process, {rss_gb():.2f} GB before the first env:")
+    for k in range(n):
+        last = rss_gb()
+        envs.append(LiberoEnv(suite, k % 10, size))
+        envs[-1].reset(options={"init_state": 0})
+        sizes.append(rss_gb() - last)
+        print(f"  {k + 1:2d} envs: {rss_gb():6.2f} GB (+{sizes[-1]:.2f})")
+    for env in envs:
+        env.close()
+    if n > 1:
+        print(f"  each env after the first: {statistics.mean(sizes[1:]):.2f} GB")
+
+
 def protocol_batch() -> tuple[int, int]:
     """The default LIBERO protocol's (``+experiment=libero_awq``) first evaluation: its episodes, and how
     many envs the first worker's lockstep chunk steps together (``evaluate.chunks``)."""
@@ -270,11 +291,15 @@ def main() -> None:
     ap.add_argument("--geometry", action="store_true")
     ap.add_argument("--render-threads", help="comma-separated LP_NUM_THREADS values to compare")
     ap.add_argument("--workers", type=int, default=2, help="--render-threads: children at once per value")
+    ap.add_argument("--memory", type=int, metavar="N", help="the resident memory of N envs held at once")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.child:
         render_threads_child(args.suite, args.task, args.image_size, args.steps)
+        return
+    if args.memory:
+        memory(args.suite, args.memory, args.image_size)
         return
     if args.render_threads:
         render_threads([v.strip() for v in args.render_threads.split(",")], args)
