@@ -2,10 +2,6 @@
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")      # headless MuJoCo rendering (dm_control, LIBERO)
-# Mesa's software rasterizer (llvmpipe) draws in the calling thread, not in a thread per core: the same
-# pixels, for less CPU (0.94x with two evaluation workers at once; benchmarks/libero_step.py --render-threads
-# 0,2). Read when a process makes its first GL context.
-os.environ.setdefault("LP_NUM_THREADS", "0")
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")  # headless pygame-ce (highway-env; "dummy" draws black)
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 __version__ = "0.1.0"

@@ -128,7 +128,7 @@ class LiberoEnvConfig:
     wait_steps: int = 10             # no-op steps after a reset, as OpenVLA's LIBERO evaluation
     init_states: int = field(default=50, metadata=NOT_KEYED)   # the suite's fixed evaluation states per task
     # at most this many envs a worker steps together (caps eval.lockstep): an env with its render context
-    # holds ~0.75 GB (4 are 3 GB a worker)
+    # holds ~0.76 GB (benchmarks/libero_step.py --memory 6)
     lockstep_envs: int = field(default=4, metadata=NOT_KEYED)
 
     def check(self, key: str) -> None:

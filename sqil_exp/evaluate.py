@@ -147,7 +147,7 @@ def rollout_lockstep(policy, envs: list, episodes: list[tuple]) -> list[dict]:
 class EnvCache:
     """Envs by condition for the jobs at hand: ``for_conditions`` gives one env per job and keeps the
     envs of the conditions it names; the other conditions' envs are closed first (a LIBERO scene holds
-    ~0.75 GB with its renderer, so a worker holds one chunk's envs at most)."""
+    ~0.76 GB with its renderer, so a worker holds one chunk's envs at most)."""
 
     def __init__(self, env_cfg: Any, eval_cfg: Any):
         self.env_cfg, self.eval_cfg = env_cfg, eval_cfg
@@ -399,7 +399,7 @@ def read_episodes(log: Path) -> list[dict]:
 def lockstep(cfg: Any) -> int:
     """How many envs a worker steps together: ``eval.lockstep`` if the policy's settings say its
     ``act_batch`` gives every row a batch-1 action (``lockstep = True``), else 1; at most the env
-    config's ``lockstep_envs`` where it has one (LIBERO: a scene with its renderer is ~0.75 GB)."""
+    config's ``lockstep_envs`` where it has one (LIBERO: a scene with its renderer holds ~0.76 GB)."""
     from .config import policy_settings
 
     kind = getattr(cfg.policy, "kind", None)

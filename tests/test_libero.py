@@ -90,31 +90,6 @@ def test_a_camera_renders_the_same_frames_whether_or_not_the_other_one_renders(c
         alone.close()
 
 
-def test_the_software_rasterizer_draws_the_same_pixels_on_one_thread_as_on_several(camera_env, tmp_path):
-    """sqil_exp has Mesa's llvmpipe draw in the calling thread (``LP_NUM_THREADS=0``, cheaper on a
-    small image); a process with rasterizer threads renders the same frames, bit for bit."""
-    import os
-    import subprocess
-    import sys
-
-    mine = os.environ["LP_NUM_THREADS"]
-    other = "2" if mine == "0" else "0"
-    child = (f"import numpy as np\nfrom sqil_exp.domains.libero import LiberoEnv\n"
-             f"env = LiberoEnv('libero_object', 0, image_size={SIZE})\n"
-             f"obs, _ = env.reset(options={{'init_state': 3}})\nframes = [obs]\n"
-             f"for _ in range(2):\n    frames.append(env.step(np.array([0.4, -0.2, 0.1, 0, 0, 0, -1.0]))[0])\n"
-             f"np.savez('{tmp_path}/f.npz', *[o[k] for o in frames for k in ('agentview_rgb', 'eye_in_hand_rgb')])\n")
-    subprocess.run([sys.executable, "-c", child], env={**os.environ, "LP_NUM_THREADS": other}, check=True,
-                   capture_output=True, timeout=300)
-    obs, _ = camera_env.reset(options={"init_state": 3})
-    frames = [obs] + [camera_env.step(np.array([0.4, -0.2, 0.1, 0, 0, 0, -1.0]))[0] for _ in range(2)]
-    theirs = np.load(tmp_path / "f.npz")
-    ours = [o[k] for o in frames for k in ("agentview_rgb", "eye_in_hand_rgb")]
-    assert len(theirs.files) == len(ours) == 6
-    for i, a in enumerate(ours):
-        np.testing.assert_array_equal(a, theirs[f"arr_{i}"], err_msg=f"image {i}, LP_NUM_THREADS {mine} vs {other}")
-
-
 def test_closing_one_env_leaves_another_envs_frames_as_they_were(camera_env):
     """robosuite frees a render context's GL objects in whatever GL context is current: with two envs in a
     process, closing one deleted the other's textures and buffers (frames off by up to 248 of 255)."""

@@ -121,7 +121,7 @@ def test_chunks_span_conditions_feed_every_worker_and_play_blamed_jobs_alone():
 
 
 def test_a_libero_worker_steps_at_most_four_envs_together():
-    """A LIBERO scene with its renderer holds ~0.75 GB: ``env.lockstep_envs`` caps ``eval.lockstep`` (16)."""
+    """A LIBERO scene with its renderer holds ~0.76 GB: ``env.lockstep_envs`` caps ``eval.lockstep`` (16)."""
     pytest.importorskip("libero")
     from sqil_exp.domains import conditions
 

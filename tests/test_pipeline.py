@@ -177,7 +177,7 @@ def test_the_smoke_experiment_prints_its_results_table(tmp_path):
 
 def test_an_evaluation_worker_holds_only_its_chunks_envs(monkeypatch):
     """A worker keeps the envs of the conditions its chunk names and closes the others before it makes
-    new ones (ten LIBERO scenes at ~0.75 GB each would otherwise stay alive in every worker)."""
+    new ones (ten LIBERO scenes at ~0.76 GB each would otherwise stay alive in every worker)."""
     from sqil_exp import domains, evaluate
 
     made, closed = [], []
