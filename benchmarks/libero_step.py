@@ -376,8 +376,8 @@ def main() -> None:
           f"{one:.0f} ms a step, {step / one:.2f}x the episodes per worker-hour")
     lock = med["both cameras"] + med[f"policy, both cameras, B={b}"]
     lock_one = med["agent view only"] + med[f"policy, agent view, B={b}"]
-    print(f"in lockstep ({b} envs a worker): {lock:.0f} ms a step with both cameras, {lock_one:.0f} with the agent "
-          f"view only")
+    print(f"in lockstep ({b} envs a worker): {lock:.0f} ms a step with both cameras ({step / lock:.2f}x the episodes "
+          f"per worker-hour of one at a time), {lock_one:.0f} with the agent view only ({step / lock_one:.2f}x)")
 
 if __name__ == "__main__":
     main()
