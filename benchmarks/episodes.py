@@ -20,9 +20,10 @@ W4A4 fake-quant layers as the real ones do; the cost of a step does not depend o
 play full episodes until the env ends them. Untrained driving policies crash within ~12 steps, so that
 row weighs the workers' start-up more than an evaluation does: ``--highway-fp`` gives both sides' driving
 policies a trained FP policy's weights (its ``state_dict``; the PTQ and method policies are then
-RTN-quantized from them), so the episodes are as long as a trained policy's. The table says whether both played the same episodes
-bit for bit (every return equal). CPU time is user + system of the side's process and its reaped
-workers (``getrusage``), so another load on the machine costs wall time, not CPU time. Then, unless
+RTN-quantized from them), so the episodes are as long as a trained policy's. The table says whether
+both played the same episodes bit for bit (every return equal). CPU time is user + system of the
+side's process and its reaped workers (``getrusage``), so another load on the machine costs wall
+time, not CPU time. Then, unless
 ``--skip-breakdown``, where a step of this tree's goes, in this process on one thread.
 """
 from __future__ import annotations
@@ -252,7 +253,8 @@ def main() -> None:
                 b = max(evaluate.lockstep(to_typed(compose(overrides + [f"cache_dir={tmp}/c"]))), 2)
                 notes.append(f"  {name}: {breakdown(overrides, Path(tmp) / f'parts{i}', b, weights)}")
     trained = f"; driving policies from {args.highway_fp}" if args.highway_fp else "; untrained policies"
-    print(f"\nthree evaluations (FP, PTQ, method) of a run, 2 workers; old = {args.baseline}, new = this tree{trained}:")
+    print(f"\nthree evaluations (FP, PTQ, method) of a run, 2 workers; old = {args.baseline}, "
+          f"new = this tree{trained}:")
     print(f"  {'domain':34s} {'episodes':>8s} {'old CPU-s':>9s} {'new CPU-s':>9s} {'old ep/CPU-h':>12s} "
           f"{'new ep/CPU-h':>12s} {'ratio':>6s} {'old wall-s':>10s} {'new wall-s':>10s} {'steps/ep':>8s}  same returns")
     for name, s in rows:

@@ -25,9 +25,12 @@ offscreen buffer instead of robosuite's 640x480, and prints how far each variant
 the default's and how many triangles the scene's visual meshes hold.
 
 ``--render-threads`` compares the values of ``LP_NUM_THREADS`` given (Mesa llvmpipe's rasterizer
-threads; 0 draws in the calling thread; Mesa's default, which sqil_exp keeps, is one per core) on env steps with both cameras: each value in ``--workers`` child processes at
-once (as an evaluation's workers), the values alternating in rounds; CPU ms a step (the children's
-user + system, all their threads), wall ms a step, and whether every image of every value is the same.
+threads; 0 draws in the calling thread; Mesa's default, which sqil_exp keeps, is one per core) on env
+steps with both cameras: each value in ``--workers`` child processes at once (as an evaluation's
+workers), the values alternating in rounds; CPU ms a step (the children's user + system, all their
+threads), wall ms a step, and whether every image of every value is the same.
+
+``--memory N`` prints the process's resident memory as it makes N camera envs, one after another.
 """
 from __future__ import annotations
 
@@ -360,7 +363,8 @@ def main() -> None:
 
     med = {k: statistics.median(v) for k, v in times.items()}
     print(f"{args.suite} task {args.task}, {args.image_size}x{args.image_size} cameras, {args.threads} torch "
-          f"thread(s), LP_NUM_THREADS={os.environ.get('LP_NUM_THREADS', 'unset: one per core')}, median of {args.rounds} rounds x "
+          f"thread(s), LP_NUM_THREADS={os.environ.get('LP_NUM_THREADS', 'unset: one per core')}, "
+          f"median of {args.rounds} rounds x "
           f"{args.steps} steps (ms per step; a policy's per env; B={b}: a worker's lockstep chunk of the default "
           f"protocol's first {n_jobs} episodes):")
     for k, v in med.items():

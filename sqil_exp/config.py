@@ -135,7 +135,8 @@ class LiberoEnvConfig:
         _require(self.suite in LIBERO_SUITES, f"{key}.suite", f"got {self.suite!r}; one of {', '.join(LIBERO_SUITES)}")
         _require(len(self.tasks) >= 1 and min(self.tasks) >= 0, f"{key}.tasks", "needs task ids >= 0")
         _require(len(self.cameras) >= 1, f"{key}.cameras", "needs at least one camera")
-        _require(self.lockstep_envs >= 1, f"{key}.lockstep_envs", f"got {self.lockstep_envs}; envs a worker holds, >= 1")
+        _require(self.lockstep_envs >= 1, f"{key}.lockstep_envs",
+                 f"got {self.lockstep_envs}; the envs a worker holds, >= 1")
 
 
 # ---------------------------------------------------------------- experts
