@@ -165,6 +165,32 @@ def test_lockstep_driving_episodes_are_the_one_at_a_time_episodes(tmp_path):
     assert {r["condition"] for r in one} == {"tt", "nn"} and all("driving_score" in r for r in one)
 
 
+@pytest.mark.slow
+def test_lockstep_libero_episodes_across_two_tasks_are_the_one_at_a_time_episodes(tmp_path):
+    """One chunk of four: two tasks' envs in one worker, the VLA's batch mixing their instructions."""
+    pytest.importorskip("libero")
+    from sqil_exp.domains.libero import LiberoEnv
+    from sqil_exp.policies.vla.model import make_compact_vla
+
+    first = [LiberoEnv("libero_object", t, image_size=32) for t in (0, 1)]
+    try:
+        obs = [env.reset(options={"init_state": 0})[0] for env in first]
+        instructions = [env.instruction for env in first]
+    finally:
+        for env in first:
+            env.close()
+    proprio = {"ee_pos": 3, "ee_ori": 3, "gripper_states": 2}
+    torch.manual_seed(0)
+    policy = make_compact_vla("tiny", ["agentview_rgb", "eye_in_hand_rgb"], action_dim=7, proprio=proprio).eval()
+    policy.set_tokenizers(np.random.default_rng(0).uniform(-1, 1, (64, 7)).astype(np.float32), instructions,
+                          {k: np.stack([np.asarray(o[k]) for o in obs]) for k in proprio})
+    args = ["+experiment=libero_awq", "env.tasks=[0,1]", "env.image_size=32", "env.max_steps=4", "eval.episodes=2",
+            "eval.workers=1", "eval.videos=0", "eval.references=false"]
+    one, four = _evaluate_both_ways(args, policy, tmp_path)
+    assert len(one) == 4 and one == four and all(r["ok"] for r in one)
+    assert sorted({r["condition"] for r in one}) == ["0", "1"]
+
+
 def test_the_worker_count_changes_no_episode_and_no_key(tmp_path):
     """``eval.workers`` splits the episodes over processes: one worker or two play the same episodes, so an
     evaluation at either count is one stage (the key holds the default count)."""
