@@ -23,7 +23,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-SPEED_UPS = ("remember_lanes", "precheck_collisions", "share_projections", "scalar_clip", "closest_lane")
+SPEED_UPS = ("remember_lanes", "precheck_collisions", "share_projections", "scalar_clip")
 OFF, ON = "all off (highway-env's own)", "all on (the default)"
 
 

@@ -296,38 +296,10 @@ def test_the_scalar_clip_is_numpys_to_the_bit():
         assert type(got) is type(want) and np.asarray(got).tobytes() == np.asarray(want).tobytes(), (a, lo, hi)
 
 
-def test_the_closest_lane_search_that_skips_lanes_returns_highway_envs_lane():
-    """On both towns' lanes, at random positions and headings and at the exact midlines between lanes
-    (ties, which ``np.argmin`` gives to the first lane), off the road, and at a NaN heading."""
-    from highway_env.road.road import RoadNetwork
-
-    cfg = to_typed(compose_cfg(["+experiment=highway_w4a4"]))
-    rng = np.random.default_rng(0)
-    for condition in ("tt", "nn"):
-        env = make_env(cfg.env, condition=condition)
-        env.reset(seed=0)
-        net = env._env.road.network
-        lanes = net.lanes_list()
-        width, n = lanes[0].width_at(0), len(lanes)
-        cases = []
-        for _ in range(3000):
-            x = rng.uniform(0, 2000)
-            lateral = rng.choice([rng.uniform(-1.5 * width, (n + 0.5) * width), (rng.integers(n - 1) + 0.5) * width])
-            on = lanes[0].position(x, lateral)                 # a point at that offset from the first lane
-            cases.append((on, rng.choice([None, 0.0, rng.normal(0, 0.3), rng.uniform(-np.pi, np.pi)])))
-        cases += [(np.array([10.0, 1e6]), 0.0), (np.array([-50.0, 2.0]), 0.1), (np.array([5.0, 2.0]), np.nan)]
-        for position, heading in cases:
-            assert net.get_closest_lane_index(position, heading) == \
-                RoadNetwork.get_closest_lane_index(net, position, heading), (condition, position, heading)
-        assert net._parallel
-
-
-@pytest.mark.parametrize("setting", ["remember_lanes", "precheck_collisions", "share_projections", "scalar_clip",
-                                     "closest_lane"])
+@pytest.mark.parametrize("setting", ["remember_lanes", "precheck_collisions", "share_projections", "scalar_clip"])
 def test_the_roads_speed_ups_play_the_same_episodes(setting):
     """Remembered lane coordinates and positions, the collision checks' pairs pre-checked at once, the lane
-    projections shared by a step's neighbour searches, the vehicles' scalar clip and the closest-lane
-    search that skips lanes too far to win change no bit of what
+    projections shared by a step's neighbour searches and the vehicles' scalar clip change no bit of what
     the env returns, nor any vehicle's position or crash, in either town; among the episodes some vehicles
     do crash, so the checks that decide ran."""
     from highway_env.vehicle import behavior
@@ -346,8 +318,6 @@ def test_the_roads_speed_ups_play_the_same_episodes(setting):
         elif setting == "remember_lanes":
             assert type(fast.network.lanes_list()[0]).__name__.startswith("Fast")
             assert not type(plain.network.lanes_list()[0]).__name__.startswith("Fast")
-        elif setting == "closest_lane":
-            assert fast.network._parallel and not hasattr(plain.network, "_parallel")
         else:
             attribute = {"precheck_collisions": "precheck", "share_projections": "share_projections"}[setting]
             assert getattr(fast, attribute) and not getattr(plain, attribute)

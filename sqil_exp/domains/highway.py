@@ -19,7 +19,6 @@ collisions with vehicles and with static objects).
 """
 from __future__ import annotations
 
-import math
 import struct
 from typing import Any
 
@@ -200,67 +199,12 @@ def _road_env_class():
                 self._on_lanes[key] = hit
             return hit
 
-    class ParallelLanes(RoadNetwork):
-        """A network whose closest-lane search skips the lanes that cannot be the closest; the index it
-        returns is the one ``RoadNetwork`` returns (``tests/test_highway.py`` plays both).
-
-        Each vehicle asks for its closest lane after every move, and ``RoadNetwork`` computes the
-        distance to every lane (projection, heading, ~20 % of a step on four lanes). The town's lanes are
-        parallel copies of one lane shifted sideways (start x 0, direction +x, one amplitude, pulsation
-        and phase), so a lane's lateral offset is ``y - y0 - A sin(w x + phase)`` and its distance is at
-        least the offset's size. The lane nearest by offset gets its distance computed; a lane whose
-        offset, less a margin of 1 um (far above the rounding by which this offset can differ from the
-        lane's), exceeds that distance cannot win, and the others are computed and compared in
-        ``RoadNetwork``'s order. A network of other lanes, or a position or distance that is not a
-        finite number, is searched as ``RoadNetwork`` does."""
-
-        MARGIN = 1e-6   # metres
-
-        def add_lane(self, _from, _to, lane) -> None:
-            super().add_lane(_from, _to, lane)
-            self._parallel = None            # the lanes changed: look at them again at the next search
-
-        def _shape(self):
-            """(indexes, lanes, their y0s, A, w, phase) if every lane is a shifted copy of one, else False."""
-            indexes = [(a, b, i) for a, tos in self.graph.items() for b, lanes in tos.items() for i in range(len(lanes))]
-            lanes = [self.get_lane(k) for k in indexes]
-            wave = {(getattr(lane, "amplitude", 0.0), getattr(lane, "pulsation", 0.0), getattr(lane, "phase", 0.0))
-                    for lane in lanes}
-            if not lanes or len(wave) != 1 or not all(
-                    isinstance(lane, (SineLane, StraightLane)) and lane.start[0] == 0.0 and lane.direction[0] == 1.0
-                    and lane.direction[1] == 0.0 for lane in lanes):
-                return False
-            return indexes, lanes, [float(lane.start[1]) for lane in lanes], *next(iter(wave))
-
-        def get_closest_lane_index(self, position, heading=None):
-            if getattr(self, "_parallel", None) is None:
-                self._parallel = self._shape()
-            if not self._parallel:
-                return super().get_closest_lane_index(position, heading)
-            indexes, lanes, y0s, amplitude, pulsation, phase = self._parallel
-            x, y = float(position[0]), float(position[1])
-            if not (math.isfinite(x) and math.isfinite(y)):
-                return super().get_closest_lane_index(position, heading)
-            y = y - amplitude * math.sin(pulsation * x + phase)
-            bounds = [abs(y - y0) - self.MARGIN for y0 in y0s]
-            best = min(range(len(lanes)), key=bounds.__getitem__)
-            near = lanes[best].distance_with_heading(position, heading)
-            if not math.isfinite(near):
-                return super().get_closest_lane_index(position, heading)
-            rivals = [i for i, b in enumerate(bounds) if b <= near]
-            if rivals == [best]:
-                return indexes[best]
-            if best not in rivals:       # only if the offset were not the lane's: search as RoadNetwork does
-                return super().get_closest_lane_index(position, heading)
-            distances = [near if i == best else lanes[i].distance_with_heading(position, heading) for i in rivals]
-            return indexes[rivals[int(np.argmin(distances))]]
-
     class TownHighwayEnv(HighwayEnv):
         def _create_road(self) -> None:
             use_scalar_clip(self.config.get("scalar_clip", True))
             town = self.config["town"]
             n, width, length = town["lanes"], StraightLane.DEFAULT_WIDTH, 10_000.0
-            net = ParallelLanes() if self.config.get("closest_lane", True) else RoadNetwork()
+            net = RoadNetwork()
             for i in range(n):
                 lines = [LineType.CONTINUOUS_LINE if i == 0 else LineType.STRIPED,
                          LineType.CONTINUOUS_LINE if i == n - 1 else LineType.NONE]
