@@ -166,29 +166,38 @@ def test_lockstep_driving_episodes_are_the_one_at_a_time_episodes(tmp_path):
 
 
 @pytest.mark.slow
-def test_lockstep_libero_episodes_across_two_tasks_are_the_one_at_a_time_episodes(tmp_path):
-    """One chunk of four: two tasks' envs in one worker, the VLA's batch mixing their instructions."""
+def test_lockstep_libero_episodes_across_two_tasks_are_the_one_at_a_time_episodes():
+    """A chunk of four over two tasks: a worker's envs of both tasks stepped together, the VLA's batch
+    mixing their instructions, render the frames one-at-a-time episodes render, bit for bit."""
     pytest.importorskip("libero")
-    from sqil_exp.domains.libero import LiberoEnv
+    from sqil_exp.domains import conditions, reset_options
     from sqil_exp.policies.vla.model import make_compact_vla
 
-    first = [LiberoEnv("libero_object", t, image_size=32) for t in (0, 1)]
+    cfg = to_typed(compose_cfg(["+experiment=libero_awq", "env.tasks=[0,1]", "env.image_size=32",
+                                "env.max_steps=4", "eval.episodes=2"]))
+    jobs = evaluate.episode_jobs(cfg.eval, conditions(cfg.env))
+    assert [len(c) for c in chunks(jobs, evaluate.lockstep(cfg), workers=1)] == [4]
+    envs = evaluate.EnvCache(cfg.env, cfg.eval)
     try:
-        obs = [env.reset(options={"init_state": 0})[0] for env in first]
-        instructions = [env.instruction for env in first]
+        chunk_envs = envs.for_conditions([j["condition"] for j in jobs])
+        first = [env.reset(options=reset_options(cfg.env, j))[0] for env, j in zip(chunk_envs, jobs)]
+        proprio = {"ee_pos": 3, "ee_ori": 3, "gripper_states": 2}
+        torch.manual_seed(0)
+        policy = make_compact_vla("tiny", ["agentview_rgb", "eye_in_hand_rgb"], action_dim=7, proprio=proprio).eval()
+        policy.set_tokenizers(np.random.default_rng(0).uniform(-1, 1, (64, 7)).astype(np.float32),
+                              sorted({e.instruction for e in chunk_envs}),
+                              {k: np.stack([np.asarray(o[k]) for o in first]) for k in proprio})
+        together = [[] for _ in jobs]
+        res = rollout_lockstep(policy, chunk_envs, [(j["env_seed"], reset_options(cfg.env, j), f)
+                                                    for j, f in zip(jobs, together)])
+        for j, r, frames in zip(jobs, res, together):
+            alone: list = []
+            want = rollout(policy, envs(j["condition"]), j["env_seed"], reset_options(cfg.env, j), alone)
+            assert r["ok"] and {k: r[k] for k in want} == want and len(frames) == len(alone) == 4
+            assert all(np.array_equal(a, b) for a, b in zip(frames, alone)), j
     finally:
-        for env in first:
-            env.close()
-    proprio = {"ee_pos": 3, "ee_ori": 3, "gripper_states": 2}
-    torch.manual_seed(0)
-    policy = make_compact_vla("tiny", ["agentview_rgb", "eye_in_hand_rgb"], action_dim=7, proprio=proprio).eval()
-    policy.set_tokenizers(np.random.default_rng(0).uniform(-1, 1, (64, 7)).astype(np.float32), instructions,
-                          {k: np.stack([np.asarray(o[k]) for o in obs]) for k in proprio})
-    args = ["+experiment=libero_awq", "env.tasks=[0,1]", "env.image_size=32", "env.max_steps=4", "eval.episodes=2",
-            "eval.workers=1", "eval.videos=0", "eval.references=false"]
-    one, four = _evaluate_both_ways(args, policy, tmp_path)
-    assert len(one) == 4 and one == four and all(r["ok"] for r in one)
-    assert sorted({r["condition"] for r in one}) == ["0", "1"]
+        envs.close()
+    assert not np.array_equal(together[0][0], together[2][0])        # the two tasks' scenes differ
 
 
 def test_the_worker_count_changes_no_episode_and_no_key(tmp_path):
