@@ -44,8 +44,10 @@ def test_tiny_libero_chain_runs_every_stage(tmp_path):
     assert row["ok"] and row["condition"] == "0" and row["length"] <= 280
 
 
+@pytest.mark.slow
 def test_noisy_libero_demos_execute_the_noise_and_record_the_experts_action(tmp_path, monkeypatch):
-    """DART on LIBERO: the env steps the expert's action plus OU noise, the demo stores the expert's."""
+    """DART on LIBERO: the env steps the expert's action plus OU noise, the demo stores the expert's
+    (~40 s of a scripted episode: `pytest -m slow`)."""
     from sqil_exp.domains import libero_suite
 
     executed = []
