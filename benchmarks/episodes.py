@@ -1,12 +1,13 @@
 """Evaluation episodes per CPU-hour: a baseline commit's code and this tree's, side by side in one run.
 
     python benchmarks/episodes.py [--baseline 0c6337c] [--dmc-episodes 50] [--highway-episodes 10]
-                                  [--skip-breakdown] [--cases highway] [--highway-fp .cache/fp/<key>/policy.pt]
+                                  [--libero-tasks 4] [--libero-episodes 2] [--skip-breakdown]
+                                  [--cases highway] [--highway-fp .cache/fp/<key>/policy.pt]
 
 A "run" here is what one pipeline run evaluates: three policies (FP, PTQ, the method's) on the same
 episodes, each through ``evaluate.evaluate_policy`` as the pipeline calls it, at the table's protocol
-(``+experiment=dmc_w4a4`` / ``highway_w4a4``, 2 workers; the episode counts as given, the same for
-both sides). Each side runs in its own process with its own code on ``sys.path``:
+(``+experiment=dmc_w4a4`` / ``highway_w4a4`` / ``libero_awq``, 2 workers; the episode counts as given,
+the same for both sides; LIBERO on the first ``--libero-tasks`` tasks of libero_object, both cameras). Each side runs in its own process with its own code on ``sys.path``:
 
 - old: the ``--baseline`` commit's ``sqil_exp`` and ``conf`` (``git archive`` into a temp dir). At the
   default, 0c6337c (before lockstep): per policy a fresh ``spawn`` pool, one episode a job, batch-1
@@ -16,12 +17,14 @@ both sides). Each side runs in its own process with its own code on ``sys.path``
   weight kept between calls without autograd.
 
 Both sides build the same untrained policies (the same seeds; the PTQ and method policies carry RTN
-W4A4 fake-quant layers as the real ones do; the cost of a step does not depend on the weights) and
-play full episodes until the env ends them. Untrained driving policies crash within ~12 steps, so that
+W4A4 fake-quant layers as the real ones do, W4 weight-only for the VLA, whose protocol's AWQ INT4 is
+weight-only; the cost of a step does not depend on the weights) and play full episodes until the env
+ends them (an untrained VLA's run the suite's whole budget, as the failures of a trained one do; its
+action bins are random and its vocabulary the suite's instructions). Untrained driving policies crash within ~12 steps, so that
 row weighs the workers' start-up more than an evaluation does: ``--highway-fp`` gives both sides' driving
 policies a trained FP policy's weights (its ``state_dict``; the PTQ and method policies are then
 RTN-quantized from them), so the episodes are as long as a trained policy's. The table says whether
-both played the same episodes bit for bit (every return equal). CPU time is user + system of the
+both played the same episodes (every return and length equal). CPU time is user + system of the
 side's process and its reaped workers (``getrusage``), so another load on the machine costs wall
 time, not CPU time. Then, unless
 ``--skip-breakdown``, where a step of this tree's goes, in this process on one thread.
@@ -46,6 +49,8 @@ CASES = {
     "dmc cartpole_balance (MLP)": ["+experiment=dmc_w4a4", "env=dmc/cartpole_balance"],
     "dmc walker_stand (MLP)": ["+experiment=dmc_w4a4", "env=dmc/walker_stand"],
     "highway nocrash_dense (CILRS w8)": ["+experiment=highway_w4a4", "env=highway/nocrash_dense"],   # one layout
+    # the default LIBERO protocol (both cameras, the compact VLA) on the first tasks of libero_object
+    "libero libero_object (VLA w4)": ["+experiment=libero_awq", "eval.videos=0"],
 }
 
 
@@ -86,6 +91,7 @@ def _policies(cfg, root: Path, weights: str | None = None) -> list[Path]:
     from sqil_exp.quant.fake import quantize_
 
     quant_cfg = getattr(config, "RtnLsqConfig", None) or config.QuantizerConfig
+    vla = cfg.policy.kind == "vla"
     env = make_env(cfg.env, condition=conditions(cfg.env)[0], eval_cfg=cfg.eval)
     obs, _ = env.reset(seed=0)
     if hasattr(env, "close"):
@@ -97,10 +103,15 @@ def _policies(cfg, root: Path, weights: str | None = None) -> list[Path]:
     for i, name in enumerate(("fp", "ptq", "method")):
         torch.manual_seed(i)
         p = make_policy(cfg.policy, shape, act_dim).eval()
+        if vla:      # random action bins, the suite's instructions, proprioception stats from the first state
+            from sqil_exp.domains.libero import task_names
+
+            p.set_tokenizers(np.random.default_rng(0).uniform(-1, 1, (256, act_dim)).astype(np.float32),
+                             task_names(cfg.env.suite), {k: np.stack([np.asarray(v)] * 2) for k, v in obs.items()})
         if weights:
             p.load_state_dict(torch.load(weights, weights_only=True))
-        if name != "fp":
-            quantize_(p, quant_cfg(), calib)
+        if name != "fp":     # the VLA's protocol quantizes weights only (AWQ INT4): RTN W4 here, same cost
+            quantize_(p, quant_cfg(act_bits=None) if vla else quant_cfg(), calib)
         (root / name).mkdir(parents=True)
         torch.save(p, root / name / "policy.pt")
         out.append(root / name)
@@ -136,6 +147,8 @@ def side(overrides: list[str], root: Path, weights: str | None = None) -> dict:
             episodes += [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     finally:
         getattr(evaluate, "close_pool", lambda: None)()   # reap the kept workers, so their CPU counts
+        from multiprocessing import forkserver
+        forkserver._forkserver._stop()   # and the fork server's (its preload), with the workers it reaped
     return {"cpu": cpu_seconds() - c0, "wall": time.perf_counter() - t0,
             "returns": [e["return"] for e in episodes], "lengths": [e["length"] for e in episodes]}
 
@@ -195,9 +208,8 @@ def breakdown(overrides: list[str], root: Path, b: int, weights: str | None, ste
                 obs, _ = env.reset(seed=n)
         batch = evaluate._stack([obs] * b)
         t0 = time.perf_counter()
-        with evaluate.RowExact():
-            for _ in range(20):
-                policy.act(batch)
+        for _ in range(20):
+            policy.act_batch(batch)
         actb = (time.perf_counter() - t0) / 20 / b
     if hasattr(env, "close"):
         env.close()
@@ -210,6 +222,9 @@ def main() -> None:
     ap.add_argument("--baseline", default="0c6337c", help="the commit whose code is the old side")
     ap.add_argument("--dmc-episodes", type=int, default=50, help="episodes per DMC evaluation (the table's 50)")
     ap.add_argument("--highway-episodes", type=int, default=10, help="episodes per NoCrash condition")
+    ap.add_argument("--libero-tasks", type=int, default=4, help="LIBERO: the suite's first tasks played")
+    ap.add_argument("--libero-episodes", type=int, default=2,
+                    help="LIBERO: episodes per task (its fixed initial states 0..n-1)")
     ap.add_argument("--skip-breakdown", action="store_true")
     ap.add_argument("--cases", default="", help="only the cases whose name contains one of these (comma-separated), "
                                                  "e.g. highway")
@@ -238,9 +253,11 @@ def main() -> None:
         if not cases:
             sys.exit(f"--cases {args.cases}: no case matches; the cases: {', '.join(CASES)}")
         for i, (name, overrides) in enumerate(cases.items()):
-            n = args.highway_episodes if name.startswith("highway") else args.dmc_episodes
+            n = {"highway": args.highway_episodes, "libero": args.libero_episodes}.get(name.split()[0], args.dmc_episodes)
             weights = highway_weights if name.startswith("highway") else None
             overrides = overrides + [f"eval.episodes={n}"]
+            if name.startswith("libero"):
+                overrides.append(f"env.tasks=[{','.join(map(str, range(args.libero_tasks)))}]")
             sides = {}
             for label, code in (("old", old_code), ("new", REPO)):
                 (Path(tmp) / f"{label}{i}").mkdir()
@@ -256,10 +273,10 @@ def main() -> None:
     print(f"\nthree evaluations (FP, PTQ, method) of a run, 2 workers; old = {args.baseline}, "
           f"new = this tree{trained}:")
     print(f"  {'domain':34s} {'episodes':>8s} {'old CPU-s':>9s} {'new CPU-s':>9s} {'old ep/CPU-h':>12s} "
-          f"{'new ep/CPU-h':>12s} {'ratio':>6s} {'old wall-s':>10s} {'new wall-s':>10s} {'steps/ep':>8s}  same returns")
+          f"{'new ep/CPU-h':>12s} {'ratio':>6s} {'old wall-s':>10s} {'new wall-s':>10s} {'steps/ep':>8s}  same episodes")
     for name, s in rows:
         o, w = s["old"], s["new"]
-        same = sorted(o["returns"]) == sorted(w["returns"])
+        same = sorted(zip(o["returns"], o["lengths"])) == sorted(zip(w["returns"], w["lengths"]))
         print(f"  {name:34s} {len(o['returns']):8d} {o['cpu']:9.1f} {w['cpu']:9.1f} {3600 * len(o['returns']) / o['cpu']:12.0f} "
               f"{3600 * len(w['returns']) / w['cpu']:12.0f} {o['cpu'] / w['cpu']:5.2f}x {o['wall']:10.1f} {w['wall']:10.1f} "
               f"{np.mean(o['lengths']):8.0f}  {'yes' if same else 'NO'}")

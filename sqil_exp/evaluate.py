@@ -183,15 +183,20 @@ class EnvCache:
         self.envs = {}
 
 
-def _init_worker(policy_file: str, env_cfg: Any, eval_cfg: Any) -> None:
+def _init_worker(policy_file: str, env_cfg: Any, eval_cfg: Any, parent: dict | None = None) -> None:
     """A worker's policy (again whenever a job names another file) and its env cache, kept while the
-    policies it loads read the same observations (``Domain.eval_env_cfg``: e.g. the same cameras)."""
+    policies it loads read the same observations (``Domain.eval_env_cfg``: e.g. the same cameras).
+    ``parent``: the environment of the process that started the pool, which a worker forked from the
+    fork server takes on first (the server's is the one it started with), as a spawned one has it."""
     import torch
 
     from .checkpoint import load_policy
     from .domains import eval_env_cfg
     from .lifetime import exit_with_parent
 
+    if parent is not None:
+        os.environ.clear()
+        os.environ.update(parent)
     if "policy" not in _WORKER and mp.parent_process() is not None:   # a pool worker's first policy
         exit_with_parent()                                             # ends it if the run's process dies
     torch.set_num_threads(1)
@@ -421,12 +426,31 @@ def chunks(jobs: list[dict], size: int, workers: int, solo: set = frozenset()) -
     return sorted(out, key=lambda c: order[_job_id(c[0])])
 
 
+PRELOAD = ["torch", "numpy", "h5py"]   # third-party only: Python 3.11's fork server imports these on its own
+#                                       sys.path (it drops the one it is handed), where sqil_exp could be another
+#                                       checkout's; a worker gets its starter's sys.path and imports sqil_exp there
+
+
+def worker_context():
+    """Where evaluation workers come from: a fork server that imported torch once (``PRELOAD``), so a new
+    pool's workers start in a fraction of a second instead of each importing torch again (~2 CPU-s a
+    worker). The server starts with the first pool and holds no simulator or GL context for its forks
+    to share. A worker starts with the ``sys.path`` and working directory of the process that starts
+    its pool (multiprocessing hands them over, as to a spawned one), and takes on its environment in
+    ``_init_worker``. Where fork servers are not offered (not POSIX), workers are spawned."""
+    if "forkserver" not in mp.get_all_start_methods():
+        return mp.get_context("spawn")
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(PRELOAD)
+    return ctx
+
+
 def _pool(cfg: Any, policy_dir: Path, n: int) -> ProcessPoolExecutor:
     """The worker pool: the one the last evaluation of this process left, if it has the same env and
-    evaluation settings and workers enough, else a new one (spawned: a worker imports torch and the
-    simulators once for all the evaluations of a run). Only a main process keeps its pool between
-    evaluations: a process that is itself a multiprocessing worker (a joblib launcher's) would wait
-    at its exit for the idle workers of a kept pool."""
+    evaluation settings and workers enough, else a new one (forked from ``worker_context``'s server: a
+    worker imports the simulators once for all the evaluations of a run). Only a main process keeps its
+    pool between evaluations: a process that is itself a multiprocessing worker (a joblib launcher's)
+    would wait at its exit for the idle workers of a kept pool."""
     key = repr((cfg.env, cfg.eval))
     size = min(cfg.eval.workers, n)
     old = _SHARED.get("pool")
@@ -435,8 +459,9 @@ def _pool(cfg: Any, policy_dir: Path, n: int) -> ProcessPoolExecutor:
     close_pool()
     if mp.get_start_method(allow_none=True) not in (None, "fork", "spawn", "forkserver"):
         mp.set_start_method("spawn", force=True)   # e.g. inside a joblib (loky) worker of a multirun
-    pool = ProcessPoolExecutor(size, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                               initargs=(str(policy_dir / "policy.pt"), cfg.env, cfg.eval))
+    pool = ProcessPoolExecutor(size, mp_context=worker_context(), initializer=_init_worker,
+                               initargs=(str(policy_dir / "policy.pt"), cfg.env, cfg.eval,
+                                         dict(os.environ)))
     _SHARED.update(pool=pool, key=key, size=size)
     # closed before multiprocessing joins this process's children at its exit: a process that is
     # itself a worker (a joblib launcher's) would otherwise wait for idle workers that never end

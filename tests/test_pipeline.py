@@ -203,6 +203,30 @@ def test_an_evaluation_worker_holds_only_its_chunks_envs(monkeypatch):
     assert sorted(closed) == ["0", "1", "2", "3", "3"]
 
 
+def test_evaluation_workers_start_in_the_directory_and_environment_their_pool_starts_in(tiny, tmp_path,
+                                                                                        monkeypatch):
+    """Workers are forked from a server that started once, in whatever directory and environment this
+    process had then; each still takes on the ones the process has when it starts the pool, as a
+    spawned worker would (a run's relative cache paths, ``MUJOCO_GL``)."""
+    from sqil_exp import evaluate
+    from sqil_exp.policies import make_policy
+
+    cfg = tiny("eval.workers=2")
+    torch.save(make_policy(cfg.policy, 5, 1), tmp_path / "policy.pt")
+    for where, mark in (("a", "first"), ("b", "second")):
+        (tmp_path / where).mkdir()
+        monkeypatch.chdir(tmp_path / where)
+        monkeypatch.setenv("SQIL_TEST_MARK", mark)
+        evaluate.close_pool()
+        pool = evaluate._pool(cfg, Path(".."), 2)               # the policy file, relative to the directory
+        try:
+            asked = [(pool.submit(os.getcwd), pool.submit(os.getenv, "SQIL_TEST_MARK")) for _ in range(6)]
+            seen = {(cwd.result(), env.result()) for cwd, env in asked}
+        finally:
+            evaluate.close_pool()
+        assert seen == {(str(tmp_path / where), mark)}
+
+
 def test_raising_a_step_budget_continues_the_shorter_run(tiny, tmp_path):
     """trainer.finetune.steps=60 after a 40-step run: the 60-step stage starts from the 40-step
     checkpoint (a new stage, since the budget is in its key) and trains steps 40-59 only."""
