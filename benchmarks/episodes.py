@@ -1,6 +1,6 @@
 """Evaluation episodes per CPU-hour: a baseline commit's code and this tree's, side by side in one run.
 
-    python benchmarks/episodes.py [--baseline 0c6337c] [--dmc-episodes 50] [--highway-episodes 10]
+    python benchmarks/episodes.py [--baseline 0c6337c] [--rounds 1] [--dmc-episodes 50] [--highway-episodes 10]
                                   [--libero-tasks 4] [--libero-episodes 2] [--skip-breakdown]
                                   [--cases highway] [--highway-fp .cache/fp/<key>/policy.pt]
 
@@ -26,7 +26,8 @@ policies a trained FP policy's weights (its ``state_dict``; the PTQ and method p
 RTN-quantized from them), so the episodes are as long as a trained policy's. The table says whether
 both played the same episodes (every return and length equal). CPU time is user + system of the
 side's process and its reaped workers (``getrusage``), so another load on the machine costs wall
-time, not CPU time. Then, unless
+time, not CPU time; a VM's speed can still drift within a run, so ``--rounds R`` runs each side R times,
+alternating, and shows the medians. Then, unless
 ``--skip-breakdown``, where a step of this tree's goes, in this process on one thread.
 """
 from __future__ import annotations
@@ -164,6 +165,14 @@ def run_side(code: Path, overrides: list[str], tmp: Path, weights: str | None) -
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def median_run(runs: list[dict]) -> dict:
+    """A side's rounds as one: the median CPU and wall time; its episodes, the same in every round."""
+    if any(r["returns"] != runs[0]["returns"] or r["lengths"] != runs[0]["lengths"] for r in runs):
+        sys.exit("a side played other episodes in another round: its evaluation is not deterministic")
+    return {**runs[0], "cpu": float(np.median([r["cpu"] for r in runs])),
+            "wall": float(np.median([r["wall"] for r in runs]))}
+
+
 def baseline_tree(commit: str, into: Path) -> Path:
     into.mkdir(parents=True)
     archive = subprocess.run(["git", "-C", str(REPO), "archive", commit, "sqil_exp", "conf"],
@@ -225,6 +234,7 @@ def main() -> None:
     ap.add_argument("--libero-tasks", type=int, default=4, help="LIBERO: the suite's first tasks played")
     ap.add_argument("--libero-episodes", type=int, default=2,
                     help="LIBERO: episodes per task (its fixed initial states 0..n-1)")
+    ap.add_argument("--rounds", type=int, default=1, help="runs of each side, alternating; the median is shown")
     ap.add_argument("--skip-breakdown", action="store_true")
     ap.add_argument("--cases", default="", help="only the cases whose name contains one of these (comma-separated), "
                                                  "e.g. highway")
@@ -258,11 +268,13 @@ def main() -> None:
             overrides = overrides + [f"eval.episodes={n}"]
             if name.startswith("libero"):
                 overrides.append(f"env.tasks=[{','.join(map(str, range(args.libero_tasks)))}]")
-            sides = {}
-            for label, code in (("old", old_code), ("new", REPO)):
-                (Path(tmp) / f"{label}{i}").mkdir()
-                sides[label] = run_side(code, overrides, Path(tmp) / f"{label}{i}", weights)
-            rows.append((name, sides))
+            runs: dict[str, list[dict]] = {"old": [], "new": []}
+            for r in range(args.rounds):        # the sides alternate, so a drift of the machine's speed evens out
+                order = (("old", old_code), ("new", REPO))
+                for label, code in order if r % 2 == 0 else order[::-1]:
+                    (Path(tmp) / f"{label}{i}_{r}").mkdir()
+                    runs[label].append(run_side(code, overrides, Path(tmp) / f"{label}{i}_{r}", weights))
+            rows.append((name, {label: median_run(v) for label, v in runs.items()}))
             if not args.skip_breakdown:
                 from sqil_exp import evaluate
                 from sqil_exp.config import compose, to_typed
@@ -270,8 +282,9 @@ def main() -> None:
                 b = max(evaluate.lockstep(to_typed(compose(overrides + [f"cache_dir={tmp}/c"]))), 2)
                 notes.append(f"  {name}: {breakdown(overrides, Path(tmp) / f'parts{i}', b, weights)}")
     trained = f"; driving policies from {args.highway_fp}" if args.highway_fp else "; untrained policies"
+    rounds = f"; median of {args.rounds} rounds, the sides alternating" if args.rounds > 1 else ""
     print(f"\nthree evaluations (FP, PTQ, method) of a run, 2 workers; old = {args.baseline}, "
-          f"new = this tree{trained}:")
+          f"new = this tree{trained}{rounds}:")
     print(f"  {'domain':34s} {'episodes':>8s} {'old CPU-s':>9s} {'new CPU-s':>9s} {'old ep/CPU-h':>12s} "
           f"{'new ep/CPU-h':>12s} {'ratio':>6s} {'old wall-s':>10s} {'new wall-s':>10s} {'steps/ep':>8s}  same episodes")
     for name, s in rows:

@@ -40,10 +40,23 @@ def _in_progress(cache: Path, stage: str) -> bool:
     return False
 
 
-def _command(args: list[str], cache: Path, kill_in: list[str], cwd: Path, rng: random.Random) -> list[str]:
+def _stage_seconds(cache: Path) -> dict[str, float]:
+    """How long each stage of a finished run took (its longest folder: first config to ``_done.json``)."""
+    out: dict[str, float] = {}
+    for f in cache.glob("*/*/config.json"):
+        done = f.parent / "_done.json"
+        if done.exists():
+            stage = f.parent.parent.name
+            out[stage] = max(out.get(stage, 0.0), done.stat().st_mtime - f.stat().st_mtime)
+    return out
+
+
+def _command(args: list[str], cache: Path, kill_in: list[str], cwd: Path, rng: random.Random,
+             seconds: dict[str, float] | None = None) -> list[str]:
     """Run ``args``; for each stage of ``kill_in``, ``kill -9`` its whole process group a random moment after
-    that stage is under way, and start the command again; then run it to the end. Returns the stages each
-    kill interrupted."""
+    that stage is under way (within the first half of its length in ``seconds``, the clean run's, so that
+    the kill lands inside it on a fast machine too), and start the command again; then run it to the end.
+    Returns the stages each kill interrupted."""
     env = {**os.environ, "SQIL_CACHE": str(cache)}
     cmd = [sys.executable, "-m", "sqil_exp", *args]
     landed = []
@@ -54,7 +67,7 @@ def _command(args: list[str], cache: Path, kill_in: list[str], cwd: Path, rng: r
             time.sleep(0.05)
         if p.poll() is not None:
             continue                               # the stage was cached already: nothing to interrupt
-        time.sleep(rng.uniform(0.0, 1.5))
+        time.sleep(rng.uniform(0.0, min(1.5, 0.5 * (seconds or {}).get(stage, 3.0))))
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
             p.wait()
@@ -92,7 +105,7 @@ def test_a_run_killed_at_random_moments_ends_as_an_uninterrupted_one(tmp_path, s
     _command(args + [f"hydra.run.dir={tmp_path / 'clean_run'}"], clean, [], tmp_path, random.Random(0))
     killed = _prepared_cache(tmp_path, "killed", base)
     landed = _command(args + [f"hydra.run.dir={tmp_path / 'killed_run'}"], killed,
-                      ["fp", "finetune", "evaluate"], tmp_path, random.Random(seed))
+                      ["fp", "finetune", "evaluate"], tmp_path, random.Random(seed), _stage_seconds(clean))
     assert {"fp", "finetune", "evaluate"} <= set(landed), landed
     a = json.loads((tmp_path / "clean_run" / "metrics.json").read_text())
     b = json.loads((tmp_path / "killed_run" / "metrics.json").read_text())
@@ -109,7 +122,7 @@ def test_a_multirun_killed_at_random_moments_ends_as_an_uninterrupted_one(tmp_pa
     _command(args + [f"hydra.sweep.dir={tmp_path / 'clean_sweep'}"], clean, [], tmp_path, random.Random(0))
     killed = _prepared_cache(tmp_path, "killed", base)
     landed = _command(args + [f"hydra.sweep.dir={tmp_path / 'killed_sweep'}"], killed,
-                      ["fp", "finetune", "evaluate", "finetune"], tmp_path, random.Random(7))
+                      ["fp", "finetune", "evaluate", "finetune"], tmp_path, random.Random(7), _stage_seconds(clean))
     assert {"finetune", "evaluate"} <= set(landed), landed
     for method in ("qat", "sqil"):
         a = json.loads((tmp_path / "clean_sweep" / method / "metrics.json").read_text())
