@@ -55,9 +55,9 @@ def main() -> None:
     args = ap.parse_args()
     import torch  # noqa: F401  (the starting process has torch, as a run's does)
 
-    model = next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")),
-                 "?")
-    print(f"CPU: {model}, {os.cpu_count()} cores; {args.pools} pools of {args.workers} workers a side, "
+    from sqil_exp.provenance import cpu_name
+
+    print(f"CPU: {cpu_name()}, {os.cpu_count()} cores; {args.pools} pools of {args.workers} workers a side, "
           f"median of {args.rounds} rounds; load average {os.getloadavg()[0]:.2f}")
     got: dict[str, list[tuple[float, float]]] = {"spawn": [], "forkserver": []}
     for _ in range(args.rounds):

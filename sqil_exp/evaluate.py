@@ -426,9 +426,10 @@ def chunks(jobs: list[dict], size: int, workers: int, solo: set = frozenset()) -
     return sorted(out, key=lambda c: order[_job_id(c[0])])
 
 
-PRELOAD = ["torch", "numpy", "h5py"]   # third-party only: Python 3.11's fork server imports these on its own
-#                                       sys.path (it drops the one it is handed), where sqil_exp could be another
-#                                       checkout's; a worker gets its starter's sys.path and imports sqil_exp there
+# What the fork server imports once: third-party only. Python 3.11's fork server imports these on its own
+# sys.path (it drops the one it is handed), where sqil_exp could be another checkout's; a worker gets its
+# starter's sys.path and imports sqil_exp there.
+PRELOAD = ["torch", "numpy", "h5py"]
 
 
 def worker_context():
